@@ -1,0 +1,108 @@
+"""The MCAP topic schema of a run: the one definition the writer and the reader share.
+
+Every message is a flat JSON object whose first field is `t_s` (the sim time it
+was produced at, also the MCAP log time in ns); every other field is a number
+(booleans are written as 0/1). Each topic's JSON Schema is generated from this
+table, so Foxglove can plot any field against time. Frames: the paper's inertial
+frame (x, y horizontal, z up), in metres, seconds and radians.
+
+Metadata records: `scenario` (the resolved scenario, JSON in key "json"),
+`design` (the gain design including K), `engine` (which engine wrote the log).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+__all__ = ["METADATA_DESIGN", "METADATA_ENGINE", "METADATA_SCENARIO", "TOPICS", "Topic"]
+
+METADATA_SCENARIO = "scenario"
+METADATA_DESIGN = "design"
+METADATA_ENGINE = "engine"
+
+
+@dataclass(frozen=True)
+class Topic:
+    """One channel: its name, fields (after t_s) and what they mean."""
+
+    name: str
+    fields: tuple[str, ...]
+    description: str
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        """All fields in message order, t_s first."""
+        return ("t_s", *self.fields)
+
+    def json_schema(self) -> bytes:
+        """JSON Schema (draft 2020-12) of the messages."""
+        props = {name: {"type": "number"} for name in self.columns}
+        schema = {
+            "$schema": "https://json-schema.org/draft/2020-12/schema",
+            "title": self.name,
+            "description": self.description,
+            "type": "object",
+            "properties": props,
+            "required": list(self.columns),
+        }
+        return json.dumps(schema).encode()
+
+
+_QUAD_STATE = (
+    "x_m", "vx_mps", "y_m", "vy_mps", "z_m", "vz_mps",
+    "phi_rad", "dphi_radps", "theta_rad", "dtheta_radps", "psi_rad", "dpsi_radps",
+)  # fmt: skip
+
+TOPICS: dict[str, Topic] = {
+    t.name: t
+    for t in (
+        Topic(
+            "/quad/state",
+            (*_QUAD_STATE, "landed"),
+            "Quadrotor true state (2), every physics step; landed = 1 once on the deck",
+        ),
+        Topic("/quad/measured", _QUAD_STATE, "Quadrotor noisy measurement, every control step"),
+        Topic(
+            "/quad/command",
+            ("u1_mps2", "u2", "u3", "u4_radps2", "v1", "v2", "v3", "w1", "z_ref_m", "phase"),
+            "Quadrotor plant input [u1..u4] of (1), auxiliary inputs v of (3) and the filtered "
+            "altitude reference; phase 0 approach, 1 descent, 2 landed",
+        ),
+        Topic("/ugv/state", ("X_m", "Y_m", "heading_rad"), "UGV true state, every physics step"),
+        Topic("/ugv/measured", ("X_m", "Y_m", "heading_rad"), "UGV noisy measurement"),
+        Topic(
+            "/ugv/command",
+            ("vx_mps", "omega_radps", "vbar_x_mps", "vbar_y_mps"),
+            "UGV plant input [v_x, ω] of (6) and the linearized input v̄ of (8)",
+        ),
+        Topic(
+            "/joint",
+            ("e1x_delayed_m", "e1y_delayed_m", "ax_mps2", "jx_mps3", "ay_mps2", "jy_mps3"),
+            "Joint-law states: e1(t − τ) per axis as both vehicles use it in (13), and the "
+            "quadrotor's formed ÿ1, y1⁽³⁾ per axis",
+        ),
+        Topic(
+            "/relative",
+            ("ex_m", "ey_m", "exy_m", "height_above_deck_m"),
+            "True relative position quadrotor − UGV (paper frame), every physics step",
+        ),
+        Topic(
+            "/environment",
+            ("gust_x_mps", "gust_y_mps", "gust_z_mps", "drag_x_mps2", "drag_y_mps2", "drag_z_mps2"),
+            "Dryden gust velocity and the drag acceleration on the quadrotor",
+        ),
+        Topic(
+            "/radio",
+            ("q2u_stamp_s", "q2u_delay_s", "u2q_stamp_s", "u2q_delay_s"),
+            "Radio samples used at this control step: each direction's sample stamp and its "
+            "realized delay (use time − stamp); from the first sample due on",
+        ),
+        Topic(
+            "/landing",
+            ("event", "exy_m", "aborts"),
+            "Landing events: 1 descent started, 2 aborted, 3 touchdown, 4 below deck height "
+            "outside the footprint",
+        ),
+    )
+}

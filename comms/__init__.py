@@ -1,0 +1,1 @@
+"""Transport: delay buffers, MAVLink endpoints, Zenoh sessions, the radio emulator."""

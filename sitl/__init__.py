@@ -1,0 +1,1 @@
+"""Processes, scenarios, the engines and the `tandem` command line."""

@@ -1,0 +1,89 @@
+"""The `tandem` command: every subcommand is parsed here, in one place.
+
+Each command module exposes `register(subparsers)`, which adds its subparsers and
+sets `func` (a callable taking the parsed namespace and returning an exit status).
+Expected errors (bad input) are `CliError` or one of the packages' own error types
+(`EXPECTED_ERRORS`): one line on stderr and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+__all__ = ["CliError", "main"]
+
+EXIT_OK = 0
+EXIT_NEGATIVE = 1
+EXIT_BAD_INPUT = 2
+
+
+class CliError(Exception):
+    """Bad input from the user: printed as one line, exit status 2."""
+
+
+def _expected_errors() -> tuple[type[BaseException], ...]:
+    from analysis.errors import AnalysisError
+    from vehicles.design import DesignError
+
+    return (
+        CliError,
+        DesignError,
+        AnalysisError,
+        FileNotFoundError,
+        IsADirectoryError,
+        NotADirectoryError,
+        PermissionError,
+    )
+
+
+EXPECTED_ERRORS = _expected_errors()
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports usage errors as one line and exit status 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full argument parser with every subcommand registered."""
+    from sitl import analysis_cli, run_cli
+
+    parser = _Parser(
+        prog="tandem",
+        description="SITL bench for landing a quadrotor on a skid-steered UGV over a delayed radio.",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    run_cli.register(sub)
+    analysis_cli.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the `tandem` console script; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        return int(args.func(args) or 0)
+    except EXPECTED_ERRORS as exc:
+        msg = str(exc) or exc.__class__.__name__
+        if isinstance(exc, OSError) and exc.filename is not None:
+            msg = f"{exc.strerror}: {exc.filename}"
+        print(f"tandem {args.command}: error: {msg}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print(f"tandem {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,224 @@
+"""The in-process engine: both vehicles, both controllers and an exact radio in one loop.
+
+Explicit Euler at the physics rate (1 kHz by default, section IV); controllers run
+every `physics_per_control` steps and hold their inputs in between; the radio is
+an exact delay line of τ/Δt_control samples each way. Same `vehicles/` code as
+the SITL processes. Records every step into `RunRecord` (lists of rows in the
+column order of `analysis.logschema.TOPICS`), which the log writer turns into MCAP.
+
+Random streams (seeded from the scenario's seed through numpy's SeedSequence,
+spawned in this order): quadrotor measurement noise, UGV measurement noise,
+Dryden gusts. Each is drawn only when its effect is on, in blocks, so one
+effect's switch does not change another's numbers.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from comms.delay_line import DelayLine
+from sitl.scenario import Scenario
+from vehicles.controllers import QuadController, UgvController
+from vehicles.landing import LandingPhase, inside_footprint
+from vehicles.quadrotor import hover_thrust, quad_euler_step
+from vehicles.sensors import measure_quad, measure_ugv, quad_sigmas, ugv_sigmas
+from vehicles.ugv import ugv_euler_step
+from vehicles.wind import DrydenState, drag_accel, dryden_euler_step, dryden_scales
+
+__all__ = ["RunRecord", "run_inprocess"]
+
+_BLOCK = 4096
+_PHASE_CODE = {LandingPhase.APPROACH: 0, LandingPhase.DESCENT: 1, LandingPhase.LANDED: 2}
+EVENT_DESCENT, EVENT_ABORT, EVENT_TOUCHDOWN, EVENT_BELOW_DECK = 1, 2, 3, 4
+
+
+@dataclass
+class RunRecord:
+    """What a run produced: rows per topic, events and the outcome."""
+
+    scenario: Scenario
+    engine: str
+    rows: dict[str, list[tuple]] = field(default_factory=dict)
+    touchdown_time_s: float | None = None
+    touchdown_offset_m: tuple[float, float] | None = None
+    below_deck_outside_footprint: bool = False
+    aborts: int = 0
+    descents: int = 0
+    diverged: bool = False
+    diverged_time_s: float | None = None
+    wall_s: float = 0.0
+    end_time_s: float = 0.0
+
+
+class _Normals:
+    """Standard normals from a generator, drawn in blocks of rows of `width`."""
+
+    def __init__(self, rng: np.random.Generator | None, width: int) -> None:
+        self.rng, self.width = rng, width
+        self._block: list = []
+        self._i = 0
+        self._zero = (0.0,) * width
+
+    def next(self) -> tuple:
+        if self.rng is None:
+            return self._zero
+        if self._i >= len(self._block):
+            self._block = self.rng.standard_normal((_BLOCK, self.width)).tolist()
+            self._i = 0
+        row = self._block[self._i]
+        self._i += 1
+        return row
+
+
+def random_streams(seed: int) -> tuple[np.random.Generator, ...]:
+    """(quadrotor noise, UGV noise, gusts) generators of a seed."""
+    return tuple(np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3))
+
+
+def run_inprocess(
+    scenario: Scenario, divergence_m: float = 1e3, progress=None
+) -> RunRecord:
+    """Run the scenario; stop early (diverged) if the horizontal error exceeds divergence_m."""
+    sc = scenario
+    wall0 = time.perf_counter()
+    dt = sc.dt_s
+    ppc = sc.physics_per_control
+    dtc = sc.control_dt_s
+    K = sc.design.gain
+    rq, ru, rw = random_streams(sc.seed)
+    qn = _Normals(rq if sc.noise_on else None, 12)
+    un = _Normals(ru if sc.noise_on else None, 3)
+    wn = _Normals(rw if sc.wind_on else None, 3)
+    qsig, usig = quad_sigmas(sc.noise), ugv_sigmas(sc.noise)
+    wind_p = sc.wind
+    wscales = dryden_scales(wind_p)
+    wstate = DrydenState()
+    kdrag = sc.quad.drag_per_mass_1pm if sc.drag_on else 0.0
+    mean_wind = wind_p.mean_wind_mps if sc.wind_on else (0.0, 0.0, 0.0)
+
+    qs = sc.quad_initial_state()
+    us = sc.ugv_initial_state()
+    quad = QuadController(
+        K, sc.delay_steps, dtc, sc.quad,
+        z1_0=hover_thrust(sc.quad, qs[6], qs[8]), z_ref_0_m=qs[4],
+        landing=sc.landing, deck=sc.deck, altitude=sc.altitude, yaw=sc.yaw,
+        estimator=sc.estimator,
+    )  # fmt: skip
+    ugv = UgvController(K, sc.delay_steps, sc.ugv)
+    q2u = DelayLine(sc.delay_steps)
+    u2q = DelayLine(sc.delay_steps)
+    rec = RunRecord(scenario=sc, engine="inprocess")
+    R = {name: [] for name in (
+        "/quad/state", "/quad/measured", "/quad/command", "/ugv/state", "/ugv/measured",
+        "/ugv/command", "/joint", "/relative", "/environment", "/radio", "/landing",
+    )}  # fmt: skip
+    r_qstate, r_qmeas, r_qcmd = R["/quad/state"], R["/quad/measured"], R["/quad/command"]
+    r_ustate, r_umeas, r_ucmd = R["/ugv/state"], R["/ugv/measured"], R["/ugv/command"]
+    r_joint, r_rel, r_env, r_radio, r_land = (
+        R["/joint"], R["/relative"], R["/environment"], R["/radio"], R["/landing"]
+    )  # fmt: skip
+    deck = sc.deck
+    deck_top = deck.top_m
+    landed = False
+    attach = None  # (body offset x, y, psi offset) once on the deck
+    phase_seen = quad.phase
+    u = (0.0, 0.0, 0.0, 0.0)
+    vc = (0.0, 0.0)
+    n = sc.n_steps
+    tick = max(1, n // 100)
+    for k in range(n + 1):
+        t = k * dt
+        # -- record the true state at t
+        ex, ey = qs[0] - us[0], qs[2] - us[1]
+        exy = math.hypot(ex, ey)
+        r_qstate.append((t, *qs, 1.0 if landed else 0.0))
+        r_ustate.append((t, *us))
+        r_rel.append((t, ex, ey, exy, qs[4] - deck_top))
+        if k == n:
+            break
+        if not exy < divergence_m:  # also catches NaN
+            rec.diverged, rec.diverged_time_s = True, t
+            break
+        # -- control step
+        if k % ppc == 0:
+            qm = measure_quad(qs, qn.next(), qsig)
+            um = measure_ugv(us, un.next(), usig)
+            q_in = u2q.due()
+            u_in = q2u.due()
+            u, qsample, qdiag = quad.step(t, qm, q_in)
+            vc, usample, udiag = ugv.step(t, um, u_in)
+            q2u.push(qsample)
+            u2q.push(usample)
+            r_qmeas.append((t, *qm))
+            r_qcmd.append((t, *u, *qdiag[:3], qdiag[6], qdiag[5], _PHASE_CODE[quad.phase]))
+            r_umeas.append((t, *um))
+            r_ucmd.append((t, vc[0], vc[1], udiag[0], udiag[1]))
+            r_joint.append((t, qdiag[3], qdiag[4], qsample[3], qsample[4], qsample[7], qsample[8]))
+            if q_in is not None and u_in is not None:
+                r_radio.append((t, u_in[0], t - u_in[0], q_in[0], t - q_in[0]))
+            if quad.phase is not phase_seen:
+                if quad.phase is LandingPhase.DESCENT:
+                    r_land.append((t, EVENT_DESCENT, exy, quad.supervisor.aborts))
+                elif quad.phase is LandingPhase.APPROACH:
+                    r_land.append((t, EVENT_ABORT, exy, quad.supervisor.aborts))
+                phase_seen = quad.phase
+        # -- environment
+        if wn.rng is not None:
+            gust = dryden_euler_step(wstate, wind_p, wn.next(), dt, wscales)
+        else:
+            gust = mean_wind
+        if kdrag:
+            acc = drag_accel((qs[1], qs[3], qs[5]), gust, kdrag)
+        else:
+            acc = (0.0, 0.0, 0.0)
+        r_env.append((t, *gust, *acc))
+        # -- plants
+        us_new = ugv_euler_step(us, vc, sc.ugv, dt)
+        if attach is None:
+            qs = quad_euler_step(qs, u, sc.quad, acc, dt)
+        else:
+            qs = _ride(us_new, attach, dt, us, deck_top)
+        us = us_new
+        if attach is None and qs[4] <= deck_top:
+            dx, dy = qs[0] - us[0], qs[2] - us[1]
+            if inside_footprint(dx, dy, us[2], deck):
+                c, s = math.cos(us[2]), math.sin(us[2])
+                attach = (c * dx + s * dy, -s * dx + c * dy, qs[10] - us[2])
+                landed = True
+                quad.touchdown()
+                rec.touchdown_time_s = (k + 1) * dt
+                rec.touchdown_offset_m = (dx, dy)
+                qs = _ride(us, attach, dt, us, deck_top)
+                r_land.append(((k + 1) * dt, EVENT_TOUCHDOWN, math.hypot(dx, dy),
+                               quad.supervisor.aborts))  # fmt: skip
+            elif not rec.below_deck_outside_footprint:
+                rec.below_deck_outside_footprint = True
+                r_land.append(((k + 1) * dt, EVENT_BELOW_DECK, math.hypot(dx, dy),
+                               quad.supervisor.aborts))  # fmt: skip
+        if progress is not None and k % tick == 0:
+            progress(t, sc.duration_s)
+    rec.rows = R
+    rec.aborts = quad.supervisor.aborts
+    rec.descents = quad.supervisor.descents
+    rec.end_time_s = r_qstate[-1][0]
+    rec.wall_s = time.perf_counter() - wall0
+    return rec
+
+
+def _ride(
+    us: list[float], attach: tuple, dt: float, us_prev: list[float], deck_top_m: float
+) -> list[float]:
+    """Quadrotor state while it rides on the deck: fixed in the UGV body frame."""
+    bx, by, dpsi = attach
+    c, s = math.cos(us[2]), math.sin(us[2])
+    x = us[0] + c * bx - s * by
+    y = us[1] + s * bx + c * by
+    cp, sp = math.cos(us_prev[2]), math.sin(us_prev[2])
+    xp = us_prev[0] + cp * bx - sp * by
+    yp = us_prev[1] + sp * bx + cp * by
+    return [x, (x - xp) / dt, y, (y - yp) / dt, deck_top_m, 0.0, 0.0, 0.0, 0.0, 0.0,
+            us[2] + dpsi, (us[2] - us_prev[2]) / dt]  # fmt: skip

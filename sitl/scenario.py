@@ -1,0 +1,375 @@
+"""Scenarios: TOML files naming what differs from the paper's section IV setup.
+
+A scenario file may hold only the tables and keys below; every value it leaves
+out takes the default of the parameter dataclass in `vehicles/` (the one source
+of truth for defaults). Unknown keys, wrong types and out-of-range values are a
+`ScenarioError` naming the field. Built-in scenarios ship in `sitl/scenarios/`
+and are usable by name; any other path to a `.toml` file works too.
+
+    name = "..."            description = "..."
+    [run]          delay_s, duration_s, physics_rate_hz, control_rate_hz, seed
+    [environment]  noise, wind, drag (booleans)
+    [design]       method = "lqr" (q_diag, r_diag) | "place" (poles) | "given" (K)
+    [quadrotor]    position_m, attitude_deg, + QuadParams fields
+    [ugv]          position_m, heading_deg, + UgvParams fields
+    [landing]      LandingParams fields     [deck]   DeckParams fields
+    [noise]        NoiseParams fields (angles in *_rad)
+    [wind]         DrydenParams fields
+    [altitude]     AltitudeGains fields     [yaw]    YawGains fields
+    [estimator]    EstimatorParams fields
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from vehicles.controllers import AltitudeGains, EstimatorParams, YawGains
+from vehicles.design import DesignError, GainDesign, from_gains, lqr_design, place_design
+from vehicles.landing import DeckParams, LandingParams
+from vehicles.quadrotor import QuadParams
+from vehicles.sensors import NoiseParams
+from vehicles.ugv import UgvParams
+from vehicles.wind import DrydenParams
+
+__all__ = [
+    "Scenario",
+    "ScenarioError",
+    "builtin_scenarios",
+    "load_scenario",
+    "with_overrides",
+]
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be loaded; the message names the field."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A fully resolved scenario: everything a run needs, nothing implicit."""
+
+    name: str
+    description: str
+    delay_s: float
+    duration_s: float
+    physics_rate_hz: int
+    control_rate_hz: int
+    seed: int
+    noise_on: bool
+    wind_on: bool
+    drag_on: bool
+    design: GainDesign
+    quad: QuadParams = QuadParams()
+    quad_position_m: tuple[float, float, float] = (5.0, 4.0, 5.0)  # section IV
+    quad_attitude_deg: tuple[float, float, float] = (10.0, 10.0, 10.0)  # φ, θ, ψ, section IV
+    ugv: UgvParams = UgvParams()
+    ugv_position_m: tuple[float, float] = (0.0, 1.0)  # section IV
+    ugv_heading_deg: float = 45.0  # section IV
+    landing: LandingParams = LandingParams()
+    deck: DeckParams = DeckParams()
+    noise: NoiseParams = NoiseParams()
+    wind: DrydenParams = DrydenParams()
+    altitude: AltitudeGains = AltitudeGains()
+    yaw: YawGains = YawGains()
+    estimator: EstimatorParams = EstimatorParams()
+    source: str = field(default="", compare=False)
+
+    @property
+    def dt_s(self) -> float:
+        """Physics step (s)."""
+        return 1.0 / self.physics_rate_hz
+
+    @property
+    def control_dt_s(self) -> float:
+        """Control period (s)."""
+        return 1.0 / self.control_rate_hz
+
+    @property
+    def physics_per_control(self) -> int:
+        """Physics steps per control step."""
+        return self.physics_rate_hz // self.control_rate_hz
+
+    @property
+    def delay_steps(self) -> int:
+        """τ in control steps (exact: checked on load)."""
+        return round(self.delay_s * self.control_rate_hz)
+
+    @property
+    def n_steps(self) -> int:
+        """Physics steps in the run."""
+        return round(self.duration_s * self.physics_rate_hz)
+
+    def quad_initial_state(self) -> list[float]:
+        """Initial 12-state (2): position and attitude of section IV, rates zero."""
+        x, y, z = self.quad_position_m
+        phi, theta, psi = (math.radians(a) for a in self.quad_attitude_deg)
+        return [x, 0.0, y, 0.0, z, 0.0, phi, 0.0, theta, 0.0, psi, 0.0]
+
+    def ugv_initial_state(self) -> list[float]:
+        """Initial [X, Y, θ] (m, m, rad)."""
+        return [self.ugv_position_m[0], self.ugv_position_m[1], math.radians(self.ugv_heading_deg)]
+
+    def to_dict(self) -> dict:
+        """Everything resolved, JSON-ready (written as the log's metadata)."""
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, GainDesign):
+                out[f.name] = v.to_dict()
+            elif dataclasses.is_dataclass(v):
+                out[f.name] = dataclasses.asdict(v)
+            else:
+                out[f.name] = v
+        return out
+
+
+_SECTIONS = {
+    "quadrotor": QuadParams,
+    "ugv": UgvParams,
+    "landing": LandingParams,
+    "deck": DeckParams,
+    "noise": NoiseParams,
+    "wind": DrydenParams,
+    "altitude": AltitudeGains,
+    "yaw": YawGains,
+    "estimator": EstimatorParams,
+}
+_EXTRA = {
+    "quadrotor": {"position_m": 3, "attitude_deg": 3},
+    "ugv": {"position_m": 2, "heading_deg": None},
+}
+_RUN_KEYS = {
+    "delay_s": float,
+    "duration_s": float,
+    "physics_rate_hz": int,
+    "control_rate_hz": int,
+    "seed": int,
+}
+_RUN_DEFAULTS = {
+    "delay_s": 1.0,
+    "duration_s": 120.0,
+    "physics_rate_hz": 1000,  # Euler steps of 1 ms, section IV
+    "control_rate_hz": 1000,
+    "seed": 1,
+}
+_ENV_KEYS = ("noise", "wind", "drag")
+
+
+def builtin_scenarios() -> dict[str, Path]:
+    """Name → path of each scenario shipped with the package."""
+    folder = resources.files("sitl") / "scenarios"
+    return {
+        Path(str(p)).stem: Path(str(p))
+        for p in sorted(folder.iterdir(), key=lambda p: p.name)
+        if p.name.endswith(".toml")
+    }
+
+
+def _number(where: str, v, kind=float):
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise ScenarioError(f"{where}: expected a number, got {v!r}")
+    if kind is int:
+        if isinstance(v, float) and not v.is_integer():
+            raise ScenarioError(f"{where}: expected an integer, got {v!r}")
+        return int(v)
+    if not math.isfinite(v):
+        raise ScenarioError(f"{where}: must be finite, got {v!r}")
+    return float(v)
+
+
+def _vector(where: str, v, n: int) -> tuple[float, ...]:
+    if not isinstance(v, list) or len(v) != n:
+        raise ScenarioError(f"{where}: expected a list of {n} numbers, got {v!r}")
+    return tuple(_number(f"{where}[{i}]", x) for i, x in enumerate(v))
+
+
+def _section(where: str, cls, table: dict, extra: dict | None):
+    if not isinstance(table, dict):
+        raise ScenarioError(f"{where}: expected a table")
+    known = {f.name: f for f in fields(cls)}
+    kwargs, extras = {}, {}
+    for key, v in table.items():
+        if extra and key in extra:
+            n = extra[key]
+            extras[key] = _number(f"{where}.{key}", v) if n is None else _vector(f"{where}.{key}", v, n)
+            continue
+        if key not in known:
+            allowed = sorted(set(known) | set(extra or {}))
+            raise ScenarioError(f"{where}.{key}: unknown key (allowed: {', '.join(allowed)})")
+        default = getattr(cls(), key)
+        if isinstance(default, bool):
+            if not isinstance(v, bool):
+                raise ScenarioError(f"{where}.{key}: expected true or false, got {v!r}")
+            kwargs[key] = v
+        elif isinstance(default, str):
+            if not isinstance(v, str):
+                raise ScenarioError(f"{where}.{key}: expected a string, got {v!r}")
+            kwargs[key] = v
+        elif isinstance(default, tuple):
+            kwargs[key] = _vector(f"{where}.{key}", v, len(default))
+        else:
+            kwargs[key] = _number(f"{where}.{key}", v)
+    try:
+        return cls(**kwargs), extras
+    except ValueError as exc:
+        raise ScenarioError(f"{where}: {exc}") from None
+
+
+def _design(where: str, table: dict) -> GainDesign:
+    if not isinstance(table, dict):
+        raise ScenarioError(f"{where}: expected a table")
+    method = table.get("method", "lqr")
+    allowed = {"lqr": {"q_diag", "r_diag"}, "place": {"poles"}, "given": {"K"}}
+    if method not in allowed:
+        raise ScenarioError(f"{where}.method: must be lqr, place or given, got {method!r}")
+    for key in table:
+        if key != "method" and key not in allowed[method]:
+            raise ScenarioError(f"{where}.{key}: unknown key for method {method!r}")
+    try:
+        if method == "lqr":
+            kw = {}
+            if "q_diag" in table:
+                kw["q_diag"] = _vector(f"{where}.q_diag", table["q_diag"], 4)
+            if "r_diag" in table:
+                kw["r_diag"] = _vector(f"{where}.r_diag", table["r_diag"], 2)
+            return lqr_design(**kw)
+        if method == "place":
+            if "poles" not in table:
+                raise ScenarioError(f"{where}.poles: required for method 'place'")
+            return place_design(_vector(f"{where}.poles", table["poles"], 4))
+        if "K" not in table or not isinstance(table["K"], list) or len(table["K"]) != 2:
+            raise ScenarioError(f"{where}.K: expected two rows of 4 numbers")
+        return from_gains([_vector(f"{where}.K[{i}]", r, 4) for i, r in enumerate(table["K"])])
+    except DesignError as exc:
+        raise ScenarioError(f"{where}: {exc}") from None
+
+
+def _resolve(raw: dict, source: str, default_name: str) -> Scenario:
+    allowed = {"name", "description", "run", "environment", "design", *_SECTIONS}
+    for key in raw:
+        if key not in allowed:
+            raise ScenarioError(f"{key}: unknown key (allowed: {', '.join(sorted(allowed))})")
+    name = raw.get("name", default_name)
+    desc = raw.get("description", "")
+    if not isinstance(name, str) or not isinstance(desc, str):
+        raise ScenarioError("name and description must be strings")
+    run = dict(_RUN_DEFAULTS)
+    for key, v in raw.get("run", {}).items():
+        if key not in _RUN_KEYS:
+            raise ScenarioError(f"run.{key}: unknown key (allowed: {', '.join(_RUN_KEYS)})")
+        run[key] = _number(f"run.{key}", v, _RUN_KEYS[key])
+    env = {k: False for k in _ENV_KEYS}
+    for key, v in raw.get("environment", {}).items():
+        if key not in _ENV_KEYS:
+            raise ScenarioError(f"environment.{key}: unknown key (allowed: noise, wind, drag)")
+        if not isinstance(v, bool):
+            raise ScenarioError(f"environment.{key}: expected true or false, got {v!r}")
+        env[key] = v
+    design = _design("design", raw.get("design", {}))
+    kwargs: dict = {}
+    for sec, cls in _SECTIONS.items():
+        obj, extras = _section(sec, cls, raw.get(sec, {}), _EXTRA.get(sec))
+        kwargs[{"quadrotor": "quad"}.get(sec, sec)] = obj
+        for key, v in extras.items():
+            kwargs[f"{ {'quadrotor': 'quad'}.get(sec, sec)}_{key}"] = v
+    scenario = Scenario(
+        name=name,
+        description=desc,
+        delay_s=run["delay_s"],
+        duration_s=run["duration_s"],
+        physics_rate_hz=run["physics_rate_hz"],
+        control_rate_hz=run["control_rate_hz"],
+        seed=run["seed"],
+        noise_on=env["noise"],
+        wind_on=env["wind"],
+        drag_on=env["drag"],
+        design=design,
+        source=source,
+        **kwargs,
+    )
+    validate(scenario)
+    return scenario
+
+
+def validate(s: Scenario) -> None:
+    """Check the run settings; raise ScenarioError naming the field."""
+    if s.physics_rate_hz <= 0:
+        raise ScenarioError(f"run.physics_rate_hz: must be positive, got {s.physics_rate_hz}")
+    if s.control_rate_hz <= 0:
+        raise ScenarioError(f"run.control_rate_hz: must be positive, got {s.control_rate_hz}")
+    if s.physics_rate_hz % s.control_rate_hz:
+        raise ScenarioError(
+            f"run.control_rate_hz: {s.control_rate_hz} Hz does not divide "
+            f"run.physics_rate_hz {s.physics_rate_hz} Hz (rates must be integer multiples)"
+        )
+    if not s.duration_s > 0.0:
+        raise ScenarioError(f"run.duration_s: must be positive, got {s.duration_s}")
+    if abs(s.duration_s * s.physics_rate_hz - round(s.duration_s * s.physics_rate_hz)) > 1e-6:
+        raise ScenarioError(f"run.duration_s: {s.duration_s} s is not a whole number of steps")
+    if s.delay_s < 0.0:
+        raise ScenarioError(f"run.delay_s: must be non-negative, got {s.delay_s}")
+    steps = s.delay_s * s.control_rate_hz
+    if abs(steps - round(steps)) > 1e-6:
+        raise ScenarioError(
+            f"run.delay_s: {s.delay_s} s is not a whole number of control steps "
+            f"({1.0 / s.control_rate_hz:g} s at {s.control_rate_hz} Hz)"
+        )
+    if round(steps) < 1:
+        raise ScenarioError(f"run.delay_s: must be at least one control step, got {s.delay_s}")
+    if s.seed < 0:
+        raise ScenarioError(f"run.seed: must be non-negative, got {s.seed}")
+    if s.quad_position_m[2] <= 0.0:
+        raise ScenarioError("quadrotor.position_m: initial height must be positive")
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load a built-in scenario by name, or a TOML file by path."""
+    builtin = builtin_scenarios()
+    text_path = str(name_or_path)
+    if text_path in builtin:
+        path = builtin[text_path]
+    else:
+        path = Path(text_path)
+        if not path.exists():
+            raise ScenarioError(
+                f"no scenario named {text_path!r} (built-in: {', '.join(builtin)}) "
+                "and no such file"
+            )
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{path}: cannot read: {exc}") from None
+    return _resolve(raw, str(path), path.stem)
+
+
+def with_overrides(
+    s: Scenario,
+    delay_s: float | None = None,
+    duration_s: float | None = None,
+    seed: int | None = None,
+) -> Scenario:
+    """The scenario with command-line overrides applied and checked."""
+    changes = {}
+    if delay_s is not None:
+        changes["delay_s"] = float(delay_s)
+    if duration_s is not None:
+        changes["duration_s"] = float(duration_s)
+    if seed is not None:
+        changes["seed"] = int(seed)
+    out = dataclasses.replace(s, **changes)
+    validate(out)
+    return out
+
+
+def design_matrix(s: Scenario) -> np.ndarray:
+    """K (2×4) of the scenario's design."""
+    return s.design.gain

@@ -1,0 +1,167 @@
+"""Gain design for the joint system (9): pole placement and LQR (python-control).
+
+A `GainDesign` keeps the method, its inputs (poles, or Q and R) and the resulting
+K together, so a log can say exactly which design it ran.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import control
+import numpy as np
+
+from vehicles.joint import JOINT_A, JOINT_B, rfde_matrices, validate_gain
+
+__all__ = [
+    "DEFAULT_LQR_Q_DIAG",
+    "DEFAULT_LQR_R_DIAG",
+    "DesignError",
+    "GainDesign",
+    "design_from_dict",
+    "from_gains",
+    "lqr_design",
+    "place_design",
+]
+
+# Default design of section IV. The paper's LQR weights are garbled in its text; these
+# are ours (see DESIGN.md): Q = I4, R = 1000·I2, whose delay margin (≈ 6.64 s) exceeds
+# the 6.2 s the paper simulates as stable.
+DEFAULT_LQR_Q_DIAG = (1.0, 1.0, 1.0, 1.0)
+DEFAULT_LQR_R_DIAG = (1000.0, 1000.0)
+
+
+class DesignError(ValueError):
+    """A gain design that cannot be built or does not stabilize (9) without delay."""
+
+
+@dataclass(frozen=True)
+class GainDesign:
+    """One gain matrix K (2×4) of (10) and how it was obtained.
+
+    method: "lqr", "place" or "given"; poles for "place"; q_diag, r_diag for "lqr".
+    """
+
+    method: Literal["lqr", "place", "given"]
+    K: tuple[tuple[float, ...], ...]
+    poles: tuple[complex, ...] | None = None
+    q_diag: tuple[float, ...] | None = None
+    r_diag: tuple[float, ...] | None = None
+    closed_loop_poles: tuple[complex, ...] = field(default=(), compare=False)
+
+    @property
+    def gain(self) -> np.ndarray:
+        """K as a fresh (2, 4) float array."""
+        return np.array(self.K, dtype=float)
+
+    def rfde(self) -> tuple[np.ndarray, np.ndarray]:
+        """A0, A1 of the delayed closed loop (see `vehicles.joint.rfde_matrices`)."""
+        return rfde_matrices(self.gain)
+
+    def to_dict(self) -> dict:
+        """JSON-ready description (complex poles as [re, im] pairs)."""
+        out: dict = {"method": self.method, "K": [list(row) for row in self.K]}
+        if self.poles is not None:
+            out["poles"] = [[p.real, p.imag] for p in self.poles]
+        if self.q_diag is not None:
+            out["q_diag"] = list(self.q_diag)
+        if self.r_diag is not None:
+            out["r_diag"] = list(self.r_diag)
+        out["closed_loop_poles"] = [[p.real, p.imag] for p in self.closed_loop_poles]
+        return out
+
+
+def _checked(method: str, K: np.ndarray, **inputs) -> GainDesign:
+    K = validate_gain(K)
+    A0, A1 = rfde_matrices(K)
+    eig = np.linalg.eigvals(A0 + A1)
+    if np.max(eig.real) >= 0.0:
+        raise DesignError(
+            "gain matrix K does not stabilize the joint system without delay "
+            f"(rightmost closed-loop eigenvalue {max(eig, key=lambda z: z.real):.6g})"
+        )
+    eig = sorted((complex(z) for z in eig), key=lambda z: (z.real, z.imag))
+    return GainDesign(
+        method=method,  # type: ignore[arg-type]
+        K=tuple(tuple(float(v) for v in row) for row in K),
+        closed_loop_poles=tuple(eig),
+        **inputs,
+    )
+
+
+def place_design(poles) -> GainDesign:
+    """K placing the eigenvalues of A − BK at `poles` (4 values) with `control.place`.
+
+    A two-input placement is not unique; `control.place` (Tits–Yang / scipy
+    `place_poles`) picks the most robust one, which is not the paper's (unknown) K.
+    """
+    p = np.asarray(poles, dtype=complex).ravel()
+    if p.size != 4:
+        raise DesignError(f"pole placement needs 4 poles, got {p.size}")
+    if not np.all(np.isfinite(p)):
+        raise DesignError("poles contain NaN or infinite values")
+    if np.any(p.real >= 0.0):
+        raise DesignError(f"poles must have negative real parts, got {list(p)}")
+    try:
+        K = np.asarray(control.place(JOINT_A, JOINT_B, p), dtype=float)
+    except Exception as exc:  # python-control raises several types for bad pole sets
+        raise DesignError(f"pole placement failed: {exc}") from None
+    return _checked("place", K, poles=tuple(complex(z) for z in p))
+
+
+def lqr_design(q_diag=DEFAULT_LQR_Q_DIAG, r_diag=DEFAULT_LQR_R_DIAG) -> GainDesign:
+    """K of the LQR with diagonal weights Q = diag(q_diag) (4), R = diag(r_diag) (2)."""
+    q = np.asarray(q_diag, dtype=float).ravel()
+    r = np.asarray(r_diag, dtype=float).ravel()
+    if q.size != 4:
+        raise DesignError(f"LQR Q diagonal needs 4 entries, got {q.size}")
+    if r.size != 2:
+        raise DesignError(f"LQR R diagonal needs 2 entries, got {r.size}")
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(r))):
+        raise DesignError("LQR weights contain NaN or infinite values")
+    if np.any(q < 0.0):
+        raise DesignError("LQR Q diagonal must be non-negative")
+    if np.any(r <= 0.0):
+        raise DesignError("LQR R diagonal must be positive")
+    try:
+        K, _, _ = control.lqr(JOINT_A, JOINT_B, np.diag(q), np.diag(r))
+    except Exception as exc:
+        raise DesignError(f"LQR design failed: {exc}") from None
+    return _checked(
+        "lqr",
+        np.asarray(K, dtype=float),
+        q_diag=tuple(float(v) for v in q),
+        r_diag=tuple(float(v) for v in r),
+    )
+
+
+def from_gains(K) -> GainDesign:
+    """A design from a given K (2×4), checked to stabilize (9) without delay."""
+    try:
+        K = validate_gain(K)
+    except ValueError as exc:
+        raise DesignError(str(exc)) from None
+    return _checked("given", K)
+
+
+def design_from_dict(d: dict) -> GainDesign:
+    """Rebuild a design from `GainDesign.to_dict()` output (e.g. read from a log).
+
+    The stored K is used as is (it is what ran), whatever the method.
+    """
+    try:
+        method = d["method"]
+        K = np.asarray(d["K"], dtype=float)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DesignError(f"design record is malformed: {exc}") from None
+    design = from_gains(K)
+    poles = d.get("poles")
+    return GainDesign(
+        method=method,
+        K=design.K,
+        poles=None if poles is None else tuple(complex(a, b) for a, b in poles),
+        q_diag=None if d.get("q_diag") is None else tuple(d["q_diag"]),
+        r_diag=None if d.get("r_diag") is None else tuple(d["r_diag"]),
+        closed_loop_poles=design.closed_loop_poles,
+    )
