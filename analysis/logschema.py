@@ -2,8 +2,9 @@
 
 Every message is a flat JSON object whose first field is `t_s` (the sim time it
 was produced at, also the MCAP log time in ns); every other field is a number
-(booleans are written as 0/1). Each topic's JSON Schema is generated from this
-table, so Foxglove can plot any field against time. Frames: the paper's inertial
+(booleans and codes are written as numbers, 0/1 for booleans) or null. Each
+topic's JSON Schema is generated from this table, so Foxglove can plot any field
+against time. Frames: the paper's inertial
 frame (x, y horizontal, z up), in metres, seconds and radians.
 
 Metadata records: `scenario` (the resolved scenario, JSON in key "json"),
@@ -15,11 +16,25 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
-__all__ = ["METADATA_DESIGN", "METADATA_ENGINE", "METADATA_SCENARIO", "TOPICS", "Topic"]
+__all__ = [
+    "METADATA_DESIGN",
+    "METADATA_ENGINE",
+    "METADATA_SCENARIO",
+    "NUMBER_DECIMALS",
+    "NUMBER_WIDTH",
+    "TOPICS",
+    "Topic",
+]
 
 METADATA_SCENARIO = "scenario"
 METADATA_DESIGN = "design"
 METADATA_ENGINE = "engine"
+
+# Numbers are written in fixed point: NUMBER_DECIMALS decimals, right-aligned in
+# NUMBER_WIDTH characters (sign included, padded with spaces); magnitudes must be
+# below 1e9, anything else (and NaN, ±inf) is written as null.
+NUMBER_WIDTH = 20
+NUMBER_DECIMALS = 9
 
 
 @dataclass(frozen=True)
@@ -37,7 +52,7 @@ class Topic:
 
     def json_schema(self) -> bytes:
         """JSON Schema (draft 2020-12) of the messages."""
-        props = {name: {"type": "number"} for name in self.columns}
+        props = {name: {"type": ["number", "null"]} for name in self.columns}
         schema = {
             "$schema": "https://json-schema.org/draft/2020-12/schema",
             "title": self.name,

@@ -123,9 +123,9 @@ def check_rfde_matrices(A0, A1, *, require_stable: bool = True) -> tuple[np.ndar
     Raises AnalysisError with a one-line message naming the offending argument.
     """
     out = []
-    for name, M in (("A0", A0), ("A1", A1)):
+    for name, given in (("A0", A0), ("A1", A1)):
         try:
-            M = np.asarray(M, dtype=float)
+            M = np.asarray(given, dtype=float)
         except (TypeError, ValueError) as exc:
             raise AnalysisError(f"matrix {name} is not numeric: {exc}") from None
         if M.ndim != 2:
@@ -302,7 +302,7 @@ def _exact_crossings(A0: np.ndarray, A1: np.ndarray) -> list[Crossing]:
             ):
                 continue
             found.append((omega, theta))
-    return [Crossing(w * sigma, t, t / (w * sigma)) for w, t in found]
+    return [Crossing(float(w * sigma), float(t), float(t / (w * sigma))) for w, t in found]
 
 
 def _angle_close(a: float, b: float) -> bool:
@@ -345,14 +345,14 @@ def _sweep_crossings(
                 return float(-np.sort(-np.abs(mu))[k] - 1.0)
 
             lo, hi = float(omegas[i]), float(omegas[i + 1])
-            if g[i] == 0.0:
-                w = lo
-            else:
-                w = brentq(h, lo, hi, xtol=1e-300, rtol=_SWEEP_RTOL, maxiter=200)
+            w = lo if g[i] == 0.0 else brentq(h, lo, hi, xtol=1e-300, rtol=_SWEEP_RTOL)
             mu = _sweep_mu(A0, A1, np.array([w]))[0]
             m = mu[np.argmin(np.abs(np.abs(mu) - 1.0))]
             theta = float(np.angle(m)) % (2.0 * math.pi)  # λ = 1/μ = e^{−jθ}
-            if theta == 0.0:
-                continue
-            crossings.append(Crossing(w, theta, theta / w))
+            if theta == 0.0 or any(
+                abs(w - c.omega_rad_s) <= _DEDUP_TOL * w and _angle_close(theta, c.theta_rad)
+                for c in crossings
+            ):
+                continue  # θ = 0 is excluded (A0 + A1 Hurwitz); a grid-point root seen twice
+            crossings.append(Crossing(float(w), theta, theta / float(w)))
     return crossings, grid

@@ -152,6 +152,10 @@ def rightmost_roots(
         if any(abs(s - r.root) <= _DEDUP_TOL * (1.0 + abs(s)) for r in roots):
             continue
         residual = characteristic_residual(A0, A1, tau_s, s)
-        roots.append(CharacteristicRoot(complex(s), residual, step_ok and residual <= 1e-10))
+        roots.append(
+            CharacteristicRoot(
+                complex(s), float(residual), bool(step_ok and residual <= _CONVERGED_RESIDUAL)
+            )
+        )
     roots.sort(key=lambda r: (-r.root.real, -r.root.imag))
     return tuple(roots[:count])

@@ -25,12 +25,14 @@ class CliError(Exception):
 
 def _expected_errors() -> tuple[type[BaseException], ...]:
     from analysis.errors import AnalysisError
+    from sitl.scenario import ScenarioError
     from vehicles.design import DesignError
 
     return (
         CliError,
         DesignError,
         AnalysisError,
+        ScenarioError,
         FileNotFoundError,
         IsADirectoryError,
         NotADirectoryError,
@@ -54,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = _Parser(
         prog="tandem",
-        description="SITL bench for landing a quadrotor on a skid-steered UGV over a delayed radio.",
+        description="SITL bench: a quadrotor lands on a skid-steered UGV over a delayed radio.",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
@@ -86,4 +88,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # under `python -m sitl.cli` this file is __main__: call the imported module's main,
+    # so that the error classes the commands raise are the ones main() catches
+    from sitl.cli import main as _main  # noqa: PLW0406
+
+    sys.exit(_main())

@@ -3,8 +3,10 @@
 Explicit Euler at the physics rate (1 kHz by default, section IV); controllers run
 every `physics_per_control` steps and hold their inputs in between; the radio is
 an exact delay line of τ/Δt_control samples each way. Same `vehicles/` code as
-the SITL processes. Records every step into `RunRecord` (lists of rows in the
-column order of `analysis.logschema.TOPICS`), which the log writer turns into MCAP.
+the SITL processes. Records every step of every topic (columns in the order of
+`analysis.logschema.TOPICS`) into flat lists; every `flush_steps` they become
+arrays, handed to the optional `sink` (a log writer, e.g. in another process)
+and kept for the summary and plots.
 
 Random streams (seeded from the scenario's seed through numpy's SeedSequence,
 spawned in this order): quadrotor measurement noise, UGV measurement noise,
@@ -20,6 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from analysis.logschema import TOPICS
 from comms.delay_line import DelayLine
 from sitl.scenario import Scenario
 from vehicles.controllers import QuadController, UgvController
@@ -27,7 +30,7 @@ from vehicles.landing import LandingPhase, inside_footprint
 from vehicles.quadrotor import hover_thrust, quad_euler_step
 from vehicles.sensors import measure_quad, measure_ugv, quad_sigmas, ugv_sigmas
 from vehicles.ugv import ugv_euler_step
-from vehicles.wind import DrydenState, drag_accel, dryden_euler_step, dryden_scales
+from vehicles.wind import DrydenState, drag_accel, dryden_coefficients, dryden_euler_step
 
 __all__ = ["RunRecord", "run_inprocess"]
 
@@ -42,7 +45,7 @@ class RunRecord:
 
     scenario: Scenario
     engine: str
-    rows: dict[str, list[tuple]] = field(default_factory=dict)
+    rows: dict[str, np.ndarray] = field(default_factory=dict)
     touchdown_time_s: float | None = None
     touchdown_offset_m: tuple[float, float] | None = None
     below_deck_outside_footprint: bool = False
@@ -79,10 +82,45 @@ def random_streams(seed: int) -> tuple[np.random.Generator, ...]:
     return tuple(np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3))
 
 
+class _Rows:
+    """Flat per-topic row buffers, turned into arrays block by block."""
+
+    def __init__(self, sink=None) -> None:
+        self.sink = sink
+        self.flat = {name: [] for name in TOPICS}
+        self.blocks: dict[str, list[np.ndarray]] = {name: [] for name in TOPICS}
+
+    def flush(self) -> None:
+        for name, flat in self.flat.items():
+            if not flat:
+                continue
+            ncol = len(TOPICS[name].columns)
+            arr = np.fromiter(flat, dtype=np.float64, count=len(flat)).reshape(-1, ncol)
+            flat.clear()
+            self.blocks[name].append(arr)
+            if self.sink is not None:
+                self.sink.add_rows(name, arr)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        self.flush()
+        return {
+            name: np.concatenate(b) if b else np.empty((0, len(TOPICS[name].columns)))
+            for name, b in self.blocks.items()
+        }
+
+
 def run_inprocess(
-    scenario: Scenario, divergence_m: float = 1e3, progress=None
+    scenario: Scenario,
+    sink=None,
+    flush_steps: int = 10_000,
+    divergence_m: float = 1e3,
+    progress=None,
 ) -> RunRecord:
-    """Run the scenario; stop early (diverged) if the horizontal error exceeds divergence_m."""
+    """Run the scenario, recording every step; stop early (diverged) past divergence_m.
+
+    sink: anything with `add_rows(topic, array)` (a log writer), fed every flush_steps.
+    progress: called as progress(t_s, duration_s) about a hundred times.
+    """
     sc = scenario
     wall0 = time.perf_counter()
     dt = sc.dt_s
@@ -95,7 +133,7 @@ def run_inprocess(
     wn = _Normals(rw if sc.wind_on else None, 3)
     qsig, usig = quad_sigmas(sc.noise), ugv_sigmas(sc.noise)
     wind_p = sc.wind
-    wscales = dryden_scales(wind_p)
+    wcoeffs = dryden_coefficients(wind_p, dt)
     wstate = DrydenState()
     kdrag = sc.quad.drag_per_mass_1pm if sc.drag_on else 0.0
     mean_wind = wind_p.mean_wind_mps if sc.wind_on else (0.0, 0.0, 0.0)
@@ -112,10 +150,8 @@ def run_inprocess(
     q2u = DelayLine(sc.delay_steps)
     u2q = DelayLine(sc.delay_steps)
     rec = RunRecord(scenario=sc, engine="inprocess")
-    R = {name: [] for name in (
-        "/quad/state", "/quad/measured", "/quad/command", "/ugv/state", "/ugv/measured",
-        "/ugv/command", "/joint", "/relative", "/environment", "/radio", "/landing",
-    )}  # fmt: skip
+    rows = _Rows(sink)
+    R = rows.flat
     r_qstate, r_qmeas, r_qcmd = R["/quad/state"], R["/quad/measured"], R["/quad/command"]
     r_ustate, r_umeas, r_ucmd = R["/ugv/state"], R["/ugv/measured"], R["/ugv/command"]
     r_joint, r_rel, r_env, r_radio, r_land = (
@@ -135,9 +171,9 @@ def run_inprocess(
         # -- record the true state at t
         ex, ey = qs[0] - us[0], qs[2] - us[1]
         exy = math.hypot(ex, ey)
-        r_qstate.append((t, *qs, 1.0 if landed else 0.0))
-        r_ustate.append((t, *us))
-        r_rel.append((t, ex, ey, exy, qs[4] - deck_top))
+        r_qstate += (t, *qs, 1.0 if landed else 0.0)
+        r_ustate += (t, *us)
+        r_rel += (t, ex, ey, exy, qs[4] - deck_top)
         if k == n:
             break
         if not exy < divergence_m:  # also catches NaN
@@ -153,29 +189,26 @@ def run_inprocess(
             vc, usample, udiag = ugv.step(t, um, u_in)
             q2u.push(qsample)
             u2q.push(usample)
-            r_qmeas.append((t, *qm))
-            r_qcmd.append((t, *u, *qdiag[:3], qdiag[6], qdiag[5], _PHASE_CODE[quad.phase]))
-            r_umeas.append((t, *um))
-            r_ucmd.append((t, vc[0], vc[1], udiag[0], udiag[1]))
-            r_joint.append((t, qdiag[3], qdiag[4], qsample[3], qsample[4], qsample[7], qsample[8]))
+            r_qmeas += (t, *qm)
+            r_qcmd += (t, *u, *qdiag[:3], qdiag[6], qdiag[5], _PHASE_CODE[quad.phase])
+            r_umeas += (t, *um)
+            r_ucmd += (t, vc[0], vc[1], udiag[0], udiag[1])
+            r_joint += (t, qdiag[3], qdiag[4], qsample[3], qsample[4], qsample[7], qsample[8])
             if q_in is not None and u_in is not None:
-                r_radio.append((t, u_in[0], t - u_in[0], q_in[0], t - q_in[0]))
+                r_radio += (t, u_in[0], t - u_in[0], q_in[0], t - q_in[0])
             if quad.phase is not phase_seen:
                 if quad.phase is LandingPhase.DESCENT:
-                    r_land.append((t, EVENT_DESCENT, exy, quad.supervisor.aborts))
+                    r_land += (t, EVENT_DESCENT, exy, quad.supervisor.aborts)
                 elif quad.phase is LandingPhase.APPROACH:
-                    r_land.append((t, EVENT_ABORT, exy, quad.supervisor.aborts))
+                    r_land += (t, EVENT_ABORT, exy, quad.supervisor.aborts)
                 phase_seen = quad.phase
         # -- environment
         if wn.rng is not None:
-            gust = dryden_euler_step(wstate, wind_p, wn.next(), dt, wscales)
+            gust = dryden_euler_step(wstate, wind_p, wn.next(), wcoeffs)
         else:
             gust = mean_wind
-        if kdrag:
-            acc = drag_accel((qs[1], qs[3], qs[5]), gust, kdrag)
-        else:
-            acc = (0.0, 0.0, 0.0)
-        r_env.append((t, *gust, *acc))
+        acc = drag_accel((qs[1], qs[3], qs[5]), gust, kdrag) if kdrag else (0.0, 0.0, 0.0)
+        r_env += (t, *gust, *acc)
         # -- plants
         us_new = ugv_euler_step(us, vc, sc.ugv, dt)
         if attach is None:
@@ -193,18 +226,20 @@ def run_inprocess(
                 rec.touchdown_time_s = (k + 1) * dt
                 rec.touchdown_offset_m = (dx, dy)
                 qs = _ride(us, attach, dt, us, deck_top)
-                r_land.append(((k + 1) * dt, EVENT_TOUCHDOWN, math.hypot(dx, dy),
-                               quad.supervisor.aborts))  # fmt: skip
+                r_land += ((k + 1) * dt, EVENT_TOUCHDOWN, math.hypot(dx, dy),
+                           quad.supervisor.aborts)  # fmt: skip
             elif not rec.below_deck_outside_footprint:
                 rec.below_deck_outside_footprint = True
-                r_land.append(((k + 1) * dt, EVENT_BELOW_DECK, math.hypot(dx, dy),
-                               quad.supervisor.aborts))  # fmt: skip
+                r_land += ((k + 1) * dt, EVENT_BELOW_DECK, math.hypot(dx, dy),
+                           quad.supervisor.aborts)  # fmt: skip
+        if k % flush_steps == flush_steps - 1:
+            rows.flush()
         if progress is not None and k % tick == 0:
             progress(t, sc.duration_s)
-    rec.rows = R
+    rec.rows = rows.arrays()
     rec.aborts = quad.supervisor.aborts
     rec.descents = quad.supervisor.descents
-    rec.end_time_s = r_qstate[-1][0]
+    rec.end_time_s = float(rec.rows["/quad/state"][-1, 0])
     rec.wall_s = time.perf_counter() - wall0
     return rec
 

@@ -3,9 +3,185 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
 
-__all__ = ["register"]
+from sitl.cli import CliError
+from sitl.scenario import ScenarioError, builtin_scenarios, load_scenario, with_overrides
+
+__all__ = ["register", "run_main"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the run and scenarios subcommands."""
+    p = sub.add_parser(
+        "run",
+        help="run a scenario (the in-process engine with --inprocess)",
+        description="Run a landing scenario and write DIR/run.mcap and DIR/summary.json.",
+    )
+    p.add_argument(
+        "scenario", help="built-in scenario name (see `tandem scenarios`) or a .toml path"
+    )
+    p.add_argument("--inprocess", action="store_true", help="the in-process reference engine")
+    p.add_argument("--realtime", action="store_true", help="pace to the wall clock (SITL only)")
+    p.add_argument("--out", type=Path, help="output folder (default runs/SCENARIO-TIMESTAMP)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing run in --out")
+    p.add_argument("--delay", type=float, metavar="S", help="override the radio delay τ (s)")
+    p.add_argument("--duration", type=float, metavar="S", help="override the duration (s)")
+    p.add_argument("--seed", type=int, metavar="N", help="override the random seed")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--plots", action="store_true", help="write the paper's figures as PNG")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.set_defaults(func=run_main)
+
+    s = sub.add_parser("scenarios", help="list the built-in scenarios")
+    s.add_argument("--json", action="store_true", help="print as JSON")
+    s.set_defaults(func=scenarios_main)
+
+
+def scenarios_main(args: argparse.Namespace) -> int:
+    """List the built-in scenarios with their key settings."""
+    items = []
+    for name in builtin_scenarios():
+        sc = load_scenario(name)
+        items.append({
+            "name": name,
+            "delay_s": sc.delay_s,
+            "duration_s": sc.duration_s,
+            "noise": sc.noise_on,
+            "wind": sc.wind_on,
+            "drag": sc.drag_on,
+            "design": sc.design.method,
+            "description": sc.description,
+        })  # fmt: skip
+    if args.json:
+        print(json.dumps(items, indent=2))
+        return 0
+    print(f"{'name':<18} {'delay_s':>7} {'duration_s':>10}  {'noise/wind/drag':<15} description")
+    for it in items:
+        env = "/".join("on" if it[k] else "off" for k in ("noise", "wind", "drag"))
+        print(
+            f"{it['name']:<18} {it['delay_s']:>7g} {it['duration_s']:>10g}  {env:<15} "
+            f"{it['description']}"
+        )
+    return 0
+
+
+class _Progress:
+    """One status line on stderr (only on a terminal): sim time, wall time, speed."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled and sys.stderr.isatty()
+        self.t0 = time.perf_counter()
+
+    def __call__(self, t_s: float, duration_s: float) -> None:
+        if not self.enabled:
+            return
+        wall = time.perf_counter() - self.t0
+        rtf = t_s / wall if wall > 0 else 0.0
+        sys.stderr.write(
+            f"\r  sim {t_s:8.1f} / {duration_s:g} s   wall {wall:6.1f} s   {rtf:6.1f}x real time"
+        )
+        sys.stderr.flush()
+
+    def done(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+
+
+def _out_dir(args: argparse.Namespace, name: str) -> Path:
+    out = args.out or Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out {out} exists and is not a folder")
+    if (out / "run.mcap").exists() and not args.force:
+        raise CliError(f"{out / 'run.mcap'} already exists (use --force to overwrite it)")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def run_main(args: argparse.Namespace) -> int:
+    """Run a scenario with the chosen engine, write the log, summary and plots."""
+    from sitl.engine import run_inprocess
+    from sitl.mcap_log import LogWriter
+    from sitl.summary import summarize
+
+    try:
+        sc = with_overrides(load_scenario(args.scenario), args.delay, args.duration, args.seed)
+    except ScenarioError as exc:
+        raise CliError(f"scenario {args.scenario}: {exc}") from None
+    if not args.inprocess:
+        raise CliError("the multi-process SITL engine is not built yet (issue 4); use --inprocess")
+    if args.realtime:
+        raise CliError("--realtime applies to the SITL engine only, not --inprocess")
+    out = _out_dir(args, sc.name)
+    log_path = out / "run.mcap"
+    progress = _Progress(not args.quiet)
+    writer = LogWriter(log_path)
+    try:
+        from analysis.logschema import METADATA_DESIGN, METADATA_ENGINE, METADATA_SCENARIO
+
+        writer.metadata(METADATA_SCENARIO, sc.to_dict())
+        writer.metadata(METADATA_DESIGN, sc.design.to_dict())
+        writer.metadata(METADATA_ENGINE, {"engine": "inprocess"})
+        t0 = time.perf_counter()
+        rec = run_inprocess(sc, sink=writer, progress=progress)
+    finally:
+        writer.close()  # whatever happened, what was recorded stays readable
+        progress.done()
+    rec.wall_s = time.perf_counter() - t0  # including the log writing
+    summary = summarize(rec, str(log_path))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if args.plots:
+        from analysis.plots import plot_run
+
+        twin = None
+        if sc.noise_on or sc.wind_on or sc.drag_on:
+            ideal = dataclasses.replace(sc, noise_on=False, wind_on=False, drag_on=False)
+            twin = run_inprocess(ideal).rows
+        summary["plots"] = [str(p) for p in plot_run(rec.rows, out, sc.name, twin=twin)]
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        _print_human(summary)
+    return 0
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def _print_human(s: dict) -> None:
+    rows = [
+        ("scenario", s["scenario"]),
+        ("engine", s["engine"]),
+        ("delay", f"{s['delay_s']:g} s"),
+        (
+            "simulated",
+            f"{s['end_time_s']:g} s in {s['wall_s']:.2f} s wall "
+            f"({s['real_time_factor']:.1f}x real time)",
+        ),
+        ("final xy error", f"{_fmt(s['final_xy_error_m'])} m"),
+        ("max xy error", f"{_fmt(s['max_xy_error_m'])} m"),
+        ("trend", f"{s['trend']} (envelope rate {_fmt(s['error_envelope_rate_per_s'])} /s)"),
+        (
+            "landed",
+            _fmt(s["landed"]) + (f" at {s['touchdown_time_s']:.3f} s" if s["landed"] else ""),
+        ),
+        ("descents/aborts", f"{s['descents']}/{s['aborts']}"),
+        ("log", s["log"]),
+    ]
+    if s.get("plots"):
+        rows.append(("plots", ", ".join(s["plots"])))
+    width = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"{k:<{width}}  {v}")

@@ -198,7 +198,9 @@ def _section(where: str, cls, table: dict, extra: dict | None):
     for key, v in table.items():
         if extra and key in extra:
             n = extra[key]
-            extras[key] = _number(f"{where}.{key}", v) if n is None else _vector(f"{where}.{key}", v, n)
+            extras[key] = (
+                _number(f"{where}.{key}", v) if n is None else _vector(f"{where}.{key}", v, n)
+            )
             continue
         if key not in known:
             allowed = sorted(set(known) | set(extra or {}))
@@ -278,7 +280,7 @@ def _resolve(raw: dict, source: str, default_name: str) -> Scenario:
         obj, extras = _section(sec, cls, raw.get(sec, {}), _EXTRA.get(sec))
         kwargs[{"quadrotor": "quad"}.get(sec, sec)] = obj
         for key, v in extras.items():
-            kwargs[f"{ {'quadrotor': 'quad'}.get(sec, sec)}_{key}"] = v
+            kwargs[f"{ {'quadrotor': 'quad'}.get(sec, sec) }_{key}"] = v
     scenario = Scenario(
         name=name,
         description=desc,
@@ -339,8 +341,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         path = Path(text_path)
         if not path.exists():
             raise ScenarioError(
-                f"no scenario named {text_path!r} (built-in: {', '.join(builtin)}) "
-                "and no such file"
+                f"no scenario named {text_path!r} (built-in: {', '.join(builtin)}) and no such file"
             )
     try:
         raw = tomllib.loads(path.read_text(encoding="utf-8"))

@@ -102,7 +102,8 @@ def place_design(poles) -> GainDesign:
     if not np.all(np.isfinite(p)):
         raise DesignError("poles contain NaN or infinite values")
     if np.any(p.real >= 0.0):
-        raise DesignError(f"poles must have negative real parts, got {list(p)}")
+        shown = ", ".join(f"{z.real:g}" if z.imag == 0 else f"{z:g}" for z in p)
+        raise DesignError(f"poles must have negative real parts, got [{shown}]")
     try:
         K = np.asarray(control.place(JOINT_A, JOINT_B, p), dtype=float)
     except Exception as exc:  # python-control raises several types for bad pole sets

@@ -61,7 +61,13 @@ class QuadParams:
     @property
     def drag_per_mass_1pm(self) -> float:
         """½ ρ Cd A / m (1/m): drag acceleration = −this · |v_air| v_air."""
-        return 0.5 * self.air_density_kgpm3 * self.drag_coefficient * self.frontal_area_m2 / self.mass_kg
+        return (
+            0.5
+            * self.air_density_kgpm3
+            * self.drag_coefficient
+            * self.frontal_area_m2
+            / self.mass_kg
+        )
 
 
 def hover_thrust(params: QuadParams, phi_rad: float, theta_rad: float) -> float:

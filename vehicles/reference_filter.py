@@ -29,6 +29,8 @@ def filter_euler_step(
     r: list[float], command: float, coeffs: tuple[float, ...], dt_s: float
 ) -> list[float]:
     """One Euler step of the filter driven by the raw command (m)."""
-    r5 = coeffs[0] * command - sum(c * x for c, x in zip(coeffs, r, strict=True))
+    c0, c1, c2, c3, c4 = coeffs
+    r0, r1, r2, r3, r4 = r
+    r5 = c0 * (command - r0) - c1 * r1 - c2 * r2 - c3 * r3 - c4 * r4
     return [r[0] + dt_s * r[1], r[1] + dt_s * r[2], r[2] + dt_s * r[3], r[3] + dt_s * r[4],
             r[4] + dt_s * r5]  # fmt: skip

@@ -27,7 +27,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-__all__ = ["DrydenParams", "DrydenState", "drag_accel", "dryden_euler_step", "dryden_scales"]
+__all__ = [
+    "DrydenParams",
+    "DrydenState",
+    "drag_accel",
+    "dryden_coefficients",
+    "dryden_euler_step",
+    "dryden_scales",
+]
 
 _FT = 0.3048  # m per ft
 _KT = 0.514444  # m/s per knot
@@ -44,7 +51,9 @@ class DrydenParams:
 
     def __post_init__(self) -> None:
         if not 10 * _FT <= self.altitude_m < 1000 * _FT:
-            raise ValueError("Dryden altitude_m must be within the low-altitude model, 3.05–304.8 m")
+            raise ValueError(
+                "Dryden altitude_m must be within the low-altitude model, 3.05–304.8 m"
+            )
         if self.w20_mps < 0.0 or not self.airspeed_mps > 0.0:
             raise ValueError("Dryden w20_mps must be >= 0 and airspeed_mps > 0")
 
@@ -71,28 +80,36 @@ class DrydenState:
     w2: float = 0.0
 
 
+def dryden_coefficients(p: DrydenParams, dt_s: float) -> tuple[float, ...]:
+    """Constants of `dryden_euler_step` for one parameter set and step (precomputed once)."""
+    (su, sv, sw), (lu, lv, lw) = dryden_scales(p)
+    V = p.airspeed_mps
+    tu, tv, tw = lu / V, lv / V, lw / V
+    return (
+        su * math.sqrt(2.0 * tu), sv * math.sqrt(tv), math.sqrt(3.0) * tv,
+        sw * math.sqrt(tw), math.sqrt(3.0) * tw,
+        dt_s / tu, dt_s / (tv * tv), 2.0 * tv, dt_s / (tw * tw), 2.0 * tw,
+        1.0 / math.sqrt(dt_s), dt_s,
+    )  # fmt: skip
+
+
 def dryden_euler_step(
-    st: DrydenState, p: DrydenParams, noise: tuple[float, float, float], dt_s: float,
-    scales=None,
-) -> tuple[float, float, float]:  # fmt: skip
+    st: DrydenState, p: DrydenParams, noise: tuple[float, float, float], coeffs: tuple
+) -> tuple[float, float, float]:
     """Advance the filters one step in place; return the gust velocity (m/s, paper frame).
 
-    noise: three N(0, 1) samples. `scales` may pass precomputed `dryden_scales(p)`.
+    noise: three N(0, 1) samples; coeffs: `dryden_coefficients(p, dt_s)`.
     """
-    (su, sv, sw), (lu, lv, lw) = scales or dryden_scales(p)
-    V = p.airspeed_mps
-    rdt = 1.0 / math.sqrt(dt_s)
-    tu, tv, tw = lu / V, lv / V, lw / V
-    # outputs from the current state (then advance)
-    gu = su * math.sqrt(2.0 * tu) * st.u
-    gv = sv * math.sqrt(tv) * (st.v1 + math.sqrt(3.0) * tv * st.v2)
-    gw = sw * math.sqrt(tw) * (st.w1 + math.sqrt(3.0) * tw * st.w2)
-    st.u += dt_s * (noise[0] * rdt - st.u) / tu
-    v2 = st.v2 + dt_s * (noise[1] * rdt - st.v1 - 2.0 * tv * st.v2) / (tv * tv)
-    st.v1 += dt_s * st.v2
+    ku, kv, cv, kw, cw, au, av, bv, aw, bw, rdt, dt = coeffs
+    gu = ku * st.u
+    gv = kv * (st.v1 + cv * st.v2)
+    gw = kw * (st.w1 + cw * st.w2)
+    st.u += au * (noise[0] * rdt - st.u)
+    v2 = st.v2 + av * (noise[1] * rdt - st.v1 - bv * st.v2)
+    st.v1 += dt * st.v2
     st.v2 = v2
-    w2 = st.w2 + dt_s * (noise[2] * rdt - st.w1 - 2.0 * tw * st.w2) / (tw * tw)
-    st.w1 += dt_s * st.w2
+    w2 = st.w2 + aw * (noise[2] * rdt - st.w1 - bw * st.w2)
+    st.w1 += dt * st.w2
     st.w2 = w2
     m = p.mean_wind_mps
     return gu + m[0], gv + m[1], gw + m[2]

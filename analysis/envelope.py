@@ -1,0 +1,52 @@
+"""Growth or decay of an oscillating error from its envelope.
+
+The envelope is the maximum of |e| over consecutive windows; a least-squares line
+through log(envelope) against the windows' times gives the exponential rate
+(1/s): negative decays, positive grows. Windows should span at least one period
+of the slowest oscillation, so each holds one peak.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["EnvelopeFit", "envelope_rate"]
+
+
+@dataclass(frozen=True)
+class EnvelopeFit:
+    """Rate (1/s) of log-envelope against time, with what it was fitted on."""
+
+    rate_per_s: float
+    window_s: float
+    t_start_s: float
+    t_end_s: float
+    windows: int
+
+
+def envelope_rate(
+    t_s: np.ndarray, err: np.ndarray, window_s: float, t_start_s: float = 0.0,
+    floor: float = 1e-12,
+) -> EnvelopeFit | None:  # fmt: skip
+    """Fit the exponential rate of the envelope of |err| over t ≥ t_start_s.
+
+    t_s, err: shape (n,). Returns None when fewer than 3 whole windows are available.
+    """
+    t = np.asarray(t_s, dtype=float)
+    e = np.abs(np.asarray(err, dtype=float))
+    keep = (t >= t_start_s) & np.isfinite(e)
+    t, e = t[keep], e[keep]
+    if t.size < 2 or window_s <= 0:
+        return None
+    n_win = int((t[-1] - t[0]) // window_s)
+    if n_win < 3:
+        return None
+    idx = np.minimum(((t - t[0]) // window_s).astype(int), n_win - 1)
+    peaks = np.full(n_win, -np.inf)
+    np.maximum.at(peaks, idx, e)
+    centers = t[0] + (np.arange(n_win) + 0.5) * window_s
+    y = np.log(np.maximum(peaks, floor))
+    slope = float(np.polyfit(centers, y, 1)[0])
+    return EnvelopeFit(slope, window_s, float(t[0]), float(t[-1]), n_win)
