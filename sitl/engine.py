@@ -28,7 +28,7 @@ from sitl.scenario import Scenario
 from vehicles.controllers import QuadController, UgvController
 from vehicles.landing import LandingPhase, inside_footprint
 from vehicles.quadrotor import hover_thrust, quad_euler_step
-from vehicles.sensors import measure_quad, measure_ugv, quad_sigmas, ugv_sigmas
+from vehicles.sensors import quad_sigmas, ugv_sigmas
 from vehicles.ugv import ugv_euler_step
 from vehicles.wind import DrydenState, drag_accel, dryden_coefficients, dryden_euler_step
 
@@ -58,22 +58,24 @@ class RunRecord:
 
 
 class _Normals:
-    """Standard normals from a generator, drawn in blocks of rows of `width`."""
+    """Normals from a generator, drawn in blocks of rows of `width`, times `scale`.
 
-    def __init__(self, rng: np.random.Generator | None, width: int) -> None:
+    The stream of standard normals does not depend on the block size.
+    """
+
+    def __init__(self, rng: np.random.Generator | None, width: int, scale=1.0) -> None:
         self.rng, self.width = rng, width
-        self._block: list = []
-        self._i = 0
+        self.scale = np.asarray(scale, dtype=float)
+        self._it = iter(())
         self._zero = (0.0,) * width
 
     def next(self) -> tuple:
         if self.rng is None:
             return self._zero
-        if self._i >= len(self._block):
-            self._block = self.rng.standard_normal((_BLOCK, self.width)).tolist()
-            self._i = 0
-        row = self._block[self._i]
-        self._i += 1
+        row = next(self._it, None)
+        if row is None:
+            self._it = iter((self.rng.standard_normal((_BLOCK, self.width)) * self.scale).tolist())
+            row = next(self._it)
         return row
 
 
@@ -128,10 +130,9 @@ def run_inprocess(
     dtc = sc.control_dt_s
     K = sc.design.gain
     rq, ru, rw = random_streams(sc.seed)
-    qn = _Normals(rq if sc.noise_on else None, 12)
-    un = _Normals(ru if sc.noise_on else None, 3)
+    qn = _Normals(rq if sc.noise_on else None, 12, quad_sigmas(sc.noise))
+    un = _Normals(ru if sc.noise_on else None, 3, ugv_sigmas(sc.noise))
     wn = _Normals(rw if sc.wind_on else None, 3)
-    qsig, usig = quad_sigmas(sc.noise), ugv_sigmas(sc.noise)
     wind_p = sc.wind
     wcoeffs = dryden_coefficients(wind_p, dt)
     wstate = DrydenState()
@@ -181,8 +182,8 @@ def run_inprocess(
             break
         # -- control step
         if k % ppc == 0:
-            qm = measure_quad(qs, qn.next(), qsig)
-            um = measure_ugv(us, un.next(), usig)
+            qm = [a + b for a, b in zip(qs, qn.next(), strict=True)]  # `measure_quad`, pre-scaled
+            um = [a + b for a, b in zip(us, un.next(), strict=True)]
             q_in = u2q.due()
             u_in = q2u.due()
             u, qsample, qdiag = quad.step(t, qm, q_in)

@@ -33,6 +33,7 @@ __all__ = [
     "JOINT_A",
     "JOINT_B",
     "STATE_NAMES",
+    "joint_states",
     "rfde_matrices",
     "split_gain",
     "validate_gain",
@@ -76,3 +77,19 @@ def rfde_matrices(K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     A0 = JOINT_A - JOINT_B @ K_now
     A1 = -JOINT_B @ K_del
     return A0, A1
+
+
+def joint_states(
+    quad_s: list[float], ugv_q: list[float], z1: float, z2: float, g: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """ξ for the x and the y axis (each (4,)) from the true states of both vehicles.
+
+    quad_s: the 12-state (2); ugv_q: [X, Y, θ]; z1, z2: the dynamic-extension states.
+    ÿ1 and y1⁽³⁾ come from the model's output map (`output_derivatives`).
+    """
+    from vehicles.quad_linearization import output_derivatives
+
+    ax, jx, ay, jy, _, _ = output_derivatives(quad_s[6], quad_s[7], quad_s[8], quad_s[9], z1, z2, g)
+    xi_x = np.array([quad_s[0] - ugv_q[0], quad_s[1], ax, jx])
+    xi_y = np.array([quad_s[2] - ugv_q[1], quad_s[3], ay, jy])
+    return xi_x, xi_y
