@@ -52,7 +52,7 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every subcommand registered."""
-    from sitl import analysis_cli, run_cli
+    from sitl import analysis_cli, log_cli, run_cli
 
     parser = _Parser(
         prog="tandem",
@@ -63,6 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     run_cli.register(sub)
     analysis_cli.register(sub)
+    log_cli.register(sub)
     return parser
 
 
