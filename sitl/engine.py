@@ -8,10 +8,8 @@ the SITL processes. Records every step of every topic (columns in the order of
 arrays, handed to the optional `sink` (a log writer, e.g. in another process)
 and kept for the summary and plots.
 
-Random streams (seeded from the scenario's seed through numpy's SeedSequence,
-spawned in this order): quadrotor measurement noise, UGV measurement noise,
-Dryden gusts. Each is drawn only when its effect is on, in blocks, so one
-effect's switch does not change another's numbers.
+The plants (state, environment, sensors, deck contact) are `sitl.plants`, shared
+with the SITL sim processes.
 """
 
 from __future__ import annotations
@@ -24,17 +22,13 @@ import numpy as np
 
 from analysis.logschema import TOPICS
 from comms.delay_line import DelayLine
+from sitl.plants import QuadPlant, UgvPlant
 from sitl.scenario import Scenario
 from vehicles.controllers import QuadController, UgvController
-from vehicles.landing import LandingPhase, inside_footprint
-from vehicles.quadrotor import hover_thrust, quad_euler_step
-from vehicles.sensors import quad_sigmas, ugv_sigmas
-from vehicles.ugv import ugv_euler_step
-from vehicles.wind import DrydenState, drag_accel, dryden_coefficients, dryden_euler_step
+from vehicles.landing import LandingPhase
 
 __all__ = ["RunRecord", "run_inprocess"]
 
-_BLOCK = 4096
 _PHASE_CODE = {LandingPhase.APPROACH: 0, LandingPhase.DESCENT: 1, LandingPhase.LANDED: 2}
 EVENT_DESCENT, EVENT_ABORT, EVENT_TOUCHDOWN, EVENT_BELOW_DECK = 1, 2, 3, 4
 
@@ -55,33 +49,6 @@ class RunRecord:
     diverged_time_s: float | None = None
     wall_s: float = 0.0
     end_time_s: float = 0.0
-
-
-class _Normals:
-    """Normals from a generator, drawn in blocks of rows of `width`, times `scale`.
-
-    The stream of standard normals does not depend on the block size.
-    """
-
-    def __init__(self, rng: np.random.Generator | None, width: int, scale=1.0) -> None:
-        self.rng, self.width = rng, width
-        self.scale = np.asarray(scale, dtype=float)
-        self._it = iter(())
-        self._zero = (0.0,) * width
-
-    def next(self) -> tuple:
-        if self.rng is None:
-            return self._zero
-        row = next(self._it, None)
-        if row is None:
-            self._it = iter((self.rng.standard_normal((_BLOCK, self.width)) * self.scale).tolist())
-            row = next(self._it)
-        return row
-
-
-def random_streams(seed: int) -> tuple[np.random.Generator, ...]:
-    """(quadrotor noise, UGV noise, gusts) generators of a seed."""
-    return tuple(np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3))
 
 
 class _Rows:
@@ -127,23 +94,11 @@ def run_inprocess(
     wall0 = time.perf_counter()
     dt = sc.dt_s
     ppc = sc.physics_per_control
-    dtc = sc.control_dt_s
     K = sc.design.gain
-    rq, ru, rw = random_streams(sc.seed)
-    qn = _Normals(rq if sc.noise_on else None, 12, quad_sigmas(sc.noise))
-    un = _Normals(ru if sc.noise_on else None, 3, ugv_sigmas(sc.noise))
-    wn = _Normals(rw if sc.wind_on else None, 3)
-    wind_p = sc.wind
-    wcoeffs = dryden_coefficients(wind_p, dt)
-    wstate = DrydenState()
-    kdrag = sc.quad.drag_per_mass_1pm if sc.drag_on else 0.0
-    mean_wind = wind_p.mean_wind_mps if sc.wind_on else (0.0, 0.0, 0.0)
-
-    qs = sc.quad_initial_state()
-    us = sc.ugv_initial_state()
+    qp, up = QuadPlant(sc), UgvPlant(sc)
     quad = QuadController(
-        K, sc.delay_steps, dtc, sc.quad,
-        z1_0=hover_thrust(sc.quad, qs[6], qs[8]), z_ref_0_m=qs[4],
+        K, sc.delay_steps, sc.control_dt_s, sc.quad,
+        z1_0=qp.initial_thrust, z_ref_0_m=qp.state[4],
         landing=sc.landing, deck=sc.deck, altitude=sc.altitude, yaw=sc.yaw,
         estimator=sc.estimator,
     )  # fmt: skip
@@ -158,10 +113,7 @@ def run_inprocess(
     r_joint, r_rel, r_env, r_radio, r_land = (
         R["/joint"], R["/relative"], R["/environment"], R["/radio"], R["/landing"]
     )  # fmt: skip
-    deck = sc.deck
-    deck_top = deck.top_m
-    landed = False
-    attach = None  # (body offset x, y, psi offset) once on the deck
+    deck_top = sc.deck.top_m
     phase_seen = quad.phase
     u = (0.0, 0.0, 0.0, 0.0)
     vc = (0.0, 0.0)
@@ -169,10 +121,11 @@ def run_inprocess(
     tick = max(1, n // 100)
     for k in range(n + 1):
         t = k * dt
+        qs, us = qp.state, up.state
         # -- record the true state at t
         ex, ey = qs[0] - us[0], qs[2] - us[1]
         exy = math.hypot(ex, ey)
-        r_qstate += (t, *qs, 1.0 if landed else 0.0)
+        r_qstate += (t, *qs, 1.0 if qp.landed else 0.0)
         r_ustate += (t, *us)
         r_rel += (t, ex, ey, exy, qs[4] - deck_top)
         if k == n:
@@ -182,8 +135,8 @@ def run_inprocess(
             break
         # -- control step
         if k % ppc == 0:
-            qm = [a + b for a, b in zip(qs, qn.next(), strict=True)]  # `measure_quad`, pre-scaled
-            um = [a + b for a, b in zip(us, un.next(), strict=True)]
+            qm = qp.measure()
+            um = up.measure()
             q_in = u2q.due()
             u_in = q2u.due()
             u, qsample, qdiag = quad.step(t, qm, q_in)
@@ -203,36 +156,20 @@ def run_inprocess(
                 elif quad.phase is LandingPhase.APPROACH:
                     r_land += (t, EVENT_ABORT, exy, quad.supervisor.aborts)
                 phase_seen = quad.phase
-        # -- environment
-        if wn.rng is not None:
-            gust = dryden_euler_step(wstate, wind_p, wn.next(), wcoeffs)
-        else:
-            gust = mean_wind
-        acc = drag_accel((qs[1], qs[3], qs[5]), gust, kdrag) if kdrag else (0.0, 0.0, 0.0)
-        r_env += (t, *gust, *acc)
         # -- plants
-        us_new = ugv_euler_step(us, vc, sc.ugv, dt)
-        if attach is None:
-            qs = quad_euler_step(qs, u, sc.quad, acc, dt)
-        else:
-            qs = _ride(us_new, attach, dt, us, deck_top)
-        us = us_new
-        if attach is None and qs[4] <= deck_top:
-            dx, dy = qs[0] - us[0], qs[2] - us[1]
-            if inside_footprint(dx, dy, us[2], deck):
-                c, s = math.cos(us[2]), math.sin(us[2])
-                attach = (c * dx + s * dy, -s * dx + c * dy, qs[10] - us[2])
-                landed = True
-                quad.touchdown()
-                rec.touchdown_time_s = (k + 1) * dt
-                rec.touchdown_offset_m = (dx, dy)
-                qs = _ride(us, attach, dt, us, deck_top)
-                r_land += ((k + 1) * dt, EVENT_TOUCHDOWN, math.hypot(dx, dy),
-                           quad.supervisor.aborts)  # fmt: skip
-            elif not rec.below_deck_outside_footprint:
-                rec.below_deck_outside_footprint = True
-                r_land += ((k + 1) * dt, EVENT_BELOW_DECK, math.hypot(dx, dy),
-                           quad.supervisor.aborts)  # fmt: skip
+        up.step(vc)
+        event = qp.step(u, us, up.state)
+        r_env += (t, *qp.gust, *qp.drag)
+        if event == "touchdown":
+            quad.touchdown()
+            rec.touchdown_time_s = (k + 1) * dt
+            rec.touchdown_offset_m = qp.touchdown_offset_m
+            r_land += ((k + 1) * dt, EVENT_TOUCHDOWN, math.hypot(*qp.touchdown_offset_m),
+                       quad.supervisor.aborts)  # fmt: skip
+        elif event == "below_deck":
+            rec.below_deck_outside_footprint = True
+            r_land += ((k + 1) * dt, EVENT_BELOW_DECK, math.hypot(*qp.below_offset_m),
+                       quad.supervisor.aborts)  # fmt: skip
         if k % flush_steps == flush_steps - 1:
             rows.flush()
         if progress is not None and k % tick == 0:
@@ -243,18 +180,3 @@ def run_inprocess(
     rec.end_time_s = float(rec.rows["/quad/state"][-1, 0])
     rec.wall_s = time.perf_counter() - wall0
     return rec
-
-
-def _ride(
-    us: list[float], attach: tuple, dt: float, us_prev: list[float], deck_top_m: float
-) -> list[float]:
-    """Quadrotor state while it rides on the deck: fixed in the UGV body frame."""
-    bx, by, dpsi = attach
-    c, s = math.cos(us[2]), math.sin(us[2])
-    x = us[0] + c * bx - s * by
-    y = us[1] + s * bx + c * by
-    cp, sp = math.cos(us_prev[2]), math.sin(us_prev[2])
-    xp = us_prev[0] + cp * bx - sp * by
-    yp = us_prev[1] + sp * bx + cp * by
-    return [x, (x - xp) / dt, y, (y - yp) / dt, deck_top_m, 0.0, 0.0, 0.0, 0.0, 0.0,
-            us[2] + dpsi, (us[2] - us_prev[2]) / dt]  # fmt: skip
