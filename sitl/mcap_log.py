@@ -197,6 +197,8 @@ class LogWriter:
         cols = TOPICS[topic].columns
         if arr.ndim != 2 or arr.shape[1] != len(cols):
             raise ValueError(f"{topic}: rows must have {len(cols)} columns, got {arr.shape}")
+        if not np.all(np.isfinite(arr[:, 0]) & (arr[:, 0] >= 0.0)):
+            raise ValueError(f"{topic}: t_s must be finite and non-negative")
         ch = self._channels[topic].id
         size = 9 + 22 + _payload_width(cols)
         per_chunk = max(1, self._chunk_bytes // size)

@@ -229,7 +229,7 @@ def _design(where: str, table: dict) -> GainDesign:
         raise ScenarioError(f"{where}: expected a table")
     method = table.get("method", "lqr")
     allowed = {"lqr": {"q_diag", "r_diag"}, "place": {"poles"}, "given": {"K"}}
-    if method not in allowed:
+    if not isinstance(method, str) or method not in allowed:
         raise ScenarioError(f"{where}.method: must be lqr, place or given, got {method!r}")
     for key in table:
         if key != "method" and key not in allowed[method]:
@@ -262,6 +262,9 @@ def _resolve(raw: dict, source: str, default_name: str) -> Scenario:
     desc = raw.get("description", "")
     if not isinstance(name, str) or not isinstance(desc, str):
         raise ScenarioError("name and description must be strings")
+    for sec in ("run", "environment"):
+        if not isinstance(raw.get(sec, {}), dict):
+            raise ScenarioError(f"{sec}: expected a table, got {raw[sec]!r}")
     run = dict(_RUN_DEFAULTS)
     for key, v in raw.get("run", {}).items():
         if key not in _RUN_KEYS:
@@ -365,7 +368,9 @@ def with_overrides(
     if duration_s is not None:
         changes["duration_s"] = float(duration_s)
     if seed is not None:
-        changes["seed"] = int(seed)
+        if isinstance(seed, bool) or not isinstance(seed, int):
+            raise ScenarioError(f"seed: expected an integer, got {seed!r}")
+        changes["seed"] = seed
     out = dataclasses.replace(s, **changes)
     validate(out)
     return out

@@ -65,7 +65,6 @@ class LandingParams:
     descend_speed_mps: float = 0.10  # ... and relative speed below this ...
     settle_s: float = 1.0  # ... for this long
     abort_margin_m: float = 0.1  # abort once the estimate is this close to the deck edge
-    abort_margin_m: float = 0.1  # abort once the estimate is this close to the deck edge
     filter_s: float = 1.0  # time constant of the estimate's low-pass
     press_m: float = 0.1  # the descent aims this far below the deck top
 
@@ -147,17 +146,18 @@ class LandingSupervisor:
         if rel_pos_m is None or rel_vel_mps is None:
             return self.command_m
         a = min(1.0, self.dt_s / p.filter_s)
-        if self._err is None:
+        if self._err is None:  # both estimates start at the first sample
             self._err = rel_pos_m
+            self._vel = rel_vel_mps
         else:
             self._err = (
                 self._err[0] + a * (rel_pos_m[0] - self._err[0]),
                 self._err[1] + a * (rel_pos_m[1] - self._err[1]),
             )
-        self._vel = (
-            self._vel[0] + a * (rel_vel_mps[0] - self._vel[0]),
-            self._vel[1] + a * (rel_vel_mps[1] - self._vel[1]),
-        )
+            self._vel = (
+                self._vel[0] + a * (rel_vel_mps[0] - self._vel[0]),
+                self._vel[1] + a * (rel_vel_mps[1] - self._vel[1]),
+            )
         err = math.hypot(*self._err)
         speed = math.hypot(*self._vel)
         if self.phase is LandingPhase.APPROACH:
