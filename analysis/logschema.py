@@ -114,6 +114,19 @@ TOPICS: dict[str, Topic] = {
             "realized delay (use time − stamp); from the first sample due on",
         ),
         Topic(
+            "/radio/link",
+            ("direction", "due_s", "forward_wall_s", "status"),
+            "SITL radio: every sample it carried, t_s = the sample's stamp; direction 0 "
+            "quadrotor→UGV, 1 UGV→quadrotor; due_s = stamp + τ; forward_wall_s = wall time "
+            "since the run's start when it was passed on; status 0 delivered, 1 late, 2 dropped",
+        ),
+        Topic(
+            "/mavlink",
+            ("process", "tx", "rx", "rx_bad", "rx_stale", "rx_foreign"),
+            "SITL MAVLink traffic counters, every sim second; process 1 quad-sim, 2 ugv-sim, "
+            "3 quad-ctrl, 4 ugv-ctrl",
+        ),
+        Topic(
             "/landing",
             ("event", "exy_m", "aborts"),
             "Landing events: 1 descent started, 2 aborted, 3 touchdown, 4 below deck height "

@@ -25,6 +25,7 @@ class CliError(Exception):
 
 def _expected_errors() -> tuple[type[BaseException], ...]:
     from analysis.errors import AnalysisError
+    from comms.errors import CommsError
     from sitl.scenario import ScenarioError
     from vehicles.design import DesignError
 
@@ -33,6 +34,7 @@ def _expected_errors() -> tuple[type[BaseException], ...]:
         DesignError,
         AnalysisError,
         ScenarioError,
+        CommsError,
         FileNotFoundError,
         IsADirectoryError,
         NotADirectoryError,
@@ -52,7 +54,7 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every subcommand registered."""
-    from sitl import analysis_cli, log_cli, run_cli
+    from sitl import analysis_cli, log_cli, proc_cli, run_cli
 
     parser = _Parser(
         prog="tandem",
@@ -64,6 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     run_cli.register(sub)
     analysis_cli.register(sub)
     log_cli.register(sub)
+    proc_cli.register(sub)
     return parser
 
 

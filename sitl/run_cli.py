@@ -113,7 +113,7 @@ def run_main(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         raise CliError(f"scenario {args.scenario}: {exc}") from None
     if not args.inprocess:
-        raise CliError("the multi-process SITL engine is not built yet (issue 4); use --inprocess")
+        return _run_sitl(args, sc)
     if args.realtime:
         raise CliError("--realtime applies to the SITL engine only, not --inprocess")
     out = _out_dir(args, sc.name)
@@ -143,6 +143,48 @@ def run_main(args: argparse.Namespace) -> int:
             twin = run_inprocess(ideal).rows
         summary["plots"] = [str(p) for p in plot_run(rec.rows, out, sc.name, twin=twin)]
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        _print_human(summary)
+    return 0
+
+
+def _run_sitl(args: argparse.Namespace, sc) -> int:
+    """The multi-process SITL on loopback (lockstep, or --realtime)."""
+    from sitl.launcher import LaunchError, launch
+    from sitl.sitl_options import SitlOptions
+
+    out = _out_dir(args, sc.name)
+    opts = SitlOptions(
+        scenario=args.scenario, delay_s=args.delay, duration_s=args.duration, seed=args.seed,
+        realtime=args.realtime,
+    )  # fmt: skip
+    try:
+        wall = launch(opts, out, force=args.force, progress=not args.quiet,
+                      duration_s=sc.duration_s)  # fmt: skip
+    except LaunchError as exc:
+        print(f"tandem run: {exc}", file=sys.stderr)
+        return 1
+    summary_path = out / "summary.json"
+    if not summary_path.exists():
+        print(f"tandem run: the recorder wrote no {summary_path}", file=sys.stderr)
+        return 1
+    summary = json.loads(summary_path.read_text())
+    summary["wall_s"] = wall
+    summary["real_time_factor"] = summary["end_time_s"] / wall if wall > 0 else None
+    if args.plots:
+        from analysis.logread import read_log
+        from analysis.plots import plot_run
+        from sitl.engine import run_inprocess
+
+        twin = None
+        if sc.noise_on or sc.wind_on or sc.drag_on:
+            ideal = dataclasses.replace(sc, noise_on=False, wind_on=False, drag_on=False)
+            twin = run_inprocess(ideal).rows
+        rows = read_log(out / "run.mcap").rows
+        summary["plots"] = [str(p) for p in plot_run(rows, out, sc.name, twin=twin)]
+    summary_path.write_text(json.dumps(summary, indent=2) + "\n")
     if args.json:
         print(json.dumps(summary, indent=2))
     else:

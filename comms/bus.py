@@ -1,0 +1,155 @@
+"""Zenoh sessions and the batched float64 rows that travel over them.
+
+Topology (the embedded default): one of our processes (the radio) opens its
+session in router mode and listens on a fixed loopback endpoint; every other
+process is a client connecting to it. Under docker compose a separate Zenoh
+router plays that role and every tandem process is a client. Multicast
+scouting is off, so nothing outside the machine is involved.
+
+Payloads are rows of float64 (C order), several rows per message: a row keeps
+its own sim time stamp, so batching changes no timing. Key expressions:
+
+    tandem/radio/tx/{quad,ugv}   samples a vehicle sends over the radio
+    tandem/radio/rx/{quad,ugv}   samples the radio delivers to a vehicle
+    tandem/log/<topic>           log rows (topic as in analysis.logschema, without '/')
+    tandem/truth/ugv             the UGV's true pose, for the quadrotor sim's deck contact
+    tandem/ctl/<process>         control messages (JSON): ready, done, counters
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+__all__ = [
+    "DEFAULT_ENDPOINT",
+    "BusConfig",
+    "RowPublisher",
+    "RowSubscriber",
+    "open_session",
+]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """How a process joins the Zenoh network."""
+
+    endpoint: str = DEFAULT_ENDPOINT  # the router's endpoint
+    router: bool = False  # True: this process hosts the endpoint (listens)
+
+    def zenoh_config(self) -> zenoh.Config:
+        conf = zenoh.Config()
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/gossip/enabled", "false")
+        if self.router:
+            conf.insert_json5("mode", '"router"')
+            conf.insert_json5("listen/endpoints", json.dumps([self.endpoint]))
+        else:
+            conf.insert_json5("mode", '"client"')
+            conf.insert_json5("connect/endpoints", json.dumps([self.endpoint]))
+            conf.insert_json5("connect/timeout_ms", "-1")  # keep trying while the router starts
+        return conf
+
+
+def open_session(cfg: BusConfig) -> zenoh.Session:
+    """Open a Zenoh session; a failure (endpoint in use, bad endpoint) is an OSError."""
+    try:
+        return zenoh.open(cfg.zenoh_config())
+    except zenoh.ZError as exc:
+        role = "listen on" if cfg.router else "connect to"
+        raise OSError(f"cannot {role} Zenoh endpoint {cfg.endpoint}: {exc}") from None
+
+
+class RowPublisher:
+    """Collects rows of `ncols` floats and publishes them `batch` at a time."""
+
+    def __init__(self, session: zenoh.Session, key: str, ncols: int, batch: int) -> None:
+        self.key = key
+        self.ncols = ncols
+        self.batch = max(1, int(batch))
+        self._pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        self._rows: list[float] = []
+        self.sent_rows = 0
+
+    def add(self, row) -> None:
+        """Queue one row (ncols numbers); publishes when the batch is full."""
+        self._rows.extend(row)
+        if len(self._rows) >= self.batch * self.ncols:
+            self.flush()
+
+    def matched(self) -> bool:
+        """Whether some subscriber matches this key (so nothing published is lost)."""
+        return bool(self._pub.matching_status)
+
+    def flush(self) -> None:
+        """Publish what is queued."""
+        if self._rows:
+            self._pub.put(np.asarray(self._rows, dtype=np.float64).tobytes())
+            self.sent_rows += len(self._rows) // self.ncols
+            self._rows.clear()
+
+    def close(self) -> None:
+        self.flush()
+        self._pub.undeclare()
+
+
+class RowSubscriber:
+    """Receives row batches on a key expression, in order, nothing dropped.
+
+    The Zenoh callback only hands the payload to a queue (keep callbacks short:
+    DESIGN.md); `recv` blocks on that queue with a timeout.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, ncols: int) -> None:
+        self.key = key
+        self.ncols = ncols
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        put = self._q.put
+        self._sub = session.declare_subscriber(
+            key, lambda sample: put((str(sample.key_expr), sample.payload.to_bytes()))
+        )
+        self.bad = 0
+
+    def _decode(self, item) -> tuple[str, np.ndarray] | None:
+        key, data = item
+        if not data or len(data) % (8 * self.ncols):
+            self.bad += 1
+            return None
+        return key, np.frombuffer(data, dtype=np.float64).reshape(-1, self.ncols)
+
+    def recv(self, timeout_s: float | None = None) -> tuple[str, np.ndarray] | None:
+        """The next batch (key, rows (n, ncols)); None on timeout."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            try:
+                item = self._q.get(timeout=left)
+            except queue.Empty:
+                return None
+            out = self._decode(item)
+            if out is not None:
+                return out
+
+    def try_recv(self) -> tuple[str, np.ndarray] | None:
+        """A batch if one is waiting, else None."""
+        while True:
+            try:
+                item = self._q.get_nowait()
+            except queue.Empty:
+                return None
+            out = self._decode(item)
+            if out is not None:
+                return out
+
+    def close(self) -> None:
+        self._sub.undeclare()

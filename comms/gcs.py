@@ -1,0 +1,574 @@
+"""What a ground station sees of one simulated vehicle: MAVLink 2 over UDP.
+
+`GcsEndpoint` is the GCS port of a sim process (DESIGN, Processes). Like PX4
+SITL it sends to UDP 14550 on loopback, where QGroundControl, MAVProxy or
+``mavutil.mavlink_connection('udpin:127.0.0.1:14550')`` listen, from its own
+socket, so the ground station can answer to the datagrams' source address.
+
+Everything here is in the MAVLink frame: NED positions and velocities, FRD
+Euler angles and body rates. Convert from the paper's frame with
+`comms.frames` before building a `Telemetry`.
+
+Time: the sim calls `update(t_s, tel)` at every physics step with the sim
+time; messages are due in **sim time** (HEARTBEAT every `heartbeat_period_s`,
+the telemetry burst every `telemetry_period_s`), so a faster-than-real-time
+sim sends faster in wall time, and a paused lockstep sim sends nothing.
+MAVLink 2 signing is not used (its timestamps are wall-clock, DESIGN, Known
+traps).
+
+Wire: MAVLink 2 framing from ``pymavlink.dialects.v20.common`` on a plain
+non-blocking UDP socket (no mavutil), standard ``common.xml`` messages only,
+component id MAV_COMP_ID_AUTOPILOT1. Every datagram is parsed on its own
+(a truncated frame never joins the next datagram).
+"""
+
+from __future__ import annotations
+
+import errno
+import importlib.metadata
+import logging
+import math
+import re
+import socket
+from collections import Counter
+from collections.abc import Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Literal
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+from comms.errors import CommsError
+from comms.frames import ned_to_global
+
+__all__ = [
+    "DEFAULT_HOME",
+    "DEFAULT_REMOTE",
+    "CommsError",
+    "GcsEndpoint",
+    "Telemetry",
+    "VehicleKind",
+]
+
+logger = logging.getLogger(__name__)
+
+VehicleKind = Literal["quadrotor", "rover"]
+
+DEFAULT_REMOTE: tuple[str, int] = ("127.0.0.1", 14550)  # QGroundControl's UDP listen port
+DEFAULT_HOME: tuple[float, float, float] = (43.4723, -80.5449, 330.0)  # deg, deg, m AMSL (Waterloo)
+
+COMPONENT_ID = mavlink2.MAV_COMP_ID_AUTOPILOT1
+PARAM_ID_MAX_CHARS = 16  # PARAM_VALUE.param_id is char[16]
+MAX_DATAGRAMS_PER_POLL = 1000  # a flood cannot starve the sim loop; the rest waits for next poll
+_SCHEDULE_EPS_S = 1e-9  # s, so that t = k·period computed in floats is on time, not one step late
+_UDP_MAX_BYTES = 65535
+
+_MAV_TYPE = {"quadrotor": mavlink2.MAV_TYPE_QUADROTOR, "rover": mavlink2.MAV_TYPE_GROUND_ROVER}
+
+_S = mavlink2
+_SENSORS_COMMON = (
+    _S.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | _S.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | _S.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | _S.MAV_SYS_STATUS_SENSOR_GPS
+    | _S.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | _S.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | _S.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | _S.MAV_SYS_STATUS_AHRS
+    | _S.MAV_SYS_STATUS_SENSOR_BATTERY
+)
+_SENSORS = {
+    "quadrotor": _SENSORS_COMMON
+    | _S.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | _S.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | _S.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | _S.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL,
+    "rover": _SENSORS_COMMON,
+}
+
+_CAPABILITIES = (
+    mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+)
+
+
+@dataclass(frozen=True, slots=True)
+class Telemetry:
+    """One sample of a vehicle's state, in MAVLink's frames (NED, FRD body).
+
+    Build it from the paper's frame with `comms.frames` (north = x, east = −y,
+    down = −z, roll = φ, pitch = −θ, yaw = −ψ).
+    """
+
+    north_m: float  # m, NED position relative to home
+    east_m: float  # m
+    down_m: float  # m (negative above home)
+    vn_m_s: float = 0.0  # m/s, NED velocity
+    ve_m_s: float = 0.0  # m/s
+    vd_m_s: float = 0.0  # m/s
+    roll_rad: float = 0.0  # rad, ZYX Euler angles of the FRD body in NED
+    pitch_rad: float = 0.0  # rad
+    yaw_rad: float = 0.0  # rad, from north towards east
+    rollspeed_rad_s: float = 0.0  # rad/s, p
+    pitchspeed_rad_s: float = 0.0  # rad/s, q
+    yawspeed_rad_s: float = 0.0  # rad/s, r
+    landed_state: int = mavlink2.MAV_LANDED_STATE_UNDEFINED  # MAV_LANDED_STATE value
+    armed: bool = False
+    battery_remaining_pct: int = -1  # %, 0..100, −1 = not reported
+
+
+def _int_clamped(value: float, lo: int, hi: int, nan_value: int) -> int:
+    """round(value) clamped to [lo, hi]; NaN gives nan_value (wire fields cannot hold NaN)."""
+    if math.isnan(value):
+        return nan_value
+    if value >= hi:
+        return hi
+    if value <= lo:
+        return lo
+    return round(value)
+
+
+def _flight_sw_version() -> int:
+    """AUTOPILOT_VERSION.flight_sw_version: (major<<24)|(minor<<16)|(patch<<8)|type."""
+    try:
+        text = importlib.metadata.version("tandem")
+    except importlib.metadata.PackageNotFoundError:
+        text = "0.1.0"
+    m = re.match(r"(\d+)\.(\d+)\.(\d+)(.*)", text)
+    if m is None:
+        return 0
+    major, minor, patch = (int(g) & 0xFF for g in m.groups()[:3])
+    fw_type = (
+        mavlink2.FIRMWARE_VERSION_TYPE_OFFICIAL
+        if not m.group(4)
+        else mavlink2.FIRMWARE_VERSION_TYPE_DEV
+    )
+    return (major << 24) | (minor << 16) | (patch << 8) | fw_type
+
+
+def _resolve(addr: tuple[str, int], what: str) -> tuple[str, int]:
+    """An IPv4 (host, port) resolved once, so that sendto never does a name lookup."""
+    host, port = addr
+    if not isinstance(port, int) or not 0 <= port <= 65535:
+        raise ValueError(f"{what} port must be an int in 0..65535, got {port!r}")
+    try:
+        info = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+    except OSError as exc:
+        raise CommsError(f"cannot resolve {what} address udp:{host}:{port}: {exc}") from exc
+    return info[0][4][0], info[0][4][1]
+
+
+class GcsEndpoint:
+    """The MAVLink face of one simulated vehicle towards ground stations.
+
+    Sends to `remote` (and to the last ground station that sent us a valid
+    message, if different) from a UDP socket bound to `bind`. Drive it from the
+    sim loop: `update(t_s, tel)` each physics step, `poll()` whenever
+    convenient (e.g. each control step) to answer requests.
+
+    Args:
+        sysid: MAVLink system id of the vehicle, 1..255.
+        kind: "quadrotor" (MAV_TYPE_QUADROTOR) or "rover" (MAV_TYPE_GROUND_ROVER).
+        remote: where telemetry goes (QGroundControl listens on UDP 14550).
+        bind: local address of our socket; port 0 picks a free port.
+        home: (lat_deg, lon_deg, alt_m AMSL) of the NED origin.
+        params: parameters offered over the parameter protocol (REAL32),
+            in this order; names of at most 16 ASCII characters.
+        heartbeat_period_s, telemetry_period_s: sim-time periods (s, > 0).
+
+    Raises:
+        CommsError: the bind address is in use or cannot be bound.
+        ValueError: an argument is out of range (the message names it).
+    """
+
+    def __init__(
+        self,
+        sysid: int,
+        kind: VehicleKind,
+        remote: tuple[str, int] = DEFAULT_REMOTE,
+        bind: tuple[str, int] = ("127.0.0.1", 0),
+        home: tuple[float, float, float] = DEFAULT_HOME,
+        params: Mapping[str, float] = MappingProxyType({}),
+        heartbeat_period_s: float = 1.0,
+        telemetry_period_s: float = 0.1,
+    ) -> None:
+        if not isinstance(sysid, int) or not 1 <= sysid <= 255:
+            raise ValueError(f"sysid must be an int in 1..255, got {sysid!r}")
+        if kind not in _MAV_TYPE:
+            raise ValueError(f"kind must be 'quadrotor' or 'rover', got {kind!r}")
+        for name, period in (
+            ("heartbeat_period_s", heartbeat_period_s),
+            ("telemetry_period_s", telemetry_period_s),
+        ):
+            if not (math.isfinite(period) and period > 0.0):
+                raise ValueError(f"{name} must be finite and > 0, got {period!r}")
+        lat0, lon0, alt0 = (float(v) for v in home)
+        if not (-90.0 < lat0 < 90.0 and -180.0 <= lon0 <= 180.0 and math.isfinite(alt0)):
+            raise ValueError(
+                f"home must be (lat in (-90, 90), lon in [-180, 180], finite alt), got {home}"
+            )
+        self._params: dict[str, float] = {}
+        for pid, value in params.items():
+            if not (isinstance(pid, str) and pid.isascii() and 0 < len(pid) <= PARAM_ID_MAX_CHARS):
+                raise ValueError(f"param id must be 1..16 ASCII characters, got {pid!r}")
+            if not math.isfinite(float(value)):
+                raise ValueError(f"param {pid} must be finite, got {value!r}")
+            self._params[pid] = float(value)
+        self._param_index = {pid: i for i, pid in enumerate(self._params)}
+        self._param_names = list(self._params)
+
+        self.sysid = sysid
+        self.kind: VehicleKind = kind
+        self.home = (lat0, lon0, alt0)
+        self.heartbeat_period_s = float(heartbeat_period_s)
+        self.telemetry_period_s = float(telemetry_period_s)
+        self.counters: Counter[str] = Counter(
+            rx_datagrams=0, rx_messages=0, rx_bad=0, rx_ignored=0, tx_messages=0, tx_errors=0
+        )
+        self.gcs_address: tuple[str, int] | None = None  # last GCS that sent a valid message
+        self._closed = False
+
+        self._remote = _resolve(remote, "remote")
+        bind_addr = _resolve(bind, "bind")
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.bind(bind_addr)
+        except OSError as exc:
+            sock.close()
+            reason = "address already in use" if exc.errno == errno.EADDRINUSE else exc.strerror
+            where = f"udp:{bind_addr[0]}:{bind_addr[1]}"
+            raise CommsError(exc.errno, f"cannot bind GCS endpoint to {where}: {reason}") from exc
+        sock.setblocking(False)
+        self._sock = sock
+        self.local_address: tuple[str, int] = sock.getsockname()
+        self._destinations: tuple[tuple[str, int], ...] = (self._remote,)
+
+        self._tx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=COMPONENT_ID)
+        self._rx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=COMPONENT_ID)
+        self._rx.robust_parsing = True
+
+        self._mav_type = _MAV_TYPE[kind]
+        self._sensors = _SENSORS[kind]
+        self._flight_sw_version = _flight_sw_version()
+        # Sim-time schedule: thresholds already include the epsilon.
+        self._next_hb_s = -math.inf
+        self._next_tel_s = -math.inf
+        self._next_due_s = -math.inf
+        logger.info(
+            "GCS endpoint sysid %d (%s) on udp:%s:%d -> udp:%s:%d",
+            sysid,
+            kind,
+            *self.local_address,
+            *self._remote,
+        )
+
+    # --- public API ---------------------------------------------------------
+
+    @property
+    def params(self) -> Mapping[str, float]:
+        """The current parameter values (read-only view; PARAM_SET changes them)."""
+        return MappingProxyType(self._params)
+
+    @property
+    def next_due_s(self) -> float:
+        """Sim time (s) from which the next `update` sends something (−inf before the first).
+
+        Lets a sim skip building a `Telemetry` when nothing is due (building one
+        costs ~25 idle `update` calls): ``if t_s >= ep.next_due_s: ep.update(t_s, tel())``.
+        """
+        return self._next_due_s
+
+    def update(self, t_s: float, tel: Telemetry) -> None:
+        """Send whatever is due at sim time `t_s` (s, non-decreasing).
+
+        One comparison when nothing is due. The first call sends a HEARTBEAT
+        and a telemetry burst; after that, each is sent at the first call with
+        t_s ≥ k·period (no catch-up bursts after a jump in time).
+        """
+        if t_s < self._next_due_s:
+            return
+        self._send_due(t_s, tel)
+
+    def poll(self) -> None:
+        """Read and answer every pending datagram (non-blocking, never raises on bad input)."""
+        if self._closed:
+            raise CommsError(f"GCS endpoint sysid {self.sysid} is closed")
+        recvfrom = self._sock.recvfrom
+        for _ in range(MAX_DATAGRAMS_PER_POLL):
+            try:
+                data, addr = recvfrom(_UDP_MAX_BYTES)
+            except (BlockingIOError, InterruptedError):
+                return
+            except (ConnectionRefusedError, ConnectionResetError):
+                continue  # ICMP port unreachable from an earlier send (Windows, or connected)
+            self.counters["rx_datagrams"] += 1
+            for msg in self._parse_datagram(data):
+                self._handle(msg, addr)
+
+    def close(self) -> None:
+        """Close the socket (idempotent)."""
+        if not self._closed:
+            self._closed = True
+            self._sock.close()
+            logger.info("GCS endpoint sysid %d closed; %s", self.sysid, dict(self.counters))
+
+    def __enter__(self) -> GcsEndpoint:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return (
+            f"GcsEndpoint(sysid={self.sysid}, kind={self.kind!r}, "
+            f"local=udp:{self.local_address[0]}:{self.local_address[1]}, "
+            f"remote=udp:{self._remote[0]}:{self._remote[1]})"
+        )
+
+    # --- sending ------------------------------------------------------------
+
+    def _send_due(self, t_s: float, tel: Telemetry) -> None:
+        if self._closed:
+            raise CommsError(f"GCS endpoint sysid {self.sysid} is closed")
+        if t_s >= self._next_hb_s:
+            self._send_heartbeat(tel)
+            self._next_hb_s = self._next_threshold(t_s, self.heartbeat_period_s)
+        if t_s >= self._next_tel_s:
+            self._send_telemetry(t_s, tel)
+            self._next_tel_s = self._next_threshold(t_s, self.telemetry_period_s)
+        self._next_due_s = min(self._next_hb_s, self._next_tel_s)
+
+    @staticmethod
+    def _next_threshold(t_s: float, period_s: float) -> float:
+        """The first grid time k·period after t_s, minus the scheduling epsilon."""
+        k = math.floor((t_s + _SCHEDULE_EPS_S) / period_s) + 1
+        return k * period_s - _SCHEDULE_EPS_S
+
+    def _send(self, msg: mavlink2.MAVLink_message, to: tuple[tuple[str, int], ...]) -> None:
+        tx = self._tx
+        buf = msg.pack(tx)
+        tx.seq = (tx.seq + 1) & 0xFF
+        sendto = self._sock.sendto
+        for addr in to:
+            try:
+                sendto(buf, addr)
+            except OSError as exc:  # nobody listening (ICMP), buffer full, ...
+                self.counters["tx_errors"] += 1
+                logger.debug("sysid %d: send %s to %s: %s", self.sysid, msg.msgname, addr, exc)
+            else:
+                self.counters["tx_messages"] += 1
+                self.counters["tx." + msg.msgname] += 1
+
+    def _send_heartbeat(self, tel: Telemetry) -> None:
+        base_mode = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if tel.armed:
+            base_mode |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+        status = mavlink2.MAV_STATE_ACTIVE if tel.armed else mavlink2.MAV_STATE_STANDBY
+        msg = self._tx.heartbeat_encode(
+            self._mav_type, mavlink2.MAV_AUTOPILOT_GENERIC, base_mode, 0, status
+        )
+        self._send(msg, self._destinations)
+
+    def _send_telemetry(self, t_s: float, tel: Telemetry) -> None:
+        tx = self._tx
+        to = self._destinations
+        boot_ms = _int_clamped(t_s * 1000.0, 0, 0xFFFFFFFF, 0)
+        self._send(
+            tx.attitude_encode(
+                boot_ms,
+                tel.roll_rad,
+                tel.pitch_rad,
+                tel.yaw_rad,
+                tel.rollspeed_rad_s,
+                tel.pitchspeed_rad_s,
+                tel.yawspeed_rad_s,
+            ),
+            to,
+        )
+        self._send(
+            tx.local_position_ned_encode(
+                boot_ms, tel.north_m, tel.east_m, tel.down_m, tel.vn_m_s, tel.ve_m_s, tel.vd_m_s
+            ),
+            to,
+        )
+        lat0, lon0, alt0 = self.home
+        lat_deg, lon_deg, alt_m = ned_to_global(
+            tel.north_m, tel.east_m, tel.down_m, lat0, lon0, alt0
+        )
+        i32 = 2**31 - 1
+        hdg_cdeg = (
+            0xFFFF
+            if not math.isfinite(tel.yaw_rad)
+            else round(math.degrees(tel.yaw_rad) % 360.0 * 100.0) % 36000
+        )
+        self._send(
+            tx.global_position_int_encode(
+                boot_ms,
+                _int_clamped(lat_deg * 1e7, -i32, i32, 0),
+                _int_clamped(lon_deg * 1e7, -i32, i32, 0),
+                _int_clamped(alt_m * 1000.0, -i32, i32, 0),
+                _int_clamped(-tel.down_m * 1000.0, -i32, i32, 0),
+                _int_clamped(tel.vn_m_s * 100.0, -32767, 32767, 0),
+                _int_clamped(tel.ve_m_s * 100.0, -32767, 32767, 0),
+                _int_clamped(tel.vd_m_s * 100.0, -32767, 32767, 0),
+                hdg_cdeg,
+            ),
+            to,
+        )
+        sensors = self._sensors
+        self._send(
+            tx.sys_status_encode(
+                sensors,
+                sensors,
+                sensors,
+                0,  # load, d%
+                0xFFFF,  # voltage_battery: not sent
+                -1,  # current_battery: not sent
+                _int_clamped(tel.battery_remaining_pct, -1, 100, -1),
+                0,
+                0,
+                0,
+                0,
+                0,
+                0,
+            ),
+            to,
+        )
+        self._send(
+            tx.extended_sys_state_encode(mavlink2.MAV_VTOL_STATE_UNDEFINED, tel.landed_state), to
+        )
+
+    # --- receiving ----------------------------------------------------------
+
+    def _parse_datagram(self, data: bytes) -> list[mavlink2.MAVLink_message]:
+        """The valid messages of one datagram; bad and truncated frames are counted."""
+        rx = self._rx
+        rx.buf = bytearray()
+        rx.buf_index = 0
+        rx.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        rx.have_prefix_error = False
+        try:
+            msgs = rx.parse_buffer(data) or []
+        except Exception as exc:  # the parser must never take the sim down
+            self.counters["rx_bad"] += 1
+            logger.debug("sysid %d: unparsable datagram (%s)", self.sysid, exc)
+            msgs = []
+        if rx.buf_len() > 0:  # a frame cut short by the end of the datagram
+            self.counters["rx_bad"] += 1
+            logger.debug("sysid %d: truncated frame (%d bytes)", self.sysid, rx.buf_len())
+        rx.buf = bytearray()
+        rx.buf_index = 0
+        good = []
+        for msg in msgs:
+            name = msg.get_type()
+            if name == "BAD_DATA":
+                self.counters["rx_bad"] += 1
+                logger.debug("sysid %d: bad data: %s", self.sysid, getattr(msg, "reason", ""))
+            elif name.startswith("UNKNOWN_"):
+                self.counters["rx_ignored"] += 1
+                self.counters["rx." + name] += 1
+            else:
+                good.append(msg)
+        return good
+
+    def _handle(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
+        name = msg.get_type()
+        target_system = getattr(msg, "target_system", 0)
+        target_component = getattr(msg, "target_component", 0)
+        if target_system not in (0, self.sysid) or target_component not in (0, COMPONENT_ID):
+            self.counters["rx_ignored"] += 1
+            return
+        self.counters["rx_messages"] += 1
+        self.counters["rx." + name] += 1
+        if addr not in (self.gcs_address, self.local_address):
+            self.gcs_address = addr
+            self._destinations = (self._remote,) if addr == self._remote else (self._remote, addr)
+        handler = self._HANDLERS.get(name)
+        if handler is not None:
+            handler(self, msg, addr)
+
+    def _param_value(self, pid: str) -> mavlink2.MAVLink_message:
+        return self._tx.param_value_encode(
+            pid.encode("ascii"),
+            self._params[pid],
+            mavlink2.MAV_PARAM_TYPE_REAL32,
+            len(self._params),
+            self._param_index[pid],
+        )
+
+    def _on_param_request_list(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
+        for pid in self._param_names:
+            self._send(self._param_value(pid), (addr,))
+
+    def _on_param_request_read(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
+        if msg.param_index >= 0:
+            pid = (
+                self._param_names[msg.param_index]
+                if msg.param_index < len(self._param_names)
+                else None
+            )
+        else:
+            pid = msg.param_id if msg.param_id in self._params else None
+        if pid is None:
+            self.counters["param_read_unknown"] += 1
+            return
+        self._send(self._param_value(pid), (addr,))
+
+    def _on_param_set(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
+        pid = msg.param_id
+        if pid not in self._params:
+            self.counters["param_set_unknown"] += 1
+            logger.debug("sysid %d: PARAM_SET of unknown %r ignored", self.sysid, pid)
+            return
+        value = float(msg.param_value)
+        if math.isfinite(value):
+            self._params[pid] = value
+        else:
+            self.counters["param_set_rejected"] += 1  # reply with the unchanged value
+        to = self._destinations if addr in self._destinations else (*self._destinations, addr)
+        self._send(self._param_value(pid), to)
+
+    def _ack(self, msg: mavlink2.MAVLink_message, result: int, addr: tuple[str, int]) -> None:
+        ack = self._tx.command_ack_encode(
+            msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+        )
+        self._send(ack, (addr,))
+
+    def _on_command_long(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
+        cmd = msg.command
+        wants_version = (
+            cmd == mavlink2.MAV_CMD_REQUEST_MESSAGE
+            and msg.param1 == mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+        ) or cmd == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
+        if not wants_version:
+            self._ack(msg, mavlink2.MAV_RESULT_UNSUPPORTED, addr)
+            return
+        self._ack(msg, mavlink2.MAV_RESULT_ACCEPTED, addr)
+        version = self._tx.autopilot_version_encode(
+            _CAPABILITIES,
+            self._flight_sw_version,
+            0,  # middleware_sw_version
+            0,  # os_sw_version
+            0,  # board_version
+            [0] * 8,  # flight_custom_version
+            [0] * 8,  # middleware_custom_version
+            [0] * 8,  # os_custom_version
+            0,  # vendor_id
+            0,  # product_id
+            self.sysid,  # uid
+        )
+        self._send(version, (addr,))
+
+    def _on_command_int(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
+        self._ack(msg, mavlink2.MAV_RESULT_UNSUPPORTED, addr)
+
+    _HANDLERS = MappingProxyType(
+        {
+            "PARAM_REQUEST_LIST": _on_param_request_list,
+            "PARAM_REQUEST_READ": _on_param_request_read,
+            "PARAM_SET": _on_param_set,
+            "COMMAND_LONG": _on_command_long,
+            "COMMAND_INT": _on_command_int,
+        }
+    )

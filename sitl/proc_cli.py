@@ -1,0 +1,67 @@
+"""The SITL processes as `tandem` subcommands (what `tandem run` and docker compose start)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from sitl.sitl_options import add_common_arguments, options_from_args
+
+__all__ = ["register"]
+
+_HELP = {
+    "radio": "the Zenoh radio emulator (constant delay τ each way)",
+    "recorder": "record every process's rows into one MCAP file",
+    "quad-sim": "the quadrotor simulator (MAVLink vehicle)",
+    "ugv-sim": "the UGV simulator (MAVLink vehicle)",
+    "quad-ctrl": "the quadrotor's onboard controller",
+    "ugv-ctrl": "the UGV's onboard controller",
+}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add one subcommand per SITL process."""
+    for name, text in _HELP.items():
+        p = sub.add_parser(name, help=text, description=text)
+        add_common_arguments(p)
+        if name == "radio":
+            p.add_argument(
+                "--listen",
+                metavar="ENDPOINT",
+                help="host the Zenoh endpoint here (router mode; embedded default)",
+            )
+            p.add_argument(
+                "--jitter",
+                type=float,
+                default=0.0,
+                metavar="S",
+                help="impairment: extra latency uniform in [0, S] (real time only)",
+            )
+            p.add_argument("--loss", type=float, default=0.0, metavar="P",
+                           help="impairment: drop probability (real time only)")  # fmt: skip
+        if name == "recorder":
+            p.add_argument("--out", type=Path, required=True, help="output folder")
+            p.add_argument("--force", action="store_true", help="overwrite an existing log")
+        p.set_defaults(func=_main, process=name)
+
+
+def _main(args: argparse.Namespace) -> int:
+    opts = options_from_args(args)
+    name = args.process
+    if name == "radio":
+        from comms.radio import Impairments
+        from sitl.radio_proc import radio_main
+
+        return radio_main(opts, args.listen, Impairments(args.jitter, args.loss))
+    if name == "recorder":
+        from sitl.recorder import recorder_main
+
+        return recorder_main(opts, args.out, args.force)
+    from sitl import vehicle_procs
+
+    return {
+        "quad-sim": vehicle_procs.quad_sim_main,
+        "ugv-sim": vehicle_procs.ugv_sim_main,
+        "quad-ctrl": vehicle_procs.quad_ctrl_main,
+        "ugv-ctrl": vehicle_procs.ugv_ctrl_main,
+    }[name](opts)

@@ -1,0 +1,118 @@
+"""What every SITL process does alike: Zenoh session, log streams, readiness, signals."""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import sys
+import time
+
+import zenoh
+
+from analysis.logschema import TOPICS
+from comms.bus import BusConfig, RowPublisher, open_session
+
+__all__ = [
+    "DONE_KEY",
+    "READY_KEY",
+    "LogStreams",
+    "Stop",
+    "ask_yes",
+    "log_key",
+    "say_ready",
+    "wait_for",
+    "wait_recorder",
+]
+
+log = logging.getLogger(__name__)
+
+DONE_KEY = "tandem/ctl/done"
+READY_KEY = "tandem/ctl/ready"
+
+
+def log_key(topic: str) -> str:
+    """Zenoh key of a log topic: /quad/state → tandem/log/quad/state."""
+    return "tandem/log" + topic
+
+
+class Stop:
+    """SIGINT/SIGTERM set a flag; loops check it and end cleanly."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handler)
+
+    def _handler(self, signum, frame) -> None:
+        self.requested = True
+        raise KeyboardInterrupt
+
+
+class LogStreams:
+    """Publishers of log rows, one per topic, batched."""
+
+    def __init__(self, session: zenoh.Session, topics: list[str], batch: int) -> None:
+        self.pubs = {
+            t: RowPublisher(session, log_key(t), len(TOPICS[t].columns), batch) for t in topics
+        }
+
+    def add(self, topic: str, row) -> None:
+        self.pubs[topic].add(row)
+
+    def flush(self) -> None:
+        for p in self.pubs.values():
+            p.flush()
+
+    def matched(self) -> bool:
+        return all(p.matched() for p in self.pubs.values())
+
+    def close(self) -> None:
+        for p in self.pubs.values():
+            p.close()
+
+
+def wait_for(what: str, cond, timeout_s: float) -> None:
+    """Poll cond() until true; OSError naming `what` after timeout_s (wall)."""
+    deadline = time.monotonic() + timeout_s
+    pause = 0.002
+    while not cond():
+        if time.monotonic() > deadline:
+            raise OSError(f"timed out after {timeout_s:g} s waiting for {what}")
+        time.sleep(pause)
+        pause = min(2 * pause, 0.05)
+
+
+def ask_yes(session: zenoh.Session, key: str) -> bool:
+    """Whether a query on key gets the reply "yes" (a readiness handshake)."""
+    for reply in session.get(key, timeout=1.0):
+        if reply.ok is not None and reply.ok.payload.to_string() == "yes":
+            return True
+    return False
+
+
+def wait_recorder(session: zenoh.Session, timeout_s: float) -> None:
+    """Wait until the recorder answers: its subscriptions are then known to the router
+    (declared before its queryable, on the same link), so no log row is lost."""
+    wait_for("the recorder", lambda: ask_yes(session, "tandem/ctl/recorder_ready"), timeout_s)
+
+
+def say_ready(name: str) -> None:
+    """Tell the launcher this process is ready (one line on stdout)."""
+    print(f"READY {name}", flush=True)
+
+
+def publish_done(session: zenoh.Session, name: str, info: dict) -> None:
+    """Announce the end of this process's stream (the recorder waits for these)."""
+    session.put(f"{DONE_KEY}/{name}", json.dumps(info))
+
+
+def open_bus(endpoint: str, router: bool = False) -> zenoh.Session:
+    """The process's Zenoh session."""
+    return open_session(BusConfig(endpoint=endpoint, router=router))
+
+
+def fail(name: str, exc: BaseException) -> int:
+    """Report an expected failure as one line on stderr; exit status 2."""
+    print(f"tandem {name}: error: {exc}", file=sys.stderr, flush=True)
+    return 2

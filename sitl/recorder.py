@@ -1,0 +1,200 @@
+"""The recorder process: every row every process logs, into one MCAP file per run.
+
+It subscribes to `tandem/log/**` (log topics, `analysis.logschema`) and to the
+controllers' records of the radio samples they used, writes blocks as they
+come (at most `FLUSH_S` of wall time or `FLUSH_ROWS` rows held per topic, in
+small chunks, so a SIGKILL loses little: the file stays readable up to its last
+complete chunk), and derives two topics by joining streams from different
+processes: /relative (quadrotor and UGV true states of the same step) and
+/radio (both directions' used samples of the same control step). It ends when
+the four vehicle processes and the radio have said they are done, then writes
+summary.json with the same keys as the in-process engine.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import queue
+import time
+from pathlib import Path
+
+import numpy as np
+
+from analysis.logschema import METADATA_DESIGN, METADATA_ENGINE, METADATA_SCENARIO, TOPICS
+from sitl.engine import EVENT_TOUCHDOWN, RunRecord
+from sitl.mcap_log import LogWriter
+from sitl.proc_common import DONE_KEY, Stop, open_bus, say_ready
+from sitl.sitl_options import RADIO_USED_COLUMNS, SitlOptions
+from sitl.summary import summarize
+
+__all__ = ["PRODUCERS", "recorder_main"]
+
+log = logging.getLogger(__name__)
+
+PRODUCERS = ("quad-sim", "ugv-sim", "quad-ctrl", "ugv-ctrl", "radio")
+FLUSH_S = 0.5
+FLUSH_ROWS = 5000
+
+
+class _Joiner:
+    """Rows of two streams keyed by time; emits a row once both have a time."""
+
+    def __init__(self, scale: float) -> None:
+        self.scale = scale
+        self.a: dict[int, list] = {}
+        self.b: dict[int, list] = {}
+
+    def add(self, side: str, rows: np.ndarray, emit) -> None:
+        mine, other = (self.a, self.b) if side == "a" else (self.b, self.a)
+        for row in rows.tolist():
+            key = round(row[0] * self.scale)
+            if key in other:
+                pair = (row, other.pop(key)) if side == "a" else (other.pop(key), row)
+                emit(pair)
+            else:
+                mine[key] = row
+
+
+def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
+    """Record the run into out_dir/run.mcap and out_dir/summary.json."""
+    sc = opts.resolve()
+    stop = Stop()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / "run.mcap"
+    if path.exists() and not force:
+        raise ValueError(f"{path} already exists (use --force to overwrite it)")
+    engine = "sitl-realtime" if opts.realtime else "sitl-lockstep"
+    wall0 = time.perf_counter()
+    writer = LogWriter(path)
+    writer.metadata(METADATA_SCENARIO, sc.to_dict())
+    writer.metadata(METADATA_DESIGN, sc.design.to_dict())
+    writer.metadata(METADATA_ENGINE, {"engine": engine})
+    session = open_bus(opts.endpoint)
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    subs = [
+        session.declare_subscriber(
+            "tandem/log/**", lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))
+        ),
+        session.declare_subscriber(
+            "tandem/log_internal/**", lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))
+        ),
+        session.declare_subscriber(
+            f"{DONE_KEY}/*", lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))
+        ),
+    ]
+    ready_q = session.declare_queryable(
+        "tandem/ctl/recorder_ready", lambda q: q.reply("tandem/ctl/recorder_ready", "yes")
+    )
+    ncols = {"tandem/log" + name: len(t.columns) for name, t in TOPICS.items()}
+    ncols["tandem/log_internal/radio_used/quad"] = len(RADIO_USED_COLUMNS)
+    ncols["tandem/log_internal/radio_used/ugv"] = len(RADIO_USED_COLUMNS)
+    pending: dict[str, list[np.ndarray]] = {name: [] for name in TOPICS}
+    kept: dict[str, list[np.ndarray]] = {name: [] for name in TOPICS}
+    held = dict.fromkeys(TOPICS, 0)
+    done: dict[str, dict] = {}
+    deck_top = sc.deck.top_m
+    steps_per_s = sc.physics_rate_hz
+
+    def put(topic: str, arr: np.ndarray) -> None:
+        pending[topic].append(arr)
+        held[topic] += len(arr)
+
+    def relative(pair) -> None:
+        q, u = pair
+        ex, ey = q[1] - u[1], q[3] - u[2]
+        put("/relative", np.array([[q[0], ex, ey, math.hypot(ex, ey), q[5] - deck_top]]))
+
+    def radio(pair) -> None:
+        ugv_used, quad_used = pair  # ugv-ctrl used quadrotor samples (q2u), and vice versa
+        put("/radio", np.array([[ugv_used[0], ugv_used[1], ugv_used[2], quad_used[1],
+                                 quad_used[2]]]))  # fmt: skip
+
+    rel = _Joiner(steps_per_s)
+    rad = _Joiner(sc.control_rate_hz)
+
+    def flush(force_all: bool = False) -> None:
+        for topic, blocks in pending.items():
+            if blocks and (force_all or held[topic] >= FLUSH_ROWS or flush.due):
+                arr = np.concatenate(blocks)
+                writer.add_rows(topic, arr)
+                kept[topic].append(arr)
+                blocks.clear()
+                held[topic] = 0
+        writer.flush()
+
+    flush.due = False
+    last_flush = time.monotonic()
+    try:
+        say_ready("recorder")
+        while len(done) < len(PRODUCERS) and not stop.requested:
+            try:
+                key, data = inbox.get(timeout=FLUSH_S)
+            except queue.Empty:
+                key = None
+            if key is not None and key.startswith(DONE_KEY):
+                done[key.rsplit("/", 1)[-1]] = json.loads(data or b"{}")
+            elif key is not None and key in ncols:
+                n = ncols[key]
+                if not data or len(data) % (8 * n):
+                    continue
+                arr = np.frombuffer(data, dtype=np.float64).reshape(-1, n)
+                if key.startswith("tandem/log_internal/radio_used/"):
+                    rad.add("a" if key.endswith("/ugv") else "b", arr, radio)
+                    continue
+                topic = key[len("tandem/log") :]
+                put(topic, arr)
+                if topic == "/quad/state":
+                    rel.add("a", arr, relative)
+                elif topic == "/ugv/state":
+                    rel.add("b", arr, relative)
+            now = time.monotonic()
+            flush.due = now - last_flush >= FLUSH_S
+            if flush.due or any(h >= FLUSH_ROWS for h in held.values()):
+                flush()
+                last_flush = now
+        flush(force_all=True)
+    except KeyboardInterrupt:
+        flush(force_all=True)
+    finally:
+        writer.close()
+        session.put(f"{DONE_KEY}/recorder", json.dumps({"log": str(path)}))
+        ready_q.undeclare()
+        for s in subs:
+            s.undeclare()
+        session.close()
+    rows = {
+        t: np.concatenate(b) if b else np.empty((0, len(TOPICS[t].columns)))
+        for t, b in kept.items()
+    }
+    for t in ("/quad/state", "/ugv/state", "/relative"):  # blocks may interleave
+        rows[t] = rows[t][np.argsort(rows[t][:, 0], kind="stable")]
+    rec = _record(sc, engine, rows, done, time.perf_counter() - wall0)
+    if len(rows["/relative"]):
+        summary = summarize(rec, str(path))
+        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return 0
+
+
+def _record(sc, engine: str, rows: dict, done: dict, wall_s: float) -> RunRecord:
+    """A RunRecord of the SITL run, for `summarize`."""
+    rec = RunRecord(scenario=sc, engine=engine, rows=rows, wall_s=wall_s)
+    land = rows["/landing"]
+    touch = land[land[:, 1] == EVENT_TOUCHDOWN] if len(land) else land
+    if len(touch):
+        t = float(touch[0, 0])
+        rec.touchdown_time_s = t
+        q = rows["/quad/state"]
+        u = rows["/ugv/state"]
+        i = min(np.searchsorted(q[:, 0], t), len(q) - 1)
+        j = min(np.searchsorted(u[:, 0], t), len(u) - 1)
+        rec.touchdown_offset_m = (float(q[i, 1] - u[j, 1]), float(q[i, 3] - u[j, 2]))
+    rec.below_deck_outside_footprint = bool(len(land) and np.any(land[:, 1] == 4))
+    info = done.get("quad-ctrl", {})
+    rec.aborts = int(info.get("aborts", 0))
+    rec.descents = int(info.get("descents", 0))
+    rel = rows["/relative"]
+    rec.end_time_s = float(rel[-1, 0]) if len(rel) else 0.0
+    return rec

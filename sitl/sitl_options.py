@@ -1,0 +1,125 @@
+"""Options shared by every SITL process, and the streams they exchange.
+
+Every process resolves the same scenario from the same arguments, so they agree
+on τ, the rates and the seed without talking. Addresses default to loopback.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+
+from comms.bus import DEFAULT_ENDPOINT
+from sitl.scenario import Scenario, ScenarioError, load_scenario, with_overrides
+from vehicles.controllers import QUAD_SAMPLE_FIELDS, UGV_SAMPLE_FIELDS
+
+__all__ = [
+    "GCS_PORT",
+    "QUAD_SIM_PORT",
+    "QUAD_SYSID",
+    "UGV_SIM_PORT",
+    "UGV_SYSID",
+    "SitlOptions",
+    "add_common_arguments",
+    "batch_rows",
+    "options_from_args",
+]
+
+QUAD_SYSID, UGV_SYSID = 1, 2
+QUAD_SIM_PORT, UGV_SIM_PORT = 14580, 14581  # onboard-controller links (UDP)
+QUAD_GCS_BIND_PORT, UGV_GCS_BIND_PORT = 14590, 14591  # the sims' GCS-side sockets
+GCS_PORT = 14550  # where QGroundControl / MAVProxy listen (PX4 SITL sends there)
+
+# internal streams (not log topics): name → columns
+RADIO_TX = {"quad": QUAD_SAMPLE_FIELDS, "ugv": UGV_SAMPLE_FIELDS}
+RADIO_USED_COLUMNS = ("t_s", "stamp_s", "delay_s")  # a controller's use of a radio sample
+
+
+@dataclass(frozen=True)
+class SitlOptions:
+    """What every SITL process is started with."""
+
+    scenario: str
+    delay_s: float | None = None
+    duration_s: float | None = None
+    seed: int | None = None
+    endpoint: str = DEFAULT_ENDPOINT
+    realtime: bool = False
+    host: str = "127.0.0.1"
+    quad_port: int = QUAD_SIM_PORT
+    ugv_port: int = UGV_SIM_PORT
+    gcs: str = f"127.0.0.1:{GCS_PORT}"
+    peer_timeout_s: float = 20.0
+
+    def resolve(self) -> Scenario:
+        """The scenario with the overrides, validated (ScenarioError if bad)."""
+        sc = with_overrides(load_scenario(self.scenario), self.delay_s, self.duration_s, self.seed)
+        if sc.control_rate_hz > 1000:
+            raise ScenarioError(
+                "run.control_rate_hz: the SITL carries sim time in MAVLink time_boot_ms, "
+                f"so it needs a control rate of at most 1000 Hz, got {sc.control_rate_hz}"
+            )
+        return sc
+
+    @property
+    def gcs_address(self) -> tuple[str, int]:
+        host, _, port = self.gcs.rpartition(":")
+        return host, int(port)
+
+    def as_args(self) -> list[str]:
+        """The command-line arguments that reproduce these options."""
+        out = [self.scenario]
+        if self.delay_s is not None:
+            out += ["--delay", repr(self.delay_s)]
+        if self.duration_s is not None:
+            out += ["--duration", repr(self.duration_s)]
+        if self.seed is not None:
+            out += ["--seed", str(self.seed)]
+        out += ["--zenoh", self.endpoint, "--host", self.host]
+        out += ["--quad-port", str(self.quad_port), "--ugv-port", str(self.ugv_port)]
+        out += ["--gcs", self.gcs, "--peer-timeout", repr(self.peer_timeout_s)]
+        if self.realtime:
+            out.append("--realtime")
+        return out
+
+
+def add_common_arguments(p: argparse.ArgumentParser) -> None:
+    """The arguments every SITL process takes."""
+    p.add_argument("scenario", help="built-in scenario name or .toml path")
+    p.add_argument("--delay", type=float, metavar="S", help="override τ (s)")
+    p.add_argument("--duration", type=float, metavar="S", help="override the duration (s)")
+    p.add_argument("--seed", type=int, metavar="N", help="override the seed")
+    p.add_argument("--zenoh", default=DEFAULT_ENDPOINT, help="Zenoh router endpoint")
+    p.add_argument("--realtime", action="store_true", help="pace to the wall clock")
+    p.add_argument("--host", default="127.0.0.1", help="address the sims bind (loopback)")
+    p.add_argument("--quad-port", type=int, default=QUAD_SIM_PORT, help="quad-sim UDP port")
+    p.add_argument("--ugv-port", type=int, default=UGV_SIM_PORT, help="ugv-sim UDP port")
+    p.add_argument("--gcs", default=f"127.0.0.1:{GCS_PORT}", help="ground station HOST:PORT")
+    p.add_argument("--peer-timeout", type=float, default=20.0, metavar="S",
+                   help="wall seconds a lockstep peer may stay silent")  # fmt: skip
+
+
+def options_from_args(a: argparse.Namespace) -> SitlOptions:
+    """SitlOptions from parsed arguments."""
+    return SitlOptions(
+        scenario=a.scenario,
+        delay_s=a.delay,
+        duration_s=a.duration,
+        seed=a.seed,
+        endpoint=a.zenoh,
+        realtime=a.realtime,
+        host=a.host,
+        quad_port=a.quad_port,
+        ugv_port=a.ugv_port,
+        gcs=a.gcs,
+        peer_timeout_s=a.peer_timeout,
+    )
+
+
+def batch_rows(sc: Scenario, cap: int = 100) -> int:
+    """Rows per message for streams the lockstep waits on: small enough to never deadlock.
+
+    A receiver waits for a sample stamped τ earlier, so a batch must be well under
+    τ's number of steps (a quarter of it), and at least one row.
+    """
+    return max(1, min(cap, sc.delay_steps // 4))
