@@ -27,6 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
+from comms.errors import CommsError
+
 __all__ = [
     "DEFAULT_ENDPOINT",
     "BusConfig",
@@ -62,12 +64,12 @@ class BusConfig:
 
 
 def open_session(cfg: BusConfig) -> zenoh.Session:
-    """Open a Zenoh session; a failure (endpoint in use, bad endpoint) is an OSError."""
+    """Open a Zenoh session; a failure (endpoint in use, bad endpoint) is a CommsError."""
     try:
         return zenoh.open(cfg.zenoh_config())
     except zenoh.ZError as exc:
         role = "listen on" if cfg.router else "connect to"
-        raise OSError(f"cannot {role} Zenoh endpoint {cfg.endpoint}: {exc}") from None
+        raise CommsError(f"cannot {role} Zenoh endpoint {cfg.endpoint}: {exc}") from None
 
 
 class RowPublisher:

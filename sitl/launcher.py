@@ -66,9 +66,27 @@ def _start(spec: ProcessSpec, log_dir: Path) -> _Child:
         start_new_session=True,
     )  # fmt: skip
     err.close()
+    _pin(spec.name, proc.pid)
     child = _Child(spec, proc, log_path)
     threading.Thread(target=child.read_stdout, daemon=True).start()
     return child
+
+
+def _pin(name: str, pid: int) -> None:
+    """Keep each sim with its controller on one CPU (the quadrotor pair on the first,
+    the UGV pair on the second), radio and recorder free.
+
+    A lockstep pair takes turns, so sharing a CPU costs it nothing, while waking a
+    peer on another CPU costs an inter-processor interrupt: on this 2-core VM that
+    made each UDP send cost ~90 µs instead of a few.
+    """
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if len(cpus) < 2:
+        return
+    pair = {"quad-sim": 0, "quad-ctrl": 0, "ugv-sim": 1, "ugv-ctrl": 1}.get(name)
+    if pair is not None:
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(pid, {cpus[pair]})
 
 
 def _died(child: _Child) -> LaunchError:

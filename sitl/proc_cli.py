@@ -46,6 +46,21 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _main(args: argparse.Namespace) -> int:
+    import os
+
+    prof_dir = os.environ.get("TANDEM_PROFILE_DIR")  # benchmarks: one cProfile per process
+    if prof_dir:
+        import cProfile
+
+        prof = cProfile.Profile()
+        try:
+            return prof.runcall(_run, args)
+        finally:
+            prof.dump_stats(os.path.join(prof_dir, f"{args.process}.prof"))
+    return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     opts = options_from_args(args)
     name = args.process
     if name == "radio":

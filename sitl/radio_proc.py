@@ -30,9 +30,11 @@ _DIRECTION = {"quad": 0, "ugv": 1}  # 0 quadrotor→UGV, 1 UGV→quadrotor
 _PEER = {"quad": "ugv", "ugv": "quad"}
 _EPOCH_LEAD_S = 0.5  # the epoch is set this far after the first query
 # Real time: a sample is passed on this much before its due wall time, so that it is
-# waiting in the receiver's queue when the receiver's step at stamp + τ comes; the
-# receiver uses it at exactly stamp + τ of sim time, never earlier.
-RELEASE_LEAD_S = 0.002
+# waiting in the receiver's buffer when the receiver's step at stamp + τ comes (the
+# wake-up of a process here can take milliseconds); the receiver uses it at exactly
+# stamp + τ of sim time, never earlier. Measured: with 2 ms, 3 % of samples were used
+# a step or more late.
+RELEASE_LEAD_S = 0.02
 
 
 def radio_main(opts: SitlOptions, listen: str | None, impairments: Impairments) -> int:

@@ -174,6 +174,11 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
     rec = _record(sc, engine, rows, done, time.perf_counter() - wall0)
     if len(rows["/relative"]):
         summary = summarize(rec, str(path))
+        loop = done.get("quad-sim", {}).get("loop_wall_s")
+        summary["loop_wall_s"] = loop  # the sims' stepping alone, without start-up
+        if loop:
+            summary["real_time_factor"] = rec.end_time_s / loop
+        summary["radio_counts"] = done.get("radio", {}).get("counts")
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return 0
 

@@ -35,6 +35,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--plots", action="store_true", help="write the paper's figures as PNG")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument(
+        "--gcs",
+        default=None,
+        metavar="HOST:PORT",
+        help="SITL: where the sims send ground-station traffic (127.0.0.1:14550)",
+    )
+    p.add_argument(
+        "--zenoh",
+        default=None,
+        metavar="ENDPOINT",
+        help="SITL: the Zenoh endpoint the radio hosts (tcp/127.0.0.1:7447)",
+    )
+    p.add_argument(
+        "--ports",
+        default=None,
+        metavar="QUAD,UGV",
+        help="SITL: UDP ports of the sims' controller links (14580,14581)",
+    )
     p.set_defaults(func=run_main)
 
     s = sub.add_parser("scenarios", help="list the built-in scenarios")
@@ -156,9 +174,22 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
     from sitl.sitl_options import SitlOptions
 
     out = _out_dir(args, sc.name)
+    extra = {}
+    if args.gcs:
+        host, _, port = args.gcs.rpartition(":")
+        if not host or not port.isdigit():
+            raise CliError(f"--gcs must be HOST:PORT, got {args.gcs!r}")
+        extra["gcs"] = args.gcs
+    if args.zenoh:
+        extra["endpoint"] = args.zenoh
+    if args.ports:
+        try:
+            extra["quad_port"], extra["ugv_port"] = (int(p) for p in args.ports.split(","))
+        except ValueError:
+            raise CliError(f"--ports must be QUAD,UGV port numbers, got {args.ports!r}") from None
     opts = SitlOptions(
         scenario=args.scenario, delay_s=args.delay, duration_s=args.duration, seed=args.seed,
-        realtime=args.realtime,
+        realtime=args.realtime, **extra,
     )  # fmt: skip
     try:
         wall = launch(opts, out, force=args.force, progress=not args.quiet,
@@ -171,8 +202,7 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
         print(f"tandem run: the recorder wrote no {summary_path}", file=sys.stderr)
         return 1
     summary = json.loads(summary_path.read_text())
-    summary["wall_s"] = wall
-    summary["real_time_factor"] = summary["end_time_s"] / wall if wall > 0 else None
+    summary["wall_s"] = wall  # the whole run, start-up of the processes included
     if args.plots:
         from analysis.logread import read_log
         from analysis.plots import plot_run

@@ -27,7 +27,6 @@ __all__ = [
 
 QUAD_SYSID, UGV_SYSID = 1, 2
 QUAD_SIM_PORT, UGV_SIM_PORT = 14580, 14581  # onboard-controller links (UDP)
-QUAD_GCS_BIND_PORT, UGV_GCS_BIND_PORT = 14590, 14591  # the sims' GCS-side sockets
 GCS_PORT = 14550  # where QGroundControl / MAVProxy listen (PX4 SITL sends there)
 
 # internal streams (not log topics): name → columns

@@ -43,11 +43,9 @@ from sitl.proc_common import (
     wait_recorder,
 )
 from sitl.sitl_options import (
-    QUAD_GCS_BIND_PORT,
     QUAD_SYSID,
     RADIO_TX,
     RADIO_USED_COLUMNS,
-    UGV_GCS_BIND_PORT,
     UGV_SYSID,
     SitlOptions,
     batch_rows,
@@ -93,13 +91,13 @@ def quad_sim_main(opts: SitlOptions) -> int:
     """The quadrotor simulator: model (1), wind, drag, sensors, deck contact, MAVLink."""
     sc = opts.resolve()
     stop = Stop()
+    link = SimLink(QUAD_SYSID, (opts.host, opts.quad_port), opts.peer_timeout_s)
     session = open_bus(opts.endpoint)
     batch = batch_rows(sc) * sc.physics_per_control
     logs = LogStreams(session, ["/quad/state", "/environment", "/landing", "/mavlink"], batch)
     truth = RowSubscriber(session, log_key("/ugv/state"), len(TOPICS["/ugv/state"].columns))
-    link = SimLink(QUAD_SYSID, (opts.host, opts.quad_port), opts.peer_timeout_s)
     gcs = GcsEndpoint(QUAD_SYSID, "quadrotor", remote=opts.gcs_address,
-                      bind=(opts.host, QUAD_GCS_BIND_PORT))  # fmt: skip
+                      bind=(opts.host, 0))  # fmt: skip
     plant = QuadPlant(sc)
     ugv_rows: dict[int, list] = {}
     try:
@@ -109,6 +107,7 @@ def quad_sim_main(opts: SitlOptions) -> int:
         epoch = _epoch(session, _SETUP_TIMEOUT_S) if opts.realtime else 0.0
         dt, ppc, n = sc.dt_s, sc.physics_per_control, sc.n_steps
         u = (0.0, 0.0, 0.0, 0.0)
+        loop0 = time.perf_counter()
         for k in range(n + 1):
             t = k * dt
             qs = plant.state
@@ -150,8 +149,10 @@ def quad_sim_main(opts: SitlOptions) -> int:
                 logs.add("/mavlink", _counters_row(t, "quad-sim", link.counters))
                 print(f"PROGRESS {t:.3f}", flush=True)
         logs.flush()
-        publish_done(session, "quad-sim", {"counters": link.counters.as_dict(),
-                                           "gcs": dict(gcs.counters)})  # fmt: skip
+        publish_done(session, "quad-sim", {
+            "counters": link.counters.as_dict(), "gcs": dict(gcs.counters),
+            "loop_wall_s": time.perf_counter() - loop0,
+        })  # fmt: skip
         return 0
     except KeyboardInterrupt:
         logs.flush()
@@ -200,12 +201,12 @@ def ugv_sim_main(opts: SitlOptions) -> int:
     """The UGV simulator: model (6), pose sensor, MAVLink."""
     sc = opts.resolve()
     stop = Stop()
+    link = SimLink(UGV_SYSID, (opts.host, opts.ugv_port), opts.peer_timeout_s)
     session = open_bus(opts.endpoint)
     batch = batch_rows(sc) * sc.physics_per_control
     logs = LogStreams(session, ["/ugv/state", "/mavlink"], batch)
-    link = SimLink(UGV_SYSID, (opts.host, opts.ugv_port), opts.peer_timeout_s)
     gcs = GcsEndpoint(UGV_SYSID, "rover", remote=opts.gcs_address,
-                      bind=(opts.host, UGV_GCS_BIND_PORT))  # fmt: skip
+                      bind=(opts.host, 0))  # fmt: skip
     plant = UgvPlant(sc)
     try:
         wait_recorder(session, _SETUP_TIMEOUT_S)

@@ -1,0 +1,154 @@
+"""Integration: the SITL as real processes over loopback UDP and Zenoh, against the engine."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from analysis.logread import read_log
+from sitl.engine import run_inprocess
+from sitl.scenario import load_scenario, with_overrides
+
+pytestmark = [pytest.mark.timeout(600), pytest.mark.slow]
+
+
+def _free_udp_ports(n: int) -> list[int]:
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
+def _free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _sitl(tmp_path, name: str, *extra: str, gcs_port: int | None = None) -> dict:
+    """Run `tandem run NAME` (SITL) in its own process group; return its summary."""
+    q, u = _free_udp_ports(2)
+    gcs = gcs_port or _free_udp_ports(1)[0]
+    cmd = [
+        sys.executable, "-m", "sitl.cli", "run", name, "--out", str(tmp_path), "--quiet",
+        "--json", "--zenoh", f"tcp/127.0.0.1:{_free_tcp_port()}", "--ports", f"{q},{u}",
+        "--gcs", f"127.0.0.1:{gcs}", *extra,
+    ]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)  # fmt: skip
+    try:
+        out, err = proc.communicate(timeout=500)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, 9)
+            proc.wait()
+    assert proc.returncode == 0, err[-3000:]
+    return json.loads(out)
+
+
+@pytest.fixture(scope="module")
+def ideal_lockstep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ideal")
+    return out, _sitl(out, "ideal-delay-1s")
+
+
+def test_lockstep_reproduces_the_inprocess_engine(ideal_lockstep):
+    out, summary = ideal_lockstep
+    assert summary["engine"] == "sitl-lockstep"
+    log = read_log(out / "run.mcap")
+    ref = run_inprocess(load_scenario("ideal-delay-1s"))
+    a, b = log.rows["/relative"], ref.rows["/relative"]
+    assert a.shape == b.shape  # every physics step logged
+    np.testing.assert_allclose(a[:, 0], b[:, 0], atol=1e-9)
+    assert np.max(np.abs(a[:, 1:3] - b[:, 1:3])) < 1e-4  # MAVLink fields are float32
+    assert summary["landed"] == (ref.touchdown_time_s is not None)
+    assert summary["touchdown_time_s"] == pytest.approx(ref.touchdown_time_s, abs=1e-9)
+    # same keys as the in-process engine's summary
+    for key in (
+        "scenario",
+        "engine",
+        "delay_s",
+        "dt_s",
+        "duration_s",
+        "wall_s",
+        "final_xy_error_m",
+        "max_xy_error_m",
+        "landed",
+        "touchdown_time_s",
+        "log",
+    ):
+        assert key in summary  # fmt: skip
+    # the radio delivered every sample at exactly its due step
+    radio = log.rows["/radio"]
+    assert len(radio) == 120_000 - 1000
+    np.testing.assert_allclose(radio[:, [2, 4]], 1.0, atol=1e-9)
+
+
+def test_two_seeded_lockstep_runs_are_identical_and_match_the_engine(tmp_path):
+    a = _sitl(tmp_path / "a", "seed-delay-1s", "--duration", "30")
+    b = _sitl(tmp_path / "b", "seed-delay-1s", "--duration", "30")
+    ra = read_log(tmp_path / "a" / "run.mcap").rows
+    rb = read_log(tmp_path / "b" / "run.mcap").rows
+    for topic in ("/relative", "/quad/state", "/ugv/state", "/quad/command"):
+        np.testing.assert_array_equal(ra[topic], rb[topic])
+    ref = run_inprocess(with_overrides(load_scenario("seed-delay-1s"), duration_s=30.0))
+    assert np.max(np.abs(ra["/relative"][:, 1:3] - ref.rows["/relative"][:, 1:3])) < 1e-3
+    assert a["final_xy_error_m"] == b["final_xy_error_m"]
+
+
+def test_a_ground_station_sees_both_vehicles(tmp_path):
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    port = _free_udp_ports(1)[0]
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
+    seen: dict[int, set] = {}
+    stop = threading.Event()
+
+    def listen() -> None:
+        while not stop.is_set():
+            msg = gcs.recv_match(blocking=True, timeout=0.5)
+            if msg is not None and msg.get_type() != "BAD_DATA":
+                seen.setdefault(msg.get_srcSystem(), set()).add(msg.get_type())
+
+    th = threading.Thread(target=listen, daemon=True)
+    th.start()
+    try:
+        _sitl(tmp_path, "ideal-delay-1s", "--duration", "5", gcs_port=port)
+        time.sleep(0.5)
+    finally:
+        stop.set()
+        th.join(5)
+        gcs.close()
+    for sysid in (1, 2):
+        assert {"HEARTBEAT", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"} <= seen.get(sysid, set())
+
+
+def test_a_port_in_use_is_named(tmp_path):
+    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    busy.bind(("127.0.0.1", 0))
+    port = busy.getsockname()[1]
+    u = _free_udp_ports(1)[0]
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-m", "sitl.cli", "run", "ideal-delay-1s", "--duration", "2",
+             "--out", str(tmp_path), "--quiet", "--ports", f"{port},{u}",
+             "--zenoh", f"tcp/127.0.0.1:{_free_tcp_port()}"],
+            check=False, capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+    finally:
+        busy.close()
+    assert proc.returncode == 1
+    assert "quad-sim" in proc.stderr and str(port) in proc.stderr
+    assert "Traceback" not in proc.stderr.splitlines()[0]
