@@ -12,8 +12,9 @@ The PX4 SITL pattern over UDP on loopback, with standard `common.xml` messages:
   simulator's actuators; the sim steps only once that answer is in (lockstep).
 
 Datagrams that do not parse, answers for another step, and messages from another
-system are counted and dropped. Frames are converted elsewhere (`comms.frames`);
-this module moves NED numbers.
+system are counted and dropped. Frames are built and checked by `comms.mavframe`
+(standard MAVLink 2 bytes, several times faster than pymavlink's generic parser).
+Frames are converted elsewhere (`comms.frames`); this module moves NED numbers.
 """
 
 from __future__ import annotations
@@ -27,6 +28,14 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink
 
 from comms.errors import CommsError
+from comms.mavframe import (
+    MSG_ATTITUDE,
+    MSG_EXTENDED_SYS_STATE,
+    MSG_HEARTBEAT,
+    MSG_HIL_ACTUATOR_CONTROLS,
+    MSG_LOCAL_POSITION_NED,
+    Framer,
+)
 
 __all__ = ["CommsError", "ControllerLink", "SimLink", "StateMsg", "mavlink"]
 
@@ -92,9 +101,7 @@ class SimLink:
         self.sysid = sysid
         self.sock = bind_udp(bind)
         self.peer_timeout_s = peer_timeout_s
-        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
-        self.parser = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
-        self.parser.robust_parsing = True
+        self.framer = Framer(sysid, 1)
         self.peer: tuple[str, int] | None = None
         self.counters = Counters()
 
@@ -116,25 +123,25 @@ class SimLink:
                 data, addr = self.sock.recvfrom(2048)
             except TimeoutError:
                 continue
-            for msg in self._parse(data):
-                if msg.get_type() == "HEARTBEAT":
+            for msgid, _, _, _ in self._parse(data):
+                if msgid == MSG_HEARTBEAT:
                     self.peer = addr
 
     def send_state(self, st: StateMsg) -> None:
         """Send one step's state datagram to the controller."""
-        m = self.mav
+        enc = self.framer.encode
+        t = st.time_ms
         buf = (
-            m.attitude_encode(st.time_ms, st.roll, st.pitch, st.yaw,
-                              st.rollspeed, st.pitchspeed, st.yawspeed).pack(m)
-            + m.local_position_ned_encode(st.time_ms, st.north, st.east, st.down,
-                                          st.vn, st.ve, st.vd).pack(m)
-            + m.extended_sys_state_encode(0, st.landed_state).pack(m)
+            enc(MSG_ATTITUDE, t, st.roll, st.pitch, st.yaw, st.rollspeed, st.pitchspeed,
+                st.yawspeed)
+            + enc(MSG_LOCAL_POSITION_NED, t, st.north, st.east, st.down, st.vn, st.ve, st.vd)
+            + enc(MSG_EXTENDED_SYS_STATE, 0, st.landed_state)
         )  # fmt: skip
         self.sock.sendto(buf, self.peer)
         self.counters.tx += 3
 
-    def recv_controls(self, time_usec: int) -> list[float]:
-        """Block until HIL_ACTUATOR_CONTROLS for time_usec arrives; return its controls."""
+    def recv_controls(self, time_usec: int) -> tuple[float, ...]:
+        """Block until HIL_ACTUATOR_CONTROLS for time_usec arrives; return its 16 controls."""
         sock = self.sock
         sock.settimeout(self.peer_timeout_s)
         while True:
@@ -145,26 +152,22 @@ class SimLink:
                     f"onboard controller silent for {self.peer_timeout_s} s "
                     f"(waiting for step {time_usec} us)"
                 ) from None
-            for msg in self._parse(data):
-                if msg.get_type() != "HIL_ACTUATOR_CONTROLS":
+            for msgid, sysid, _, v in self._parse(data):
+                if msgid != MSG_HIL_ACTUATOR_CONTROLS:
                     continue
-                if msg.time_usec == time_usec:
+                if sysid != self.sysid:
+                    self.counters.rx_foreign += 1
+                elif v[0] == time_usec:
                     self.counters.rx += 1
-                    return msg.controls
-                self.counters.rx_stale += 1
+                    return v[2:18]
+                else:
+                    self.counters.rx_stale += 1
 
     def _parse(self, data: bytes) -> list:
-        try:
-            msgs = self.parser.parse_buffer(data) or []
-        except mavlink.MAVError:
-            self.counters.rx_bad += 1
-            return []
-        out = []
-        for msg in msgs:
-            if msg.get_type() == "BAD_DATA":
-                self.counters.rx_bad += 1
-            else:
-                out.append(msg)
+        stats = self.framer.stats
+        bad = stats.bad + stats.unknown
+        out = self.framer.decode(data)
+        self.counters.rx_bad += stats.bad + stats.unknown - bad
         return out
 
     def close(self) -> None:
@@ -183,17 +186,13 @@ class ControllerLink:
         self.sim = sim
         self.sock = bind_udp(bind)
         self.peer_timeout_s = peer_timeout_s
-        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=191)
-        self.parser = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=191)
-        self.parser.robust_parsing = True
+        self.framer = Framer(sysid, 191)  # MAV_COMP_ID_ONBOARD_COMPUTER
         self.counters = Counters()
-        self._pending: list = []
 
     def _hello(self) -> None:
-        m = self.mav
         self.sock.sendto(
-            m.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
-                               0, 0, mavlink.MAV_STATE_ACTIVE).pack(m),
+            self.framer.encode(MSG_HEARTBEAT, 0, mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                               mavlink.MAV_AUTOPILOT_INVALID, 0, mavlink.MAV_STATE_ACTIVE, 3),
             self.sim,
         )  # fmt: skip
         self.counters.tx += 1
@@ -205,6 +204,7 @@ class ControllerLink:
         if first:
             self._hello()
         sock.settimeout(_HELLO_PERIOD_S if first else self.peer_timeout_s)
+        stats = self.framer.stats
         while True:
             try:
                 data, _ = sock.recvfrom(2048)
@@ -218,39 +218,31 @@ class ControllerLink:
                     self._hello()
                 continue
             att = pos = ext = None
-            try:
-                msgs = self.parser.parse_buffer(data) or []
-            except mavlink.MAVError:
-                self.counters.rx_bad += 1
-                continue
-            for msg in msgs:
-                t = msg.get_type()
-                if t == "BAD_DATA":
-                    self.counters.rx_bad += 1
-                elif msg.get_srcSystem() != self.sysid:
+            bad = stats.bad + stats.unknown
+            for msgid, sysid, _, v in self.framer.decode(data):
+                if sysid != self.sysid:
                     self.counters.rx_foreign += 1
-                elif t == "ATTITUDE":
-                    att = msg
-                elif t == "LOCAL_POSITION_NED":
-                    pos = msg
-                elif t == "EXTENDED_SYS_STATE":
-                    ext = msg
-            if att is None or pos is None or att.time_boot_ms != pos.time_boot_ms:
+                elif msgid == MSG_ATTITUDE:
+                    att = v
+                elif msgid == MSG_LOCAL_POSITION_NED:
+                    pos = v
+                elif msgid == MSG_EXTENDED_SYS_STATE:
+                    ext = v
+            self.counters.rx_bad += stats.bad + stats.unknown - bad
+            if att is None or pos is None or att[0] != pos[0]:
                 self.counters.rx_bad += 1
                 continue
             self.counters.rx += 3
-            return StateMsg(
-                att.time_boot_ms, att.roll, att.pitch, att.yaw,
-                att.rollspeed, att.pitchspeed, att.yawspeed,
-                pos.x, pos.y, pos.z, pos.vx, pos.vy, pos.vz,
-                ext.landed_state if ext is not None else 0,
-            )  # fmt: skip
+            return StateMsg(att[0], att[1], att[2], att[3], att[4], att[5], att[6],
+                            pos[1], pos[2], pos[3], pos[4], pos[5], pos[6],
+                            ext[1] if ext is not None else 0)  # fmt: skip
 
     def send_controls(self, time_usec: int, controls: tuple[float, ...]) -> None:
         """Answer a state with HIL_ACTUATOR_CONTROLS for the same sim time."""
-        m = self.mav
         padded = list(controls) + [0.0] * (16 - len(controls))
-        self.sock.sendto(m.hil_actuator_controls_encode(time_usec, padded, 0, 0).pack(m), self.sim)
+        self.sock.sendto(
+            self.framer.encode(MSG_HIL_ACTUATOR_CONTROLS, time_usec, 0, *padded, 0), self.sim
+        )
         self.counters.tx += 1
 
     def close(self) -> None:

@@ -23,13 +23,15 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from analysis.chart import write_charts
+if TYPE_CHECKING:
+    from analysis.margin import MarginResult
+
 from analysis.errors import AnalysisError
-from analysis.margin import MarginResult, check_rfde_matrices, delay_margin
-from analysis.roots import DEFAULT_NODES, rightmost_roots
+from analysis.roots import DEFAULT_NODES
 from vehicles.design import (
     DEFAULT_LQR_Q_DIAG,
     DEFAULT_LQR_R_DIAG,
@@ -180,6 +182,8 @@ def resolve_subject(args: argparse.Namespace) -> Subject:
     elif args.a0 is not None or args.a1 is not None:
         if args.a0 is None or args.a1 is None:
             raise AnalysisError("--a0 and --a1 must be given together")
+        from analysis.margin import check_rfde_matrices
+
         A0, A1 = check_rfde_matrices(_read_matrix(args.a0, "--a0"), _read_matrix(args.a1, "--a1"))
         return Subject(A0, A1, None, None, f"A0 {args.a0}, A1 {args.a1}")
     else:
@@ -259,6 +263,8 @@ def _print_design(subject: Subject) -> None:
 
 def _cmd_margin(args: argparse.Namespace) -> int:
     subject = resolve_subject(args)
+    from analysis.margin import delay_margin
+
     result = delay_margin(subject.A0, subject.A1, method=args.method)
     if args.json:
         out = margin_to_dict(result)
@@ -288,6 +294,8 @@ def _cmd_margin(args: argparse.Namespace) -> int:
 
 def _cmd_roots(args: argparse.Namespace) -> int:
     subject = resolve_subject(args)
+    from analysis.roots import rightmost_roots
+
     roots = rightmost_roots(subject.A0, subject.A1, args.tau, count=args.count, nodes=args.nodes)
     if args.json:
         out = {
@@ -320,6 +328,8 @@ def _cmd_roots(args: argparse.Namespace) -> int:
 
 def _cmd_chart(args: argparse.Namespace) -> int:
     subject = resolve_subject(args)
+    from analysis.chart import write_charts
+
     paths = write_charts(
         subject.A0, subject.A1, Path(args.out), poles=subject.poles, label=subject.label
     )

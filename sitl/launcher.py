@@ -2,7 +2,7 @@
 
 Each process runs in its own process group with its stdout read by a thread
 (READY and PROGRESS lines) and its stderr kept in DIR/logs/NAME.log. A process is
-started once the processes it depends on are ready. Progress shows sim time,
+started at once; each waits for what it depends on by itself. Progress shows sim time,
 wall time and the real-time factor. At the end, or on Ctrl-C, every process is
 stopped (SIGINT, then SIGKILL after a grace period) and reaped; a process that
 died is named with its exit status and the last lines of its log.
@@ -125,19 +125,24 @@ def launch(
     t0 = time.perf_counter()
     show = progress and sys.stderr.isatty()
     try:
+        # All at once: each process waits for what it needs itself (the Zenoh client
+        # retries until the router listens, the readiness queries, the controllers'
+        # re-sent HEARTBEAT), so imports overlap and start-up takes one process's time.
         for spec in table:
-            for dep in spec.depends_on:
-                _wait_ready(children[dep], children)
             children[spec.name] = _start(spec, log_dir)
         for c in children.values():
             _wait_ready(c, children)
+        marks = {"ready": time.perf_counter() - t0}
         vehicle = [children[n] for n in ("quad-sim", "ugv-sim", "quad-ctrl", "ugv-ctrl")]
         while True:
             for c in children.values():
                 code = c.proc.poll()
                 if code not in (None, 0):
                     raise _died(c)
+            if "vehicles_done" not in marks and all(c.proc.poll() is not None for c in vehicle):
+                marks["vehicles_done"] = time.perf_counter() - t0
             if all(c.proc.poll() is not None for c in [*vehicle, children["recorder"]]):
+                marks["recorder_done"] = time.perf_counter() - t0
                 break
             if show:
                 t = children["quad-sim"].sim_time_s
@@ -145,10 +150,13 @@ def launch(
                 sys.stderr.write(f"\r  sim {t:8.1f} / {duration_s:g} s   wall {wall:6.1f} s   "
                                  f"{t / wall if wall > 0 else 0:6.1f}x real time")  # fmt: skip
                 sys.stderr.flush()
-            time.sleep(0.2)
+            time.sleep(0.05)
         radio = children["radio"]
         with contextlib.suppress(subprocess.TimeoutExpired):
             radio.proc.wait(timeout=GRACE_S)
+        marks["radio_done"] = time.perf_counter() - t0
+        if os.environ.get("TANDEM_LAUNCH_TIMES"):
+            print(f"launch times (s): {marks}", file=sys.stderr)
         return time.perf_counter() - t0
     except KeyboardInterrupt:
         raise

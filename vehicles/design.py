@@ -1,4 +1,4 @@
-"""Gain design for the joint system (9): pole placement and LQR (python-control).
+"""Gain design for the joint system (9): pole placement (python-control) and LQR.
 
 A `GainDesign` keeps the method, its inputs (poles, or Q and R) and the resulting
 K together, so a log can say exactly which design it ran.
@@ -9,7 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-import control
 import numpy as np
 
 from vehicles.joint import JOINT_A, JOINT_B, rfde_matrices, validate_gain
@@ -104,6 +103,8 @@ def place_design(poles) -> GainDesign:
     if np.any(p.real >= 0.0):
         shown = ", ".join(f"{z.real:g}" if z.imag == 0 else f"{z:g}" for z in p)
         raise DesignError(f"poles must have negative real parts, got [{shown}]")
+    import control  # lazy: python-control takes ~1 s to import (matplotlib, scipy.signal)
+
     try:
         K = np.asarray(control.place(JOINT_A, JOINT_B, p), dtype=float)
     except Exception as exc:  # python-control raises several types for bad pole sets
@@ -125,9 +126,14 @@ def lqr_design(q_diag=DEFAULT_LQR_Q_DIAG, r_diag=DEFAULT_LQR_R_DIAG) -> GainDesi
         raise DesignError("LQR Q diagonal must be non-negative")
     if np.any(r <= 0.0):
         raise DesignError("LQR R diagonal must be positive")
+    from scipy.linalg import solve_continuous_are
+
     try:
-        K, _, _ = control.lqr(JOINT_A, JOINT_B, np.diag(q), np.diag(r))
-    except Exception as exc:
+        # K = R⁻¹ Bᵀ P with P the stabilizing solution of the CARE: what python-control's
+        # lqr computes, without its ~1 s import in every SITL process
+        P = solve_continuous_are(JOINT_A, JOINT_B, np.diag(q), np.diag(r))
+        K = np.linalg.solve(np.diag(r), JOINT_B.T @ P)
+    except (ValueError, np.linalg.LinAlgError) as exc:
         raise DesignError(f"LQR design failed: {exc}") from None
     return _checked(
         "lqr",
