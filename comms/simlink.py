@@ -40,6 +40,7 @@ from comms.mavframe import (
 __all__ = ["CommsError", "ControllerLink", "SimLink", "StateMsg", "mavlink"]
 
 _HELLO_PERIOD_S = 0.05
+_ONBOARD = mavlink.MAV_TYPE_ONBOARD_CONTROLLER
 
 
 def bind_udp(addr: tuple[str, int]) -> socket.socket:
@@ -123,9 +124,12 @@ class SimLink:
                 data, addr = self.sock.recvfrom(2048)
             except TimeoutError:
                 continue
-            for msgid, _, _, _ in self._parse(data):
-                if msgid == MSG_HEARTBEAT:
+            for msgid, sysid, _, v in self._parse(data):
+                # only our own onboard controller: HEARTBEAT of type ONBOARD_CONTROLLER
+                if msgid == MSG_HEARTBEAT and sysid == self.sysid and v[1] == _ONBOARD:
                     self.peer = addr
+                elif msgid == MSG_HEARTBEAT:
+                    self.counters.rx_foreign += 1
 
     def send_state(self, st: StateMsg) -> None:
         """Send one step's state datagram to the controller."""

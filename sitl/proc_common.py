@@ -16,6 +16,7 @@ from comms.bus import BusConfig, RowPublisher, open_session
 __all__ = [
     "DONE_KEY",
     "READY_KEY",
+    "RECORDER_COMPLETE_KEY",
     "LogStreams",
     "Stop",
     "ask_yes",
@@ -28,6 +29,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 DONE_KEY = "tandem/ctl/done"
+RECORDER_COMPLETE_KEY = "tandem/ctl/recorder_complete"
 READY_KEY = "tandem/ctl/ready"
 
 
@@ -102,9 +104,32 @@ def say_ready(name: str) -> None:
     print(f"READY {name}", flush=True)
 
 
-def publish_done(session: zenoh.Session, name: str, info: dict) -> None:
-    """Announce the end of this process's stream (the recorder waits for these)."""
-    session.put(f"{DONE_KEY}/{name}", json.dumps(info))
+def publish_done(
+    session: zenoh.Session, name: str, info: dict, publishers=(), timeout_s: float = 10.0
+) -> bool:
+    """Announce the end of this process's streams, with how many rows each carried, and
+    wait until the recorder has them all (so closing the session loses nothing).
+
+    publishers: the RowPublishers (or LogStreams) whose rows the recorder keeps.
+    Returns False if the recorder did not confirm within timeout_s (wall).
+    """
+    rows: dict[str, int] = {}
+    for p in publishers:
+        for pub in getattr(p, "pubs", {"": p}).values():
+            pub.flush()
+            rows[pub.key] = rows.get(pub.key, 0) + pub.sent_rows
+    payload = {**info, "cpu_s": time.process_time(), "rows": rows}
+    session.put(f"{DONE_KEY}/{name}", json.dumps(payload),
+                congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+    if not rows:
+        return True
+    try:
+        wait_for("the recorder to confirm", lambda: ask_yes(session, RECORDER_COMPLETE_KEY),
+                 timeout_s)  # fmt: skip
+    except OSError as exc:
+        log.warning("%s: %s", name, exc)
+        return False
+    return True
 
 
 def open_bus(endpoint: str, router: bool = False) -> zenoh.Session:

@@ -121,8 +121,7 @@ def radio_main(opts: SitlOptions, listen: str | None, impairments: Impairments) 
                 if who in ("quad-ctrl", "ugv-ctrl"):
                     ctrl_done.add(who)
                     if len(ctrl_done) == 2:
-                        logs.flush()
-                        publish_done(session, "radio", {"counts": buf.counts})
+                        publish_done(session, "radio", {"counts": buf.counts}, [logs])
                 elif who == "recorder":
                     break
             if opts.realtime and epoch:

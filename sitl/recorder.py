@@ -7,7 +7,8 @@ small chunks, so a SIGKILL loses little: the file stays readable up to its last
 complete chunk), and derives two topics by joining streams from different
 processes: /relative (quadrotor and UGV true states of the same step) and
 /radio (both directions' used samples of the same control step). It ends when
-the four vehicle processes and the radio have said they are done, then writes
+the four vehicle processes and the radio have said they are done and every row
+they announced (each done message carries its row counts) has arrived, then writes
 summary.json with the same keys as the in-process engine.
 """
 
@@ -25,7 +26,7 @@ import numpy as np
 from analysis.logschema import METADATA_DESIGN, METADATA_ENGINE, METADATA_SCENARIO, TOPICS
 from sitl.engine import EVENT_TOUCHDOWN, RunRecord
 from sitl.mcap_log import LogWriter
-from sitl.proc_common import DONE_KEY, Stop, open_bus, say_ready
+from sitl.proc_common import DONE_KEY, RECORDER_COMPLETE_KEY, Stop, open_bus, say_ready
 from sitl.sitl_options import RADIO_USED_COLUMNS, SitlOptions
 from sitl.summary import summarize
 
@@ -36,6 +37,7 @@ log = logging.getLogger(__name__)
 PRODUCERS = ("quad-sim", "ugv-sim", "quad-ctrl", "ugv-ctrl", "radio")
 FLUSH_S = 0.5
 FLUSH_ROWS = 5000
+COMPLETE_TIMEOUT_S = 10.0  # wall seconds to wait for rows announced but not yet in
 
 
 class _Joiner:
@@ -88,6 +90,16 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
     ready_q = session.declare_queryable(
         "tandem/ctl/recorder_ready", lambda q: q.reply("tandem/ctl/recorder_ready", "yes")
     )
+    received: dict[str, int] = {}  # rows per Zenoh key
+    expected: dict[str, int] = {}  # rows per key the producers said they sent
+
+    def complete() -> bool:
+        return all(received.get(k, 0) >= n for k, n in expected.items())
+
+    complete_q = session.declare_queryable(
+        RECORDER_COMPLETE_KEY,
+        lambda q: q.reply(RECORDER_COMPLETE_KEY, "yes" if complete() else "no"),
+    )
     ncols = {"tandem/log" + name: len(t.columns) for name, t in TOPICS.items()}
     ncols["tandem/log_internal/radio_used/quad"] = len(RADIO_USED_COLUMNS)
     ncols["tandem/log_internal/radio_used/ugv"] = len(RADIO_USED_COLUMNS)
@@ -129,18 +141,32 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
     last_flush = time.monotonic()
     try:
         say_ready("recorder")
-        while len(done) < len(PRODUCERS) and not stop.requested:
+        all_done_at = None
+        while not stop.requested:
+            if len(done) == len(PRODUCERS):
+                if complete():
+                    break
+                all_done_at = all_done_at or time.monotonic()
+                if time.monotonic() - all_done_at > COMPLETE_TIMEOUT_S:
+                    log.warning("rows missing after every producer was done: %s", {
+                        k: n - received.get(k, 0) for k, n in expected.items()
+                        if received.get(k, 0) < n})  # fmt: skip
+                    break
             try:
                 key, data = inbox.get(timeout=FLUSH_S)
             except queue.Empty:
                 key = None
             if key is not None and key.startswith(DONE_KEY):
-                done[key.rsplit("/", 1)[-1]] = json.loads(data or b"{}")
+                info = json.loads(data or b"{}")
+                done[key.rsplit("/", 1)[-1]] = info
+                for k, n in info.get("rows", {}).items():
+                    expected[k] = expected.get(k, 0) + n
             elif key is not None and key in ncols:
                 n = ncols[key]
                 if not data or len(data) % (8 * n):
                     continue
                 arr = np.frombuffer(data, dtype=np.float64).reshape(-1, n)
+                received[key] = received.get(key, 0) + len(arr)
                 if key.startswith("tandem/log_internal/radio_used/"):
                     rad.add("a" if key.endswith("/ugv") else "b", arr, radio)
                     continue
@@ -162,6 +188,7 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
         writer.close()
         session.put(f"{DONE_KEY}/recorder", json.dumps({"log": str(path)}))
         ready_q.undeclare()
+        complete_q.undeclare()
         for s in subs:
             s.undeclare()
         session.close()
@@ -179,6 +206,9 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
         if loop:
             summary["real_time_factor"] = rec.end_time_s / loop
         summary["radio_counts"] = done.get("radio", {}).get("counts")
+        cpu = {name: info.get("cpu_s") for name, info in done.items()}
+        cpu["recorder"] = time.process_time()
+        summary["process_cpu_s"] = cpu  # CPU time of each process (the radio's at its end)
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return 0
 

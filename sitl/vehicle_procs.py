@@ -117,6 +117,8 @@ def quad_sim_main(opts: SitlOptions) -> int:
             if k % ppc == 0:
                 if opts.realtime:
                     _pace(epoch, t)
+                if k == 0:
+                    loop0 = time.perf_counter()  # stepping starts (after the epoch wait)
                 m = plant.measure()
                 roll, pitch, yaw = frames.paper_to_ned_euler(m[6], m[8], m[10])
                 p, q, r = frames.paper_to_ned_rates(m[7], m[9], m[11])
@@ -152,7 +154,7 @@ def quad_sim_main(opts: SitlOptions) -> int:
         publish_done(session, "quad-sim", {
             "counters": link.counters.as_dict(), "gcs": dict(gcs.counters),
             "loop_wall_s": time.perf_counter() - loop0,
-        })  # fmt: skip
+        }, [logs])  # fmt: skip
         return 0
     except KeyboardInterrupt:
         logs.flush()
@@ -243,7 +245,7 @@ def ugv_sim_main(opts: SitlOptions) -> int:
                 logs.add("/mavlink", _counters_row(t, "ugv-sim", link.counters))
         logs.flush()
         publish_done(session, "ugv-sim", {"counters": link.counters.as_dict(),
-                                          "gcs": dict(gcs.counters)})  # fmt: skip
+                                          "gcs": dict(gcs.counters)}, [logs])  # fmt: skip
         return 0
     except KeyboardInterrupt:
         logs.flush()
@@ -392,7 +394,7 @@ def quad_ctrl_main(opts: SitlOptions) -> int:
         publish_done(session, "quad-ctrl", {
             "counters": link.counters.as_dict(), "radio_duplicates": radio.duplicates,
             "descents": ctrl.supervisor.descents, "aborts": ctrl.supervisor.aborts,
-        })  # fmt: skip
+        }, [logs, used])  # fmt: skip
         return 0
     except KeyboardInterrupt:
         return 0
@@ -446,7 +448,8 @@ def ugv_ctrl_main(opts: SitlOptions) -> int:
         logs.flush()
         used.flush()
         publish_done(session, "ugv-ctrl", {"counters": link.counters.as_dict(),
-                                           "radio_duplicates": radio.duplicates})  # fmt: skip
+                                           "radio_duplicates": radio.duplicates},
+                     [logs, used])  # fmt: skip
         return 0
     except KeyboardInterrupt:
         return 0

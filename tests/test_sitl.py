@@ -152,3 +152,92 @@ def test_a_port_in_use_is_named(tmp_path):
     assert proc.returncode == 1
     assert "quad-sim" in proc.stderr and str(port) in proc.stderr
     assert "Traceback" not in proc.stderr.splitlines()[0]
+
+
+@pytest.mark.timeout(300)
+def test_real_time_holds_the_clock_and_the_delay(tmp_path):
+    """60 s in real time: real-time factor within 1 % of 1, delay error p99 within 1 ms."""
+    s = _sitl(tmp_path, "seed-delay-1s", "--realtime", "--duration", "60")
+    assert s["engine"] == "sitl-realtime"
+    assert abs(s["real_time_factor"] - 1.0) < 0.01, s["real_time_factor"]
+    radio = read_log(tmp_path / "run.mcap").rows["/radio"]
+    assert len(radio) > 0.95 * (60_000 - 1000)
+    err = np.abs(radio[:, [2, 4]] - s["delay_s"])
+    assert np.percentile(err, 99) <= 1e-3 + 1e-9
+    assert np.all(radio[:, [2, 4]] >= s["delay_s"] - 1e-9)  # never earlier
+
+
+def test_garbage_on_the_vehicle_ports_is_counted_and_changes_nothing(tmp_path):
+    """Random bytes, truncated frames and another system's frames at both sims' ports."""
+    from comms.mavframe import MSG_HIL_ACTUATOR_CONTROLS, Framer
+
+    q, u = _free_udp_ports(2)
+    stop = threading.Event()
+    foreign = Framer(77, 1)
+    junk = [
+        os.urandom(64),
+        foreign.encode(MSG_HIL_ACTUATOR_CONTROLS, 0, 0, *([1.0] * 16), 0),
+        foreign.encode(MSG_HIL_ACTUATOR_CONTROLS, 5, 0, *([1.0] * 16), 0)[:20],
+    ]
+
+    def blast() -> None:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        while not stop.is_set():
+            for port in (q, u):
+                for j in junk:
+                    s.sendto(j, ("127.0.0.1", port))
+            time.sleep(0.002)
+        s.close()
+
+    th = threading.Thread(target=blast, daemon=True)
+    th.start()
+    try:
+        cmd = [sys.executable, "-m", "sitl.cli", "run", "ideal-delay-1s", "--duration", "5",
+               "--out", str(tmp_path / "noisy"), "--quiet", "--json", "--ports", f"{q},{u}",
+               "--zenoh", f"tcp/127.0.0.1:{_free_tcp_port()}"]  # fmt: skip
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=200, check=False)
+    finally:
+        stop.set()
+        th.join(5)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    log = read_log(tmp_path / "noisy" / "run.mcap")
+    ref = run_inprocess(with_overrides(load_scenario("ideal-delay-1s"), duration_s=5.0))
+    assert np.max(np.abs(log.rows["/relative"][:, 1:3] - ref.rows["/relative"][:, 1:3])) < 1e-4
+    counters = log.rows["/mavlink"]
+    assert counters[:, 4].max() > 0 or counters[:, 6].max() > 0  # rx_bad or rx_foreign
+
+
+def test_a_killed_recorder_leaves_a_readable_log(tmp_path):
+    q, u = _free_udp_ports(2)
+    cmd = [sys.executable, "-m", "sitl.cli", "run", "seed-delay-1s", "--duration", "60",
+           "--out", str(tmp_path), "--quiet", "--ports", f"{q},{u}",
+           "--zenoh", f"tcp/127.0.0.1:{_free_tcp_port()}"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)  # fmt: skip
+    try:
+        log_path = tmp_path / "run.mcap"
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and (
+            not log_path.exists() or log_path.stat().st_size < 2_000_000
+        ):
+            time.sleep(0.2)
+        pattern = f"sitl.cli recorder seed-delay-1s.*{q}"
+        found = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True,
+                               check=False)  # fmt: skip
+        out = found.stdout.split()
+        assert out, "recorder process not found"
+        os.kill(int(out[0]), 9)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, 9)
+            proc.wait()
+    assert proc.returncode == 1
+    assert "recorder" in err
+    info = subprocess.run([sys.executable, "-m", "sitl.cli", "log", "info", str(log_path),
+                           "--json"], capture_output=True, text=True, check=False)  # fmt: skip
+    assert info.returncode == 0, info.stderr
+    data = json.loads(info.stdout)
+    assert data["truncated"] is True
+    log = read_log(log_path)
+    assert log.truncated and log.rows["/quad/state"][-1, 0] > 1.0

@@ -1,0 +1,278 @@
+"""docker compose: the committed file against the process table, `--check`, and the
+compose topology (a separate Zenoh router, every tandem process its client) run
+as local processes over loopback."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from sitl import compose
+from sitl.process_table import process_table
+from sitl.sitl_options import SitlOptions
+
+REPO = Path(__file__).resolve().parent.parent
+COMPOSE_YML = REPO / "docker" / "docker-compose.yml"
+ROUTER_JSON5 = REPO / "docker" / "zenoh-router.json5"
+
+
+def _table():
+    out = Path(str(compose.RUNS_DIR / "${TANDEM_RUN:-compose}"))
+    return process_table(compose.compose_options(), out, embedded_router=False)
+
+
+def test_committed_file_is_what_the_generator_writes():
+    text = COMPOSE_YML.read_text()
+    assert compose.parse_yaml(text) == compose.compose_document()
+    assert text == compose.compose_yaml(), "regenerate: python -m sitl.compose --write ..."
+    assert compose.check_file(COMPOSE_YML) is None
+
+
+def test_committed_file_follows_the_process_table():
+    services = compose.parse_yaml(COMPOSE_YML.read_text())["services"]
+    table = _table()
+    assert list(services) == [compose.ROUTER_SERVICE, *(s.name for s in table)]
+    for spec in table:
+        svc = services[spec.name]
+        cmd = svc["command"]
+        assert cmd[0] == spec.name
+        assert len(cmd) >= 1 + len(spec.args)
+        assert "--listen" not in cmd  # a client of the router, not hosting it
+        assert cmd[cmd.index("--zenoh") + 1] == "${TANDEM_ZENOH:-tcp/zenoh-router:7447}"
+        assert cmd[cmd.index("--host") + 1] == "0.0.0.0"
+        assert "${TANDEM_CLOCK:---realtime}" in cmd  # real time by default
+        # depends_on: the router, then the spec's dependencies in order, healthy
+        assert list(svc["depends_on"]) == [compose.ROUTER_SERVICE, *spec.depends_on]
+        assert svc["depends_on"][compose.ROUTER_SERVICE] == {"condition": "service_started"}
+        for dep in spec.depends_on:
+            assert svc["depends_on"][dep] == {"condition": "service_healthy"}
+            assert "healthcheck" in services[dep]
+        assert svc["environment"] == {"TANDEM_READY_FILE": compose.READY_FILE}
+        assert svc["restart"] == "no"
+    assert services["quad-ctrl"]["command"][-2:] == ["--sim-host", "quad-sim"]
+    assert services["ugv-ctrl"]["command"][-2:] == ["--sim-host", "ugv-sim"]
+    rec = services["recorder"]["command"]
+    assert rec[rec.index("--out") + 1] == "/runs/${TANDEM_RUN:-compose}"
+
+
+def _defaults(cmd: list[str], env: dict | None = None) -> list[str]:
+    return [compose.with_defaults(a, env) for a in cmd]
+
+
+def test_commands_with_the_defaults_parse_and_resolve():
+    from sitl.cli import build_parser
+    from sitl.sitl_options import options_from_args
+
+    for name, svc in compose.parse_yaml(COMPOSE_YML.read_text())["services"].items():
+        if name == compose.ROUTER_SERVICE:
+            continue
+        cmd = _defaults(svc["command"])
+        if "--sim-host" in cmd:  # not an option yet (see test below)
+            i = cmd.index("--sim-host")
+            del cmd[i : i + 2]
+        opts = options_from_args(build_parser().parse_args(cmd))
+        assert opts.realtime
+        assert opts.delay_s == opts.resolve().delay_s == 1.0
+        assert opts.endpoint == "tcp/zenoh-router:7447"
+    clock = "${TANDEM_CLOCK:---realtime}"
+    assert _defaults([clock], {"TANDEM_CLOCK": "--no-realtime"}) == ["--no-realtime"]
+
+
+@pytest.mark.xfail(
+    raises=SystemExit, reason="needs `--sim-host NAME` for the controllers (sitl_options)"
+)
+def test_controllers_take_sim_host():
+    from sitl.cli import build_parser
+
+    build_parser().parse_args(["quad-ctrl", "seed-delay-1s", "--sim-host", "quad-sim"])
+
+
+@pytest.mark.xfail(
+    raises=SystemExit, reason="needs `--no-realtime` (BooleanOptionalAction) for TANDEM_CLOCK"
+)
+def test_lockstep_switch_parses():
+    from sitl.cli import build_parser
+
+    a = build_parser().parse_args(["radio", "seed-delay-1s", "--realtime", "--no-realtime"])
+    assert not a.realtime
+
+
+def test_check_names_the_service_and_field(tmp_path):
+    lines = COMPOSE_YML.read_text().splitlines(keepends=True)
+    start = lines.index("  ugv-ctrl:\n")
+    i = next(j for j in range(start, len(lines)) if lines[j].strip() == '- "20.0"')
+    lines[i] = lines[i].replace("20.0", "30.0")  # ugv-ctrl's --peer-timeout
+    edited = tmp_path / "docker-compose.yml"
+    edited.write_text("".join(lines))
+    r = subprocess.run(
+        [sys.executable, "-m", "sitl.compose", "--check", str(edited)],
+        check=False, capture_output=True, text=True, timeout=60, cwd=REPO,
+    )  # fmt: skip
+    assert r.returncode == 1
+    out = r.stdout.strip()
+    assert "\n" not in out
+    assert "service ugv-ctrl: command[" in out and '"30.0", expected "20.0"' in out
+    ok = subprocess.run(
+        [sys.executable, "-m", "sitl.compose", "--check", str(COMPOSE_YML)],
+        check=False, capture_output=True, text=True, timeout=60, cwd=REPO,
+    )  # fmt: skip
+    assert ok.returncode == 0, ok.stdout + ok.stderr
+
+
+def test_first_difference_cases():
+    doc = compose.compose_document()
+    assert compose.first_difference(doc, doc) is None
+    other = json.loads(json.dumps(doc))
+    del other["services"]["recorder"]
+    assert compose.first_difference(doc, other) == "service recorder: missing"
+    other = json.loads(json.dumps(doc))
+    other["services"]["radio"]["environment"] = {}
+    assert compose.first_difference(doc, other).startswith(
+        "service radio: environment.TANDEM_READY_FILE"
+    )
+    other = json.loads(json.dumps(doc))
+    deps = other["services"]["quad-ctrl"]["depends_on"]
+    other["services"]["quad-ctrl"]["depends_on"] = dict(reversed(list(deps.items())))
+    assert compose.first_difference(doc, other).startswith("service quad-ctrl: depends_on")
+
+
+def test_yaml_subset_round_trip_and_errors():
+    doc = {"a": {"b c": [1, "x: y", True, None], "d": "${V:-w}"}, "e": []}
+    assert compose.parse_yaml(compose.compose_yaml(doc)) == doc
+    with pytest.raises(compose.YamlSubsetError, match="line 2"):
+        compose.parse_yaml("a:\n  b: [1, 2\n")
+    with pytest.raises(compose.YamlSubsetError, match="has no value"):
+        compose.parse_yaml("a:\nb: 1\n")
+
+
+# --- the compose topology as local processes -------------------------------------
+
+ROUTER_SCRIPT = r"""
+import json, signal, sys, threading, zenoh
+conf = zenoh.Config.from_file(sys.argv[1])   # docker/zenoh-router.json5
+conf.insert_json5("listen/endpoints", json.dumps([sys.argv[2]]))
+stop = threading.Event()
+for sig in (signal.SIGINT, signal.SIGTERM):
+    signal.signal(sig, lambda *_: stop.set())
+session = zenoh.open(conf)
+print("READY zenoh-router", flush=True)
+stop.wait()
+session.close()
+"""
+
+
+def _free_udp_ports(n: int) -> list[int]:
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
+def _free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _Proc:
+    def __init__(self, name: str, cmd: list[str], log_dir: Path) -> None:
+        self.name = name
+        self.log = log_dir / f"{name}.log"
+        self.ready = threading.Event()
+        with open(self.log, "w") as err:
+            self.proc = subprocess.Popen(
+                cmd, stdout=subprocess.PIPE, stderr=err, text=True, start_new_session=True,
+                env=dict(os.environ, PYTHONUNBUFFERED="1"), cwd=REPO,
+            )  # fmt: skip
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:  # type: ignore[union-attr]
+            if line.startswith("READY"):
+                self.ready.set()
+
+    def wait_ready(self, timeout_s: float) -> None:
+        if not self.ready.wait(timeout_s):
+            raise AssertionError(f"{self.name} not READY: {self.tail()}")
+
+    def tail(self) -> str:
+        return self.log.read_text(errors="replace")[-2000:]
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.proc.pid, signal.SIGINT)
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
+
+
+@pytest.mark.timeout(150)
+@pytest.mark.slow
+def test_compose_topology_over_loopback(tmp_path):
+    """A separate router (docker/zenoh-router.json5 on a free loopback port) and the
+    process table with embedded_router=False, real time, seed-delay-1s for 20 s."""
+    endpoint = f"tcp/127.0.0.1:{_free_tcp_port()}"
+    q, u, g = _free_udp_ports(3)
+    opts = SitlOptions(
+        "seed-delay-1s", duration_s=20.0, endpoint=endpoint, realtime=True,
+        quad_port=q, ugv_port=u, gcs=f"127.0.0.1:{g}",
+    )  # fmt: skip
+    out = tmp_path / "run"
+    table = process_table(opts, out, embedded_router=False)
+    assert all("--listen" not in spec.args for spec in table)
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    procs: dict[str, _Proc] = {}
+    try:
+        router = _Proc(
+            "zenoh-router",
+            [sys.executable, "-c", ROUTER_SCRIPT, str(ROUTER_JSON5), endpoint],
+            logs,
+        )
+        router.wait_ready(30)
+        for spec in table:
+            for dep in spec.depends_on:
+                procs[dep].wait_ready(60)
+            procs[spec.name] = _Proc(spec.name, spec.command(), logs)
+        for p in procs.values():
+            p.wait_ready(60)
+        deadline = time.monotonic() + 90
+        for p in procs.values():  # the run ends by itself: every tandem process exits
+            left = max(1.0, deadline - time.monotonic())
+            try:
+                code = p.proc.wait(timeout=left)
+            except subprocess.TimeoutExpired:
+                raise AssertionError(f"{p.name} still running: {p.tail()}") from None
+            assert code == 0, f"{p.name} exited {code}: {p.tail()}"
+        assert router.proc.poll() is None  # the router outlives the run, as under compose
+    finally:
+        for p in procs.values():
+            p.stop()
+        if "router" in locals():
+            router.stop()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["engine"] == "sitl-realtime"
+    assert summary["end_time_s"] == pytest.approx(20.0, abs=0.01)
+    r = subprocess.run(
+        [sys.executable, "-m", "sitl.cli", "check", str(out / "run.mcap"), "--json"],
+        check=False, capture_output=True, text=True, timeout=60, cwd=REPO,
+    )  # fmt: skip
+    assert r.returncode in (0, 1), r.stderr
+    assert isinstance(json.loads(r.stdout), dict)
