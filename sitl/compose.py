@@ -25,7 +25,7 @@ from the spec), plus `zenoh-router` (the official `eclipse/zenoh` image with
 Environment variables (compose interpolation `${VAR:-default}`):
 
     TANDEM_SCENARIO   scenario name                        (seed-delay-1s)
-    TANDEM_DELAY      τ in s; the default is the default scenario's own τ (1.0)
+    TANDEM_DELAY      τ in s; empty (the default): the scenario's own τ
     TANDEM_CLOCK      --realtime, or --no-realtime for lockstep (--realtime)
     TANDEM_RUN        folder under runs/ for run.mcap and summary.json (compose)
     TANDEM_ZENOH      the router endpoint the processes connect to (tcp/zenoh-router:7447)
@@ -92,7 +92,7 @@ def compose_options() -> SitlOptions:
     """The options of every process under compose (placeholders for compose interpolation)."""
     return SitlOptions(
         scenario=_var("TANDEM_SCENARIO", DEFAULT_SCENARIO),
-        delay_s=load_scenario(DEFAULT_SCENARIO).delay_s,  # replaced by ${TANDEM_DELAY:-τ}
+        delay_s=load_scenario(DEFAULT_SCENARIO).delay_s,  # replaced by ${TANDEM_DELAY:-}
         endpoint=_var("TANDEM_ZENOH", f"tcp/{ROUTER_SERVICE}:{ROUTER_PORT}"),
         realtime=True,  # replaced by ${TANDEM_CLOCK:---realtime}
         host="0.0.0.0",
@@ -105,7 +105,7 @@ def _compose_args(args: tuple[str, ...]) -> list[str]:
     out = list(args)
     if "--delay" in out:
         i = out.index("--delay") + 1
-        out[i] = _var("TANDEM_DELAY", out[i])
+        out[i] = _var("TANDEM_DELAY", "")  # empty: the scenario's own τ
     if "--realtime" in out:
         out[out.index("--realtime")] = _var("TANDEM_CLOCK", "--realtime")
     return out

@@ -100,8 +100,15 @@ def wait_recorder(session: zenoh.Session, timeout_s: float) -> None:
 
 
 def say_ready(name: str) -> None:
-    """Tell the launcher this process is ready (one line on stdout)."""
+    """Tell the launcher this process is ready: one line on stdout, and the file named by
+    TANDEM_READY_FILE if set (docker compose health checks test for it)."""
+    import os
+
     print(f"READY {name}", flush=True)
+    ready_file = os.environ.get("TANDEM_READY_FILE")
+    if ready_file:
+        with open(ready_file, "w") as f:
+            f.write(f"{name}\n")
 
 
 def publish_done(

@@ -23,6 +23,7 @@ __all__ = [
     "add_common_arguments",
     "batch_rows",
     "options_from_args",
+    "sim_address",
 ]
 
 QUAD_SYSID, UGV_SYSID = 1, 2
@@ -49,6 +50,7 @@ class SitlOptions:
     ugv_port: int = UGV_SIM_PORT
     gcs: str = f"127.0.0.1:{GCS_PORT}"
     peer_timeout_s: float = 20.0
+    sim_host: str | None = None  # controllers: where their sim is (default: host)
 
     def resolve(self) -> Scenario:
         """The scenario with the overrides, validated (ScenarioError if bad)."""
@@ -77,23 +79,50 @@ class SitlOptions:
         out += ["--zenoh", self.endpoint, "--host", self.host]
         out += ["--quad-port", str(self.quad_port), "--ugv-port", str(self.ugv_port)]
         out += ["--gcs", self.gcs, "--peer-timeout", repr(self.peer_timeout_s)]
+        if self.sim_host is not None:
+            out += ["--sim-host", self.sim_host]
         if self.realtime:
             out.append("--realtime")
         return out
 
 
+def _optional_float(text: str) -> float | None:
+    """A float, or None for an empty string (docker compose cannot drop an argument)."""
+    if text.strip() == "":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+
+
+def sim_address(opts: SitlOptions, port: int) -> tuple[str, int]:
+    """A controller's sim address, resolved once (sendto would look a name up each time)."""
+    import socket
+
+    host = opts.sim_host or opts.host
+    try:
+        return socket.gethostbyname(host), port
+    except OSError as exc:
+        raise ValueError(f"--sim-host {host}: cannot resolve it ({exc})") from None
+
+
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
     """The arguments every SITL process takes."""
     p.add_argument("scenario", help="built-in scenario name or .toml path")
-    p.add_argument("--delay", type=float, metavar="S", help="override τ (s)")
+    p.add_argument("--delay", type=_optional_float, metavar="S",
+                   help="override τ (s); empty: the scenario's own")  # fmt: skip
     p.add_argument("--duration", type=float, metavar="S", help="override the duration (s)")
     p.add_argument("--seed", type=int, metavar="N", help="override the seed")
     p.add_argument("--zenoh", default=DEFAULT_ENDPOINT, help="Zenoh router endpoint")
-    p.add_argument("--realtime", action="store_true", help="pace to the wall clock")
+    p.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=False,
+                   help="pace to the wall clock (default: lockstep)")  # fmt: skip
     p.add_argument("--host", default="127.0.0.1", help="address the sims bind (loopback)")
     p.add_argument("--quad-port", type=int, default=QUAD_SIM_PORT, help="quad-sim UDP port")
     p.add_argument("--ugv-port", type=int, default=UGV_SIM_PORT, help="ugv-sim UDP port")
     p.add_argument("--gcs", default=f"127.0.0.1:{GCS_PORT}", help="ground station HOST:PORT")
+    p.add_argument("--sim-host", default=None, metavar="HOST",
+                   help="controllers: the host of their sim (default: --host)")  # fmt: skip
     p.add_argument("--peer-timeout", type=float, default=20.0, metavar="S",
                    help="wall seconds a lockstep peer may stay silent")  # fmt: skip
 
@@ -112,6 +141,7 @@ def options_from_args(a: argparse.Namespace) -> SitlOptions:
         ugv_port=a.ugv_port,
         gcs=a.gcs,
         peer_timeout_s=a.peer_timeout,
+        sim_host=a.sim_host,
     )
 
 

@@ -49,6 +49,7 @@ from sitl.sitl_options import (
     UGV_SYSID,
     SitlOptions,
     batch_rows,
+    sim_address,
 )
 from vehicles.controllers import QuadController, UgvController
 from vehicles.landing import LandingPhase
@@ -411,7 +412,8 @@ def ugv_ctrl_main(opts: SitlOptions) -> int:
     sc, session, tx, rx, logs, used = _ctrl_setup(
         opts, "ugv-ctrl", "ugv", "quad", ["/ugv/measured", "/ugv/command", "/mavlink"]
     )
-    link = ControllerLink(UGV_SYSID, (opts.host, opts.ugv_port), peer_timeout_s=opts.peer_timeout_s)
+    link = ControllerLink(UGV_SYSID, sim_address(opts, opts.ugv_port), bind=(opts.host, 0),
+                          peer_timeout_s=opts.peer_timeout_s)  # fmt: skip
     ctrl = UgvController(sc.design.gain, sc.delay_steps, sc.ugv)
     radio = _RadioIn(rx, sc.control_dt_s, opts.peer_timeout_s)
     try:

@@ -82,24 +82,18 @@ def test_commands_with_the_defaults_parse_and_resolve():
             del cmd[i : i + 2]
         opts = options_from_args(build_parser().parse_args(cmd))
         assert opts.realtime
-        assert opts.delay_s == opts.resolve().delay_s == 1.0
+        assert opts.delay_s is None and opts.resolve().delay_s == 1.0
         assert opts.endpoint == "tcp/zenoh-router:7447"
     clock = "${TANDEM_CLOCK:---realtime}"
     assert _defaults([clock], {"TANDEM_CLOCK": "--no-realtime"}) == ["--no-realtime"]
 
 
-@pytest.mark.xfail(
-    raises=SystemExit, reason="needs `--sim-host NAME` for the controllers (sitl_options)"
-)
 def test_controllers_take_sim_host():
     from sitl.cli import build_parser
 
     build_parser().parse_args(["quad-ctrl", "seed-delay-1s", "--sim-host", "quad-sim"])
 
 
-@pytest.mark.xfail(
-    raises=SystemExit, reason="needs `--no-realtime` (BooleanOptionalAction) for TANDEM_CLOCK"
-)
 def test_lockstep_switch_parses():
     from sitl.cli import build_parser
 
