@@ -303,7 +303,7 @@ class _RadioIn:
         """Real time: the newest sample delivered so far with stamp ≤ t − τ."""
         while (item := self.sub.try_recv()) is not None:
             self._take(item[1])
-        limit = round((t_s - tau_s) / self.dtc)
+        limit = math.floor((t_s - tau_s) / self.dtc + 1e-9)  # never a sample stamped later
         due = [s for s in self.rows if s <= limit]
         if due:
             best = max(due)
