@@ -60,7 +60,8 @@ def mavlink_round_trip_us(n: int = 20000) -> float:
     """Median-free mean of one lockstep state → controls round trip with no work (µs)."""
     from comms.simlink import SimLink, StateMsg
 
-    os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    saved = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {sorted(saved)[0]})
     sim = SimLink(1, ("127.0.0.1", 0))
     child = mp.get_context("fork").Process(target=_controller, args=(sim.address[1], n))
     child.start()
@@ -72,6 +73,7 @@ def mavlink_round_trip_us(n: int = 20000) -> float:
     dt = time.perf_counter() - t0
     child.join()
     sim.close()
+    os.sched_setaffinity(0, saved)  # the runs below must not inherit one CPU
     return dt / n * 1e6
 
 
