@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 
 import numpy as np
@@ -32,6 +33,7 @@ from comms.gcs import GcsEndpoint, Telemetry
 from comms.simlink import ControllerLink, SimLink, StateMsg, mavlink
 from sitl.plants import QuadPlant, UgvPlant
 from sitl.proc_common import (
+    DONE_KEY,
     LogStreams,
     Stop,
     ask_yes,
@@ -208,6 +210,10 @@ def ugv_sim_main(opts: SitlOptions) -> int:
     session = open_bus(opts.endpoint)
     batch = batch_rows(sc) * sc.physics_per_control
     logs = LogStreams(session, ["/ugv/state", "/mavlink"], batch)
+    # the quad-sim reads our true pose for the deck contact until its very end: keep the
+    # session open until it is done (a session closed at once can lose its last batch)
+    quad_done = threading.Event()
+    done_sub = session.declare_subscriber(f"{DONE_KEY}/quad-sim", lambda _s: quad_done.set())
     gcs = GcsEndpoint(UGV_SYSID, "rover", remote=opts.gcs_address,
                       bind=(opts.host, 0))  # fmt: skip
     plant = UgvPlant(sc)
@@ -247,11 +253,14 @@ def ugv_sim_main(opts: SitlOptions) -> int:
         logs.flush()
         publish_done(session, "ugv-sim", {"counters": link.counters.as_dict(),
                                           "gcs": dict(gcs.counters)}, [logs])  # fmt: skip
+        if not quad_done.wait(opts.peer_timeout_s):
+            log.warning("ugv-sim: the quad-sim did not finish within %g s", opts.peer_timeout_s)
         return 0
     except KeyboardInterrupt:
         logs.flush()
         return 0
     finally:
+        done_sub.undeclare()
         logs.close()
         link.close()
         gcs.close()
