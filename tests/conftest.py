@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import socket
 
 import numpy as np
 import pytest
@@ -32,3 +33,21 @@ def column(rec, topic: str, name: str) -> np.ndarray:
     from analysis.logschema import TOPICS
 
     return rec.rows[topic][:, TOPICS[topic].columns.index(name)]
+
+
+def free_udp_ports(n: int) -> list[int]:
+    """n UDP ports free on loopback right now (bound, read, released)."""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
+def free_tcp_port() -> int:
+    """A TCP port free on loopback right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

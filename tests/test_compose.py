@@ -8,7 +8,6 @@ import contextlib
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -20,6 +19,8 @@ import pytest
 from sitl import compose
 from sitl.process_table import process_table
 from sitl.sitl_options import SitlOptions
+from tests.conftest import free_tcp_port as _free_tcp_port
+from tests.conftest import free_udp_ports as _free_udp_ports
 
 REPO = Path(__file__).resolve().parent.parent
 COMPOSE_YML = REPO / "docker" / "docker-compose.yml"
@@ -163,22 +164,6 @@ print("READY zenoh-router", flush=True)
 stop.wait()
 session.close()
 """
-
-
-def _free_udp_ports(n: int) -> list[int]:
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
-
-
-def _free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class _Proc:

@@ -16,24 +16,10 @@ import pytest
 from analysis.logread import read_log
 from sitl.engine import run_inprocess
 from sitl.scenario import load_scenario, with_overrides
+from tests.conftest import free_tcp_port as _free_tcp_port
+from tests.conftest import free_udp_ports as _free_udp_ports
 
 pytestmark = [pytest.mark.timeout(600), pytest.mark.slow]
-
-
-def _free_udp_ports(n: int) -> list[int]:
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
-
-
-def _free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _sitl(tmp_path, name: str, *extra: str, gcs_port: int | None = None) -> dict:
