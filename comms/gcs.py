@@ -563,8 +563,21 @@ class GcsEndpoint:
     def _on_command_int(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
         self._ack(msg, mavlink2.MAV_RESULT_UNSUPPORTED, addr)
 
+    def _on_mission_request_list(
+        self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]
+    ) -> None:
+        # no missions: answer that there are none, so ground stations stop asking
+        self._send(
+            self._tx.mission_count_encode(
+                msg.get_srcSystem(), msg.get_srcComponent(), 0,
+                getattr(msg, "mission_type", 0) or 0,
+            ),
+            (addr,),
+        )  # fmt: skip
+
     _HANDLERS = MappingProxyType(
         {
+            "MISSION_REQUEST_LIST": _on_mission_request_list,
             "PARAM_REQUEST_LIST": _on_param_request_list,
             "PARAM_REQUEST_READ": _on_param_request_read,
             "PARAM_SET": _on_param_set,

@@ -501,3 +501,12 @@ def test_closed_endpoint_refuses_to_send():
         ep.update(0.0, TEL)
     with pytest.raises(CommsError, match="closed"):
         ep.poll()
+
+
+def test_mission_request_list_answers_an_empty_mission(raw):
+    """QGroundControl asks for the mission list on connect; we have none: count 0."""
+    with GcsEndpoint(1, "quadrotor", remote=raw.address, params=PARAMS) as ep:
+        sim = Sim(ep)
+        raw.send(raw.frame(raw.mav.mission_request_list_encode(1, 1, 0)), ep.local_address)
+        m = raw.pump(sim, of_type("MISSION_COUNT"))
+        assert m.count == 0 and m.mission_type == 0
