@@ -18,7 +18,6 @@ from __future__ import annotations
 import base64
 import dataclasses
 import html
-import math
 from pathlib import Path
 
 import matplotlib
@@ -30,6 +29,7 @@ import numpy as np
 from analysis.check import CheckResult
 from analysis.logread import RunLog, column
 from analysis.plots import plot_run
+from analysis.textfmt import fmt_value as _fmt
 
 __all__ = ["write_report"]
 
@@ -126,18 +126,6 @@ def _delay_figure(log: RunLog, result: CheckResult, path: Path) -> Path:
     return _save(fig, path)
 
 
-def _fmt(v) -> str:
-    if v is None:
-        return "—"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, complex):
-        return f"{v.real:.6g} {'+' if v.imag >= 0 else '−'} {abs(v.imag):.6g}j"
-    if isinstance(v, float):
-        return "∞" if math.isinf(v) else f"{v:.6g}"
-    return str(v)
-
-
 def _table(result: CheckResult) -> list[tuple[str, str, str]]:
     p, o, r = result.predicted, result.observed, result.radio
     fit = o.fit
@@ -176,8 +164,16 @@ def _table(result: CheckResult) -> list[tuple[str, str, str]]:
             f"{fit.periods:.2f} periods",
         ),
         ("envelope rate (1/s)", "", _fmt(o.envelope_rate_per_s)),
-        ("final / max xy error (m)", "", f"{_fmt(o.final_xy_error_m)} / {_fmt(o.max_xy_error_m)}"),
-        ("landed", "", _fmt(o.landed) + (f" at {o.touchdown_time_s:.3f} s" if o.landed else "")),
+        (
+            "final / max xy error (m)",
+            "",
+            f"{_fmt(o.final_xy_error_m)} / {_fmt(o.max_xy_error_m)}",
+        ),
+        (
+            "landed",
+            "",
+            _fmt(o.landed) + (f" at {o.touchdown_time_s:.3f} s" if o.landed else ""),
+        ),
     ]
     if result.rfde is not None:
         rows.append(

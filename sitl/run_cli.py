@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+from analysis.textfmt import fmt_value
 from sitl.cli import CliError
 from sitl.scenario import ScenarioError, builtin_scenarios, load_scenario, with_overrides
 
@@ -222,16 +223,6 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
     return 0
 
 
-def _fmt(v) -> str:
-    if v is None:
-        return "—"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, float):
-        return f"{v:.6g}"
-    return str(v)
-
-
 def _print_human(s: dict) -> None:
     rows = [
         ("scenario", s["scenario"]),
@@ -242,12 +233,12 @@ def _print_human(s: dict) -> None:
             f"{s['end_time_s']:g} s in {s['wall_s']:.2f} s wall "
             f"({s['real_time_factor']:.1f}x real time)",
         ),
-        ("final xy error", f"{_fmt(s['final_xy_error_m'])} m"),
-        ("max xy error", f"{_fmt(s['max_xy_error_m'])} m"),
-        ("trend", f"{s['trend']} (envelope rate {_fmt(s['error_envelope_rate_per_s'])} /s)"),
+        ("final xy error", f"{fmt_value(s['final_xy_error_m'])} m"),
+        ("max xy error", f"{fmt_value(s['max_xy_error_m'])} m"),
+        ("trend", f"{s['trend']} (envelope rate {fmt_value(s['error_envelope_rate_per_s'])} /s)"),
         (
             "landed",
-            _fmt(s["landed"]) + (f" at {s['touchdown_time_s']:.3f} s" if s["landed"] else ""),
+            fmt_value(s["landed"]) + (f" at {s['touchdown_time_s']:.3f} s" if s["landed"] else ""),
         ),
         ("descents/aborts", f"{s['descents']}/{s['aborts']}"),
         ("log", s["log"]),
