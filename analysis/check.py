@@ -38,7 +38,7 @@ from scipy.optimize import least_squares
 from analysis.envelope import envelope_rate
 from analysis.errors import AnalysisError
 from analysis.logread import RunLog, column
-from analysis.logschema import TOPICS
+from analysis.logschema import EVENT_TOUCHDOWN, TOPICS
 from analysis.margin import delay_margin
 from analysis.rfde_sim import simulate_rfde
 from analysis.roots import rightmost_roots
@@ -448,7 +448,7 @@ def good_fit(fit: DecayFit | None) -> bool:
 def _touchdown(rows: dict[str, np.ndarray]) -> float | None:
     land = rows.get("/landing")
     if land is not None and land.shape[0]:
-        hit = land[column(rows, "/landing", "event") == 3]
+        hit = land[column(rows, "/landing", "event") == EVENT_TOUCHDOWN]
         if hit.shape[0]:
             return float(hit[0, 0])
     qs = rows.get("/quad/state")

@@ -17,11 +17,18 @@ import json
 from dataclasses import dataclass
 
 __all__ = [
+    "EVENT_ABORT",
+    "EVENT_BELOW_DECK",
+    "EVENT_DESCENT",
+    "EVENT_TOUCHDOWN",
     "METADATA_DESIGN",
     "METADATA_ENGINE",
     "METADATA_SCENARIO",
     "NUMBER_DECIMALS",
     "NUMBER_WIDTH",
+    "PHASE_APPROACH",
+    "PHASE_DESCENT",
+    "PHASE_LANDED",
     "TOPICS",
     "Topic",
 ]
@@ -35,6 +42,10 @@ METADATA_ENGINE = "engine"
 # below 1e9, anything else (and NaN, ±inf) is written as null.
 NUMBER_WIDTH = 20
 NUMBER_DECIMALS = 9
+
+# codes written in /landing's `event` and /quad/command's `phase`
+EVENT_DESCENT, EVENT_ABORT, EVENT_TOUCHDOWN, EVENT_BELOW_DECK = 1, 2, 3, 4
+PHASE_APPROACH, PHASE_DESCENT, PHASE_LANDED = 0, 1, 2
 
 
 @dataclass(frozen=True)

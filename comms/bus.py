@@ -89,10 +89,6 @@ class RowPublisher:
         if len(self._rows) >= self.batch * self.ncols:
             self.flush()
 
-    def matched(self) -> bool:
-        """Whether some subscriber matches this key (so nothing published is lost)."""
-        return bool(self._pub.matching_status)
-
     def flush(self) -> None:
         """Publish what is queued."""
         if self._rows:

@@ -20,17 +20,29 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from analysis.logschema import TOPICS
+from analysis.logschema import (
+    EVENT_ABORT,
+    EVENT_BELOW_DECK,
+    EVENT_DESCENT,
+    EVENT_TOUCHDOWN,
+    PHASE_APPROACH,
+    PHASE_DESCENT,
+    PHASE_LANDED,
+    TOPICS,
+)
 from comms.delay_line import DelayLine
 from sitl.plants import QuadPlant, UgvPlant
 from sitl.scenario import Scenario
 from vehicles.controllers import QuadController, UgvController
 from vehicles.landing import LandingPhase
 
-__all__ = ["RunRecord", "run_inprocess"]
+__all__ = ["PHASE_CODE", "RunRecord", "run_inprocess"]
 
-_PHASE_CODE = {LandingPhase.APPROACH: 0, LandingPhase.DESCENT: 1, LandingPhase.LANDED: 2}
-EVENT_DESCENT, EVENT_ABORT, EVENT_TOUCHDOWN, EVENT_BELOW_DECK = 1, 2, 3, 4
+PHASE_CODE = {
+    LandingPhase.APPROACH: PHASE_APPROACH,
+    LandingPhase.DESCENT: PHASE_DESCENT,
+    LandingPhase.LANDED: PHASE_LANDED,
+}
 
 
 @dataclass
@@ -144,7 +156,7 @@ def run_inprocess(
             q2u.push(qsample)
             u2q.push(usample)
             r_qmeas += (t, *qm)
-            r_qcmd += (t, *u, *qdiag[:3], qdiag[6], qdiag[5], _PHASE_CODE[quad.phase])
+            r_qcmd += (t, *u, *qdiag[:3], qdiag[6], qdiag[5], PHASE_CODE[quad.phase])
             r_umeas += (t, *um)
             r_ucmd += (t, vc[0], vc[1], udiag[0], udiag[1])
             r_joint += (t, qdiag[3], qdiag[4], qsample[3], qsample[4], qsample[7], qsample[8])

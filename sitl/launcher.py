@@ -1,9 +1,9 @@
 """`tandem run` for the SITL: start the process table on loopback, supervise, stop.
 
 Each process runs in its own process group with its stdout read by a thread
-(READY and PROGRESS lines) and its stderr kept in DIR/logs/NAME.log. A process is
-started at once; each waits for what it depends on by itself. Progress shows sim time,
-wall time and the real-time factor. At the end, or on Ctrl-C, every process is
+(READY and PROGRESS lines) and its stderr kept in DIR/logs/NAME.log. All are
+started at once; each waits for what it depends on by itself. A progress callback
+gets the quad-sim's sim time. At the end, or on Ctrl-C, every process is
 stopped (SIGINT, then SIGKILL after a grace period) and reaped; a process that
 died is named with its exit status and the last lines of its log.
 """
@@ -112,18 +112,17 @@ def _stop_all(children: list[_Child]) -> None:
             c.proc.wait()
 
 
-def launch(
-    opts: SitlOptions, out_dir: Path, force: bool = False, progress: bool = True,
-    duration_s: float = 0.0,
-) -> float:  # fmt: skip
-    """Run the SITL; return the wall time (s). Raises LaunchError if a process fails."""
+def launch(opts: SitlOptions, out_dir: Path, force: bool = False, progress=None) -> float:
+    """Run the SITL; return the wall time (s). Raises LaunchError if a process fails.
+
+    progress: called as progress(sim_time_s) while the run goes (e.g. a status line).
+    """
     out_dir = Path(out_dir)
     log_dir = out_dir / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
     table = process_table(opts, out_dir, embedded_router=True, force=force)
     children: dict[str, _Child] = {}
     t0 = time.perf_counter()
-    show = progress and sys.stderr.isatty()
     try:
         # All at once: each process waits for what it needs itself (the Zenoh client
         # retries until the router listens, the readiness queries, the controllers'
@@ -144,12 +143,8 @@ def launch(
             if all(c.proc.poll() is not None for c in [*vehicle, children["recorder"]]):
                 marks["recorder_done"] = time.perf_counter() - t0
                 break
-            if show:
-                t = children["quad-sim"].sim_time_s
-                wall = time.perf_counter() - t0
-                sys.stderr.write(f"\r  sim {t:8.1f} / {duration_s:g} s   wall {wall:6.1f} s   "
-                                 f"{t / wall if wall > 0 else 0:6.1f}x real time")  # fmt: skip
-                sys.stderr.flush()
+            if progress is not None:
+                progress(children["quad-sim"].sim_time_s)
             time.sleep(0.05)
         radio = children["radio"]
         with contextlib.suppress(subprocess.TimeoutExpired):
@@ -161,8 +156,6 @@ def launch(
     except KeyboardInterrupt:
         raise
     finally:
-        if show:
-            sys.stderr.write("\n")
         _stop_all(list(children.values()))
 
 

@@ -66,9 +66,6 @@ class LogStreams:
         for p in self.pubs.values():
             p.flush()
 
-    def matched(self) -> bool:
-        return all(p.matched() for p in self.pubs.values())
-
     def close(self) -> None:
         for p in self.pubs.values():
             p.close()

@@ -23,8 +23,15 @@ from pathlib import Path
 
 import numpy as np
 
-from analysis.logschema import METADATA_DESIGN, METADATA_ENGINE, METADATA_SCENARIO, TOPICS
-from sitl.engine import EVENT_TOUCHDOWN, RunRecord
+from analysis.logschema import (
+    EVENT_BELOW_DECK,
+    EVENT_TOUCHDOWN,
+    METADATA_DESIGN,
+    METADATA_ENGINE,
+    METADATA_SCENARIO,
+    TOPICS,
+)
+from sitl.engine import RunRecord
 from sitl.mcap_log import LogWriter
 from sitl.proc_common import DONE_KEY, RECORDER_COMPLETE_KEY, Stop, open_bus, say_ready
 from sitl.sitl_options import RADIO_USED_COLUMNS, SitlOptions
@@ -226,7 +233,7 @@ def _record(sc, engine: str, rows: dict, done: dict, wall_s: float) -> RunRecord
         i = min(np.searchsorted(q[:, 0], t), len(q) - 1)
         j = min(np.searchsorted(u[:, 0], t), len(u) - 1)
         rec.touchdown_offset_m = (float(q[i, 1] - u[j, 1]), float(q[i, 3] - u[j, 2]))
-    rec.below_deck_outside_footprint = bool(len(land) and np.any(land[:, 1] == 4))
+    rec.below_deck_outside_footprint = bool(len(land) and np.any(land[:, 1] == EVENT_BELOW_DECK))
     info = done.get("quad-ctrl", {})
     rec.aborts = int(info.get("aborts", 0))
     rec.descents = int(info.get("descents", 0))

@@ -192,12 +192,15 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
         scenario=args.scenario, delay_s=args.delay, duration_s=args.duration, seed=args.seed,
         realtime=args.realtime, **extra,
     )  # fmt: skip
+    status = _Progress(not args.quiet)
     try:
-        wall = launch(opts, out, force=args.force, progress=not args.quiet,
-                      duration_s=sc.duration_s)  # fmt: skip
+        wall = launch(opts, out, force=args.force,
+                      progress=lambda t: status(t, sc.duration_s))  # fmt: skip
     except LaunchError as exc:
+        status.done()
         print(f"tandem run: {exc}", file=sys.stderr)
         return 1
+    status.done()
     summary_path = out / "summary.json"
     if not summary_path.exists():
         print(f"tandem run: the recorder wrote no {summary_path}", file=sys.stderr)

@@ -26,11 +26,18 @@ import time
 
 import numpy as np
 
-from analysis.logschema import TOPICS
+from analysis.logschema import (
+    EVENT_ABORT,
+    EVENT_BELOW_DECK,
+    EVENT_DESCENT,
+    EVENT_TOUCHDOWN,
+    TOPICS,
+)
 from comms import frames
 from comms.bus import RowPublisher, RowSubscriber
 from comms.gcs import GcsEndpoint, Telemetry
 from comms.simlink import ControllerLink, SimLink, StateMsg, mavlink
+from sitl.engine import PHASE_CODE
 from sitl.plants import QuadPlant, UgvPlant
 from sitl.proc_common import (
     DONE_KEY,
@@ -60,8 +67,6 @@ __all__ = ["quad_ctrl_main", "quad_sim_main", "ugv_ctrl_main", "ugv_sim_main"]
 
 log = logging.getLogger(__name__)
 
-EVENT_DESCENT, EVENT_ABORT, EVENT_TOUCHDOWN, EVENT_BELOW_DECK = 1, 2, 3, 4
-_PHASE_CODE = {LandingPhase.APPROACH: 0, LandingPhase.DESCENT: 1, LandingPhase.LANDED: 2}
 PROCESS_CODE = {"quad-sim": 1, "ugv-sim": 2, "quad-ctrl": 3, "ugv-ctrl": 4}
 _ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
 _IN_AIR = mavlink.MAV_LANDED_STATE_IN_AIR
@@ -385,7 +390,7 @@ def quad_ctrl_main(opts: SitlOptions) -> int:
             link.send_controls(round(t * 1e6), u)
             tx.add((*sample[:10], 1.0 if sample[10] else 0.0))
             logs.add("/quad/measured", (t, *meas))
-            logs.add("/quad/command", (t, *u, *d[:3], d[6], d[5], _PHASE_CODE[ctrl.phase]))
+            logs.add("/quad/command", (t, *u, *d[:3], d[6], d[5], PHASE_CODE[ctrl.phase]))
             logs.add("/joint", (t, d[3], d[4], sample[3], sample[4], sample[7], sample[8]))
             if peer is not None:
                 used.add((t, peer[0], t - peer[0]))
