@@ -25,10 +25,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from analysis.errors import AnalysisError
-from analysis.margin import check_rfde_matrices, delay_margin
-from analysis.roots import rightmost_roots
-from vehicles.design import DesignError, place_design
+from tandem.analysis.errors import AnalysisError
+from tandem.analysis.margin import check_rfde_matrices, delay_margin
+from tandem.analysis.roots import rightmost_roots
+from tandem.vehicles.design import DesignError, place_design
 
 __all__ = [
     "MARGIN_CHART_NAME",

@@ -35,13 +35,13 @@ from enum import Enum
 import numpy as np
 from scipy.optimize import least_squares
 
-from analysis.envelope import envelope_rate
-from analysis.errors import AnalysisError
-from analysis.logread import RunLog, column
-from analysis.logschema import EVENT_TOUCHDOWN, TOPICS
-from analysis.margin import delay_margin
-from analysis.rfde_sim import simulate_rfde
-from analysis.roots import rightmost_roots
+from tandem.analysis.envelope import envelope_rate
+from tandem.analysis.errors import AnalysisError
+from tandem.analysis.logformat.reader import RunLog, column
+from tandem.analysis.logformat.schema import EVENT_TOUCHDOWN, TOPICS
+from tandem.analysis.margin import delay_margin
+from tandem.analysis.rfde_sim import simulate_rfde
+from tandem.analysis.roots import rightmost_roots
 
 __all__ = [
     "CHECK_TOPICS",
@@ -322,7 +322,7 @@ def predict(K: np.ndarray, delay_s: float) -> Predicted:
     root to the next root that decays faster: by then the faster modes have shrunk e^5
     relative to the slowest (zero gap → no transient bound: 0).
     """
-    from vehicles.joint import rfde_matrices
+    from tandem.vehicles.joint import rfde_matrices
 
     A0, A1 = rfde_matrices(K)
     margin = delay_margin(A0, A1, method="exact")
@@ -472,7 +472,7 @@ def observe_error(
     at the last row; the fit window (see the module docstring) starts at the later of
     half the free span (cut where |e| stays below FIT_FLOOR_M) and transient_s.
     Stability comes from the fit's σ when `good_fit`, else from the envelope rate
-    (`analysis.envelope`, windows of one fitted period over the fit window, or over the
+    (`tandem.analysis.envelope`, windows of one fitted period over the fit window, or over the
     whole free span when that holds fewer than 3 windows).
     noisy: the run has noise or wind, so an error that neither grows nor decays (a noise
     floor) counts as stable; without them it is marginal (stable None).
@@ -585,8 +585,8 @@ def compare_rfde(
     is integrated by `simulate_rfde` with steps τ/m ≤ RFDE_MAX_DT_S, linearly interpolated
     to the log's times.
     """
-    from vehicles.joint import joint_states, rfde_matrices
-    from vehicles.quadrotor import QuadParams, hover_thrust
+    from tandem.vehicles.joint import joint_states, rfde_matrices
+    from tandem.vehicles.quadrotor import QuadParams, hover_thrust
 
     try:
         quad = QuadParams(**scenario.get("quad", {}))
@@ -629,7 +629,7 @@ def _cut(rows: dict[str, np.ndarray], t_end_s: float) -> dict[str, np.ndarray]:
 
 def check_run(log: RunLog) -> CheckResult:
     """Check one run log (read with at least CHECK_TOPICS); see the module docstring."""
-    from vehicles.joint import validate_gain
+    from tandem.vehicles.joint import validate_gain
 
     sc = log.scenario
     tau = _scenario_field(sc, "delay_s")

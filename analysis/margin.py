@@ -37,7 +37,7 @@ import numpy as np
 import scipy.linalg
 from scipy.optimize import brentq
 
-from analysis.errors import AnalysisError
+from tandem.analysis.errors import AnalysisError
 
 __all__ = [
     "Crossing",

@@ -1,6 +1,6 @@
 """PNG figures of a run like the paper's figures 1–5 (matplotlib, no screen needed).
 
-Inputs are the per-topic arrays of a run (columns as in `analysis.logschema`).
+Inputs are the per-topic arrays of a run (columns as in `tandem.analysis.logformat.schema`).
 Paper figures: 1 and 4 relative position, 2 and 5 ground tracks, 3 the
 quadrotor's position; figures 1–3 are its τ = 1 s run, 4–5 its τ = 6.2 s run.
 """
@@ -15,7 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from analysis.logschema import TOPICS
+from tandem.analysis.logformat.schema import TOPICS
 
 __all__ = ["plot_run"]
 

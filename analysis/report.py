@@ -6,7 +6,7 @@ Figures (PNG, matplotlib without a screen):
   envelope ±A e^{σ(t − t0)} (σ the rightmost root's real part, A and t0 from the fit
   window's start), and |e| on a log scale with the same envelope: parallel lines mean
   the observed decay rate is the predicted one;
-- relative_position.png, ground_tracks.png, quad_position.png (`analysis.plots`);
+- relative_position.png, ground_tracks.png, quad_position.png (`tandem.analysis.plots`);
 - delay_histogram.png: the realized delay of each radio direction, τ and ± half a
   control step marked.
 
@@ -26,10 +26,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from analysis.check import CheckResult
-from analysis.logread import RunLog, column
-from analysis.plots import plot_run
-from analysis.textfmt import fmt_value as _fmt
+from tandem.analysis.check import CheckResult
+from tandem.analysis.logformat.reader import RunLog, column
+from tandem.analysis.plots import plot_run
+from tandem.analysis.textfmt import fmt_value as _fmt
 
 __all__ = ["write_report"]
 
@@ -190,7 +190,7 @@ def _table(result: CheckResult) -> list[tuple[str, str, str]]:
 def write_report(log: RunLog, result: CheckResult, out_dir: str | Path) -> list[Path]:
     """Write the PNGs and report.html into out_dir (created); return their paths.
 
-    log: read with at least `analysis.check.CHECK_TOPICS`; result: `check_run(log)`.
+    log: read with at least `tandem.analysis.check.CHECK_TOPICS`; result: `check_run(log)`.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

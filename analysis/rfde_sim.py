@@ -30,8 +30,8 @@ from typing import Literal
 
 import numpy as np
 
-from analysis.errors import AnalysisError
-from analysis.margin import check_rfde_matrices
+from tandem.analysis.errors import AnalysisError
+from tandem.analysis.margin import check_rfde_matrices
 
 __all__ = ["History", "simulate_rfde"]
 

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from analysis.errors import AnalysisError
-from analysis.margin import check_rfde_matrices
+from tandem.analysis.errors import AnalysisError
+from tandem.analysis.margin import check_rfde_matrices
 
 __all__ = [
     "DEFAULT_NODES",

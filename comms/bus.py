@@ -11,7 +11,7 @@ its own sim time stamp, so batching changes no timing. Key expressions:
 
     tandem/radio/tx/{quad,ugv}   samples a vehicle sends over the radio
     tandem/radio/rx/{quad,ugv}   samples the radio delivers to a vehicle
-    tandem/log/<topic>           log rows (topic as in analysis.logschema, without '/')
+    tandem/log/<topic>           log rows (topic as in analysis/logformat/schema.py)
     tandem/truth/ugv             the UGV's true pose, for the quadrotor sim's deck contact
     tandem/ctl/<process>         control messages (JSON): ready, done, counters
 """
@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from comms.errors import CommsError
+from tandem.comms.errors import CommsError
 
 __all__ = [
     "DEFAULT_ENDPOINT",

@@ -7,7 +7,7 @@ socket, so the ground station can answer to the datagrams' source address.
 
 Everything here is in the MAVLink frame: NED positions and velocities, FRD
 Euler angles and body rates. Convert from the paper's frame with
-`comms.frames` before building a `Telemetry`.
+`tandem.comms.frames` before building a `Telemetry`.
 
 Time: the sim calls `update(t_s, tel)` at every physics step with the sim
 time; messages are due in **sim time** (HEARTBEAT every `heartbeat_period_s`,
@@ -38,8 +38,8 @@ from typing import Literal
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from comms.errors import CommsError
-from comms.frames import ned_to_global
+from tandem.comms.errors import CommsError
+from tandem.comms.frames import ned_to_global
 
 __all__ = [
     "DEFAULT_HOME",
@@ -97,7 +97,7 @@ _CAPABILITIES = (
 class Telemetry:
     """One sample of a vehicle's state, in MAVLink's frames (NED, FRD body).
 
-    Build it from the paper's frame with `comms.frames` (north = x, east = −y,
+    Build it from the paper's frame with `tandem.comms.frames` (north = x, east = −y,
     down = −z, roll = φ, pitch = −θ, yaw = −ψ).
     """
 

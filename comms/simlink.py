@@ -12,9 +12,9 @@ The PX4 SITL pattern over UDP on loopback, with standard `common.xml` messages:
   simulator's actuators; the sim steps only once that answer is in (lockstep).
 
 Datagrams that do not parse, answers for another step, and messages from another
-system are counted and dropped. Frames are built and checked by `comms.mavframe`
+system are counted and dropped. Frames are built and checked by `tandem.comms.mavframe`
 (standard MAVLink 2 bytes, several times faster than pymavlink's generic parser).
-Frames are converted elsewhere (`comms.frames`); this module moves NED numbers.
+Frames are converted elsewhere (`tandem.comms.frames`); this module moves NED numbers.
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ from dataclasses import dataclass, field
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink
 
-from comms.errors import CommsError
-from comms.mavframe import (
+from tandem.comms.errors import CommsError
+from tandem.comms.mavframe import (
     MSG_ATTITUDE,
     MSG_EXTENDED_SYS_STATE,
     MSG_HEARTBEAT,

@@ -1,4 +1,4 @@
-# Generated from sitl/process_table.py by `python -m sitl.compose --write docker/docker-compose.yml`: do not edit.
+# Generated from sitl/process_table.py by `python -m tandem.sitl.deploy.compose --write docker/docker-compose.yml`: do not edit.
 # Run from the repository root: see README.md, "docker compose".
 services:
   zenoh-router:

@@ -30,13 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
-from vehicles.controllers import AltitudeGains, EstimatorParams, YawGains
-from vehicles.design import DesignError, GainDesign, from_gains, lqr_design, place_design
-from vehicles.landing import DeckParams, LandingParams
-from vehicles.quadrotor import QuadParams
-from vehicles.sensors import NoiseParams
-from vehicles.ugv import UgvParams
-from vehicles.wind import DrydenParams
+from tandem.vehicles.controllers import AltitudeGains, EstimatorParams, YawGains
+from tandem.vehicles.design import DesignError, GainDesign, from_gains, lqr_design, place_design
+from tandem.vehicles.landing import DeckParams, LandingParams
+from tandem.vehicles.quadrotor import QuadParams
+from tandem.vehicles.sensors import NoiseParams
+from tandem.vehicles.ugv import UgvParams
+from tandem.vehicles.wind import DrydenParams
 
 __all__ = [
     "Scenario",
@@ -164,7 +164,7 @@ _ENV_KEYS = ("noise", "wind", "drag")
 
 def builtin_scenarios() -> dict[str, Path]:
     """Name → path of each scenario shipped with the package."""
-    folder = resources.files("sitl") / "scenarios"
+    folder = resources.files("tandem.sitl") / "scenarios"
     return {
         Path(str(p)).stem: Path(str(p))
         for p in sorted(folder.iterdir(), key=lambda p: p.name)

@@ -9,8 +9,8 @@ import socket
 import numpy as np
 import pytest
 
-from sitl.engine import run_inprocess
-from sitl.scenario import load_scenario
+from tandem.sitl.scenario import load_scenario
+from tandem.sitl.sim.engine import run_inprocess
 
 
 @functools.cache
@@ -30,7 +30,7 @@ def run_of():
 
 def column(rec, topic: str, name: str) -> np.ndarray:
     """One column of a run's topic."""
-    from analysis.logschema import TOPICS
+    from tandem.analysis.logformat.schema import TOPICS
 
     return rec.rows[topic][:, TOPICS[topic].columns.index(name)]
 

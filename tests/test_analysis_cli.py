@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sitl.cli import main
-from vehicles.design import lqr_design
+from tandem.sitl.cli.main import main
+from tandem.vehicles.design import lqr_design
 
 TAU_BAR = 2.0 * math.pi / (3.0 * math.sqrt(3.0))
 REPO = Path(__file__).resolve().parents[1]
@@ -106,8 +106,8 @@ def test_margin_from_gains_file(tmp_path, capsys):
 
 
 def test_scenario_design(capsys):
-    pytest.importorskip("sitl.scenario")
-    from sitl.scenario import builtin_scenarios
+    pytest.importorskip("tandem.sitl.scenario")
+    from tandem.sitl.scenario import builtin_scenarios
 
     name = next(iter(builtin_scenarios()))
     d = run_json(capsys, "margin", "--scenario", name)
@@ -170,7 +170,7 @@ def run_or_exit(capsys, *argv: str) -> tuple[int, str, str]:
 
 
 def test_module_entry_point_errors_are_one_line(tmp_path):
-    # `python -m sitl.cli` runs cli.py as __main__; errors must still be one line, exit 2.
+    # `python -m tandem.sitl.cli` runs cli.py as __main__; errors must still be one line, exit 2.
     bad = write(tmp_path, "k.json", {"K": [[1, 2, 3, 4]]})
     for argv in (
         ["margin", "--gains", bad],
@@ -178,7 +178,7 @@ def test_module_entry_point_errors_are_one_line(tmp_path):
         ["roots", "--tau", "1", "--a0", bad],
     ):
         p = subprocess.run(
-            [sys.executable, "-m", "sitl.cli", *argv],
+            [sys.executable, "-m", "tandem.sitl.cli", *argv],
             cwd=REPO,
             capture_output=True,
             text=True,
@@ -190,7 +190,18 @@ def test_module_entry_point_errors_are_one_line(tmp_path):
 
 def test_module_entry_point_margin_json():
     p = subprocess.run(
-        [sys.executable, "-m", "sitl.cli", "margin", "--poles", "-1", "-2", "-3", "-4", "--json"],
+        [
+            sys.executable,
+            "-m",
+            "tandem.sitl.cli",
+            "margin",
+            "--poles",
+            "-1",
+            "-2",
+            "-3",
+            "-4",
+            "--json",
+        ],
         cwd=REPO,
         capture_output=True,
         text=True,

@@ -1,4 +1,4 @@
-"""analysis.check: verdicts on ideal runs around the delay margin, forged and broken logs."""
+"""tandem.analysis.check: verdicts on ideal runs around the delay margin, forged and broken logs."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import multiprocessing
 import numpy as np
 import pytest
 
-from analysis.check import (
+from tandem.analysis.check import (
     RATE_REL_TOL,
     Finding,
     check_run,
@@ -18,8 +18,8 @@ from analysis.check import (
     predict,
     rate_tolerance,
 )
-from analysis.logread import RunLog, read_log
-from sitl.scenario import load_scenario, with_overrides
+from tandem.analysis.logformat.reader import RunLog, read_log
+from tandem.sitl.scenario import load_scenario, with_overrides
 from tests.conftest import cached_run
 from tests.test_logread import forged_rows, ideal_log, truncated_log
 
@@ -46,7 +46,7 @@ def run_log(rec, scenario=None, design=None, rows=None) -> RunLog:
 
 def _no_landing_case(factor: float):
     """Worker: the ideal scenario at factor × margin, landing disabled, checked."""
-    from sitl.engine import run_inprocess
+    from tandem.sitl.sim.engine import run_inprocess
 
     tau = round(factor * MARGIN_S, 3)  # whole ms: whole control steps
     sc = with_overrides(load_scenario("ideal-delay-1s"), delay_s=tau, duration_s=DURATION_S)
@@ -115,7 +115,7 @@ def test_dropped_samples_are_inconsistent(run_of):
 
 def test_wrong_design_in_metadata_is_inconsistent(run_of):
     """A log whose design claims poles {−1..−4} (margin 0.52 s < τ = 1 s): unstable predicted."""
-    from vehicles.design import place_design
+    from tandem.vehicles.design import place_design
 
     rec = run_of("ideal-delay-1s")
     r = check_run(run_log(rec, design=place_design([-1, -2, -3, -4]).to_dict()))

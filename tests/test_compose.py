@@ -16,9 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from sitl import compose
-from sitl.process_table import process_table
-from sitl.sitl_options import SitlOptions
+from tandem.sitl.deploy import compose
+from tandem.sitl.deploy.process_table import process_table
+from tandem.sitl.procs.options import SitlOptions
 from tests.conftest import free_tcp_port as _free_tcp_port
 from tests.conftest import free_udp_ports as _free_udp_ports
 
@@ -35,7 +35,9 @@ def _table():
 def test_committed_file_is_what_the_generator_writes():
     text = COMPOSE_YML.read_text()
     assert compose.parse_yaml(text) == compose.compose_document()
-    assert text == compose.compose_yaml(), "regenerate: python -m sitl.compose --write ..."
+    assert text == compose.compose_yaml(), (
+        "regenerate: python -m tandem.sitl.deploy.compose --write ..."
+    )
     assert compose.check_file(COMPOSE_YML) is None
 
 
@@ -71,8 +73,8 @@ def _defaults(cmd: list[str], env: dict | None = None) -> list[str]:
 
 
 def test_commands_with_the_defaults_parse_and_resolve():
-    from sitl.cli import build_parser
-    from sitl.sitl_options import options_from_args
+    from tandem.sitl.cli.main import build_parser
+    from tandem.sitl.procs.options import options_from_args
 
     for name, svc in compose.parse_yaml(COMPOSE_YML.read_text())["services"].items():
         if name == compose.ROUTER_SERVICE:
@@ -90,13 +92,13 @@ def test_commands_with_the_defaults_parse_and_resolve():
 
 
 def test_controllers_take_sim_host():
-    from sitl.cli import build_parser
+    from tandem.sitl.cli.main import build_parser
 
     build_parser().parse_args(["quad-ctrl", "seed-delay-1s", "--sim-host", "quad-sim"])
 
 
 def test_lockstep_switch_parses():
-    from sitl.cli import build_parser
+    from tandem.sitl.cli.main import build_parser
 
     a = build_parser().parse_args(["radio", "seed-delay-1s", "--realtime", "--no-realtime"])
     assert not a.realtime
@@ -110,7 +112,7 @@ def test_check_names_the_service_and_field(tmp_path):
     edited = tmp_path / "docker-compose.yml"
     edited.write_text("".join(lines))
     r = subprocess.run(
-        [sys.executable, "-m", "sitl.compose", "--check", str(edited)],
+        [sys.executable, "-m", "tandem.sitl.deploy.compose", "--check", str(edited)],
         check=False, capture_output=True, text=True, timeout=60, cwd=REPO,
     )  # fmt: skip
     assert r.returncode == 1
@@ -118,7 +120,7 @@ def test_check_names_the_service_and_field(tmp_path):
     assert "\n" not in out
     assert "service ugv-ctrl: command[" in out and '"30.0", expected "20.0"' in out
     ok = subprocess.run(
-        [sys.executable, "-m", "sitl.compose", "--check", str(COMPOSE_YML)],
+        [sys.executable, "-m", "tandem.sitl.deploy.compose", "--check", str(COMPOSE_YML)],
         check=False, capture_output=True, text=True, timeout=60, cwd=REPO,
     )  # fmt: skip
     assert ok.returncode == 0, ok.stdout + ok.stderr
@@ -250,7 +252,7 @@ def test_compose_topology_over_loopback(tmp_path):
     assert summary["engine"] == "sitl-realtime"
     assert summary["end_time_s"] == pytest.approx(20.0, abs=0.01)
     r = subprocess.run(
-        [sys.executable, "-m", "sitl.cli", "check", str(out / "run.mcap"), "--json"],
+        [sys.executable, "-m", "tandem.sitl.cli", "check", str(out / "run.mcap"), "--json"],
         check=False, capture_output=True, text=True, timeout=60, cwd=REPO,
     )  # fmt: skip
     assert r.returncode in (0, 1), r.stderr

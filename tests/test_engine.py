@@ -7,13 +7,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from analysis.rfde_sim import simulate_rfde
-from analysis.roots import rightmost_roots
-from sitl.engine import run_inprocess
-from sitl.scenario import load_scenario
+from tandem.analysis.rfde_sim import simulate_rfde
+from tandem.analysis.roots import rightmost_roots
+from tandem.sitl.scenario import load_scenario
+from tandem.sitl.sim.engine import run_inprocess
+from tandem.vehicles.joint import joint_states
+from tandem.vehicles.quadrotor import hover_thrust
 from tests.conftest import column
-from vehicles.joint import joint_states
-from vehicles.quadrotor import hover_thrust
 
 
 def _rfde_prediction(sc, duration_s: float):
@@ -107,7 +107,7 @@ def test_delay_6_2s_decays_slowly_as_the_rightmost_root_says(run_of):
     rec = run_of("ideal-delay-6.2s")
     sc = rec.scenario
     assert rec.touchdown_time_s is None or rec.touchdown_time_s > 300.0
-    from sitl.summary import summarize
+    from tandem.sitl.sim.summary import summarize
 
     s = summarize(rec, None)
     assert s["trend"] in ("converging", "landed"), s["trend"]
@@ -123,7 +123,7 @@ def test_delay_above_the_margin_is_reported_as_diverging():
     sc = load_scenario("ideal-delay-6.2s")
     sc = dataclasses.replace(sc, delay_s=7.2, duration_s=600.0)
     rec = run_inprocess(sc)
-    from sitl.summary import summarize
+    from tandem.sitl.sim.summary import summarize
 
     s = summarize(rec, None)
     assert s["trend"] in ("diverging", "diverged"), s

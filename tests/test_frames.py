@@ -1,4 +1,4 @@
-"""comms.frames: paper frame (z up, FLU body) ↔ MAVLink NED/FRD, and NED ↔ geodetic."""
+"""tandem.comms.frames: paper frame (z up, FLU body) ↔ MAVLink NED/FRD, and NED ↔ geodetic."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from comms import frames
-from comms.frames import (
+from tandem.comms import frames
+from tandem.comms.frames import (
     EARTH_RADIUS_M,
     global_to_ned,
     ned_to_global,

@@ -1,4 +1,4 @@
-"""comms.gcs: a GcsEndpoint as a ground station sees it, over real UDP on 127.0.0.1.
+"""tandem.comms.gcs: a GcsEndpoint as a ground station sees it, over real UDP on 127.0.0.1.
 
 No mocks: a pymavlink `udpin` client (what MAVProxy/QGroundControl do) or a raw
 UDP socket with a MAVLink 2 parser on the other side. Every wait is a poll
@@ -24,7 +24,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before mavutil is imported (it would 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
-from comms.gcs import CommsError, GcsEndpoint, Telemetry
+from tandem.comms.gcs import CommsError, GcsEndpoint, Telemetry
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -211,7 +211,7 @@ def test_attitude_values_and_sim_time_stamp(client, quad):
 
 
 def test_global_position_int_values(client, quad):
-    from comms.frames import ned_to_global
+    from tandem.comms.frames import ned_to_global
 
     m = pump_client(Sim(quad), client, of_type("GLOBAL_POSITION_INT"))
     lat, lon, _ = ned_to_global(TEL.north_m, TEL.east_m, TEL.down_m, *quad.home)

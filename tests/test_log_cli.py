@@ -9,9 +9,9 @@ import sys
 
 import pytest
 
-from analysis.logschema import TOPICS
-from sitl.cli import main
-from sitl.log_cli import empirical_limit, parse_delays
+from tandem.analysis.logformat.schema import TOPICS
+from tandem.sitl.cli.log import empirical_limit, parse_delays
+from tandem.sitl.cli.main import main
 from tests.test_logread import forged_log, ideal_log, truncated_log
 
 
@@ -78,7 +78,7 @@ def test_bad_input_has_no_traceback_in_a_real_process(tmp_path):
     path = tmp_path / "bad.mcap"
     path.write_bytes(b"not mcap")
     p = subprocess.run(
-        [sys.executable, "-m", "sitl.cli", "check", str(path)],
+        [sys.executable, "-m", "tandem.sitl.cli", "check", str(path)],
         check=False,
         capture_output=True,
         text=True,

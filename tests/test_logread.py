@@ -1,4 +1,4 @@
-"""analysis.logread: the fast reader against the writer, other writers, and broken files.
+"""tandem.analysis.logformat.reader: the fast reader against writers and broken files.
 
 The helpers here (`write_rows`, `ideal_log`, `forged_log`) write logs once per test
 session and are shared by tests/test_check.py and tests/test_log_cli.py.
@@ -16,10 +16,15 @@ import numpy as np
 import pytest
 from mcap.writer import Writer
 
-from analysis.errors import AnalysisError
-from analysis.logread import parse_fixed_width, read_log
-from analysis.logschema import METADATA_DESIGN, METADATA_ENGINE, METADATA_SCENARIO, TOPICS
-from sitl.mcap_log import LogWriter, _message_payloads
+from tandem.analysis.errors import AnalysisError
+from tandem.analysis.logformat.reader import parse_fixed_width, read_log
+from tandem.analysis.logformat.schema import (
+    METADATA_DESIGN,
+    METADATA_ENGINE,
+    METADATA_SCENARIO,
+    TOPICS,
+)
+from tandem.analysis.logformat.writer import LogWriter, _message_payloads
 from tests.conftest import cached_run
 
 _TMP = tempfile.TemporaryDirectory(prefix="tandem-test-logs-")

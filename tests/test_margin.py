@@ -9,10 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from analysis.errors import AnalysisError
-from analysis.margin import delay_margin
-from analysis.roots import rightmost_roots
-from vehicles.design import lqr_design, place_design
+from tandem.analysis.errors import AnalysisError
+from tandem.analysis.margin import delay_margin
+from tandem.analysis.roots import rightmost_roots
+from tandem.vehicles.design import lqr_design, place_design
 
 METHODS = ("exact", "sweep")
 TAU_BAR = 2.0 * math.pi / (3.0 * math.sqrt(3.0))  # x' = −x − 2x(t − τ)

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink
 
-from comms.mavframe import (
+from tandem.comms.mavframe import (
     MSG_ATTITUDE,
     MSG_HIL_ACTUATOR_CONTROLS,
     MSG_LOCAL_POSITION_NED,

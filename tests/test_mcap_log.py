@@ -23,14 +23,14 @@ from mcap.reader import make_reader
 from mcap.records import Footer, Message
 from mcap.stream_reader import StreamReader
 
-from analysis.logschema import (
+from tandem.analysis.logformat.schema import (
     METADATA_DESIGN,
     METADATA_ENGINE,
     METADATA_SCENARIO,
     NUMBER_WIDTH,
     TOPICS,
 )
-from sitl.mcap_log import (
+from tandem.analysis.logformat.writer import (
     CHUNK_BYTES,
     LogWriter,
     _message_payloads,
@@ -38,7 +38,7 @@ from sitl.mcap_log import (
     format_numbers,
     write_log,
 )
-from sitl.scenario import load_scenario
+from tandem.sitl.scenario import load_scenario
 
 PROPS = settings(max_examples=300, deadline=None, derandomize=True)
 JSON_NUMBER = re.compile(r"^ *-?(0|[1-9][0-9]{0,8})\.[0-9]{9}$")

@@ -7,8 +7,8 @@ import queue
 import numpy as np
 import pytest
 
-from comms.radio import DELIVERED, DROPPED, LATE, Impairments, RadioBuffer
-from sitl.vehicle_procs import _RadioIn
+from tandem.comms.radio import DELIVERED, DROPPED, LATE, Impairments, RadioBuffer
+from tandem.sitl.procs.vehicles import _RadioIn
 
 
 class _Batches:

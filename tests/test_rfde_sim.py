@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from analysis import rfde_sim
-from analysis.errors import AnalysisError
-from analysis.margin import delay_margin
-from analysis.rfde_sim import simulate_rfde
-from analysis.roots import rightmost_roots
-from vehicles.design import lqr_design, place_design
+from tandem.analysis import rfde_sim
+from tandem.analysis.errors import AnalysisError
+from tandem.analysis.margin import delay_margin
+from tandem.analysis.rfde_sim import simulate_rfde
+from tandem.analysis.roots import rightmost_roots
+from tandem.vehicles.design import lqr_design, place_design
 
 TAU_BAR = 2.0 * math.pi / (3.0 * math.sqrt(3.0))
 

@@ -10,10 +10,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.special import lambertw
 
-from analysis.errors import AnalysisError
-from analysis.margin import delay_margin
-from analysis.roots import chebyshev_differentiation, rightmost_roots
-from vehicles.design import lqr_design, place_design
+from tandem.analysis.errors import AnalysisError
+from tandem.analysis.margin import delay_margin
+from tandem.analysis.roots import chebyshev_differentiation, rightmost_roots
+from tandem.vehicles.design import lqr_design, place_design
 
 TAU_BAR = 2.0 * math.pi / (3.0 * math.sqrt(3.0))
 

@@ -14,15 +14,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sitl.scenario import (
+from tandem.sitl.scenario import (
     Scenario,
     ScenarioError,
     builtin_scenarios,
     load_scenario,
     with_overrides,
 )
-from vehicles.design import lqr_design
-from vehicles.joint import JOINT_A, JOINT_B
+from tandem.vehicles.design import lqr_design
+from tandem.vehicles.joint import JOINT_A, JOINT_B
 
 REPO = Path(__file__).resolve().parents[1]
 BUILTIN = ("ideal-delay-1s", "ideal-delay-6.2s", "seed-delay-1s", "seed-delay-6.2s")
@@ -297,12 +297,12 @@ CLI_BAD = {
 
 @pytest.fixture(scope="module")
 def cli_results(tmp_path_factory):
-    """Run `python -m sitl.cli run BAD.toml` for every CLI_BAD case, in parallel."""
+    """Run `python -m tandem.sitl.cli run BAD.toml` for every CLI_BAD case, in parallel."""
     root = tmp_path_factory.mktemp("cli")
     procs = {}
     for i, (case, (text, _)) in enumerate(CLI_BAD.items()):
         bad = _write(root, text, f"bad{i}.toml")
-        cmd = [sys.executable, "-m", "sitl.cli", "run", str(bad), "--inprocess", "--quiet"]
+        cmd = [sys.executable, "-m", "tandem.sitl.cli", "run", str(bad), "--inprocess", "--quiet"]
         cmd += ["--out", str(root / f"o{i}")]
         procs[case] = (
             subprocess.Popen(

@@ -13,9 +13,9 @@ import time
 import numpy as np
 import pytest
 
-from analysis.logread import read_log
-from sitl.engine import run_inprocess
-from sitl.scenario import load_scenario, with_overrides
+from tandem.analysis.logformat.reader import read_log
+from tandem.sitl.scenario import load_scenario, with_overrides
+from tandem.sitl.sim.engine import run_inprocess
 from tests.conftest import free_tcp_port as _free_tcp_port
 from tests.conftest import free_udp_ports as _free_udp_ports
 
@@ -27,7 +27,7 @@ def _sitl(tmp_path, name: str, *extra: str, gcs_port: int | None = None) -> dict
     q, u = _free_udp_ports(2)
     gcs = gcs_port or _free_udp_ports(1)[0]
     cmd = [
-        sys.executable, "-m", "sitl.cli", "run", name, "--out", str(tmp_path), "--quiet",
+        sys.executable, "-m", "tandem.sitl.cli", "run", name, "--out", str(tmp_path), "--quiet",
         "--json", "--zenoh", f"tcp/127.0.0.1:{_free_tcp_port()}", "--ports", f"{q},{u}",
         "--gcs", f"127.0.0.1:{gcs}", *extra,
     ]  # fmt: skip
@@ -128,7 +128,7 @@ def test_a_port_in_use_is_named(tmp_path):
     u = _free_udp_ports(1)[0]
     try:
         proc = subprocess.run(
-            [sys.executable, "-m", "sitl.cli", "run", "ideal-delay-1s", "--duration", "2",
+            [sys.executable, "-m", "tandem.sitl.cli", "run", "ideal-delay-1s", "--duration", "2",
              "--out", str(tmp_path), "--quiet", "--ports", f"{port},{u}",
              "--zenoh", f"tcp/127.0.0.1:{_free_tcp_port()}"],
             check=False, capture_output=True, text=True, timeout=120,
@@ -155,7 +155,7 @@ def test_real_time_holds_the_clock_and_the_delay(tmp_path):
 
 def test_garbage_on_the_vehicle_ports_is_counted_and_changes_nothing(tmp_path):
     """Random bytes, truncated frames and another system's frames at both sims' ports."""
-    from comms.mavframe import MSG_HIL_ACTUATOR_CONTROLS, Framer
+    from tandem.comms.mavframe import MSG_HIL_ACTUATOR_CONTROLS, Framer
 
     q, u = _free_udp_ports(2)
     stop = threading.Event()
@@ -178,7 +178,7 @@ def test_garbage_on_the_vehicle_ports_is_counted_and_changes_nothing(tmp_path):
     th = threading.Thread(target=blast, daemon=True)
     th.start()
     try:
-        cmd = [sys.executable, "-m", "sitl.cli", "run", "ideal-delay-1s", "--duration", "5",
+        cmd = [sys.executable, "-m", "tandem.sitl.cli", "run", "ideal-delay-1s", "--duration", "5",
                "--out", str(tmp_path / "noisy"), "--quiet", "--json", "--ports", f"{q},{u}",
                "--zenoh", f"tcp/127.0.0.1:{_free_tcp_port()}"]  # fmt: skip
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=200, check=False)
@@ -195,7 +195,7 @@ def test_garbage_on_the_vehicle_ports_is_counted_and_changes_nothing(tmp_path):
 
 def test_a_killed_recorder_leaves_a_readable_log(tmp_path):
     q, u = _free_udp_ports(2)
-    cmd = [sys.executable, "-m", "sitl.cli", "run", "seed-delay-1s", "--duration", "60",
+    cmd = [sys.executable, "-m", "tandem.sitl.cli", "run", "seed-delay-1s", "--duration", "60",
            "--out", str(tmp_path), "--quiet", "--ports", f"{q},{u}",
            "--zenoh", f"tcp/127.0.0.1:{_free_tcp_port()}"]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -207,7 +207,7 @@ def test_a_killed_recorder_leaves_a_readable_log(tmp_path):
             not log_path.exists() or log_path.stat().st_size < 2_000_000
         ):
             time.sleep(0.2)
-        pattern = f"sitl.cli recorder seed-delay-1s.*{q}"
+        pattern = f"tandem.sitl.cli.main recorder seed-delay-1s.*{q}"
         found = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True,
                                check=False)  # fmt: skip
         out = found.stdout.split()
@@ -220,7 +220,7 @@ def test_a_killed_recorder_leaves_a_readable_log(tmp_path):
             proc.wait()
     assert proc.returncode == 1
     assert "recorder" in err
-    info = subprocess.run([sys.executable, "-m", "sitl.cli", "log", "info", str(log_path),
+    info = subprocess.run([sys.executable, "-m", "tandem.sitl.cli", "log", "info", str(log_path),
                            "--json"], capture_output=True, text=True, check=False)  # fmt: skip
     assert info.returncode == 0, info.stderr
     data = json.loads(info.stdout)

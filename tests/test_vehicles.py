@@ -16,33 +16,33 @@ import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from comms.delay_line import DelayLine
-from vehicles.controllers import QuadController, UgvController
-from vehicles.design import (
+from tandem.comms.delay_line import DelayLine
+from tandem.vehicles.controllers import QuadController, UgvController
+from tandem.vehicles.design import (
     DesignError,
     design_from_dict,
     from_gains,
     lqr_design,
     place_design,
 )
-from vehicles.joint import JOINT_A, JOINT_B, rfde_matrices, split_gain, validate_gain
-from vehicles.landing import (
+from tandem.vehicles.joint import JOINT_A, JOINT_B, rfde_matrices, split_gain, validate_gain
+from tandem.vehicles.landing import (
     DeckParams,
     LandingParams,
     LandingPhase,
     LandingSupervisor,
     inside_footprint,
 )
-from vehicles.quad_linearization import decoupling, linearizing_input, output_derivatives
-from vehicles.quadrotor import QuadParams, hover_thrust, quad_derivative, quad_euler_step
-from vehicles.reference_filter import (
+from tandem.vehicles.quad_linearization import decoupling, linearizing_input, output_derivatives
+from tandem.vehicles.quadrotor import QuadParams, hover_thrust, quad_derivative, quad_euler_step
+from tandem.vehicles.reference_filter import (
     filter_coefficients,
     filter_euler_step,
     filter_rest_state,
 )
-from vehicles.sensors import NoiseParams, measure_quad, measure_ugv, quad_sigmas, ugv_sigmas
-from vehicles.ugv import UgvParams, ugv_euler_step, ugv_linearizing_input
-from vehicles.wind import (
+from tandem.vehicles.sensors import NoiseParams, measure_quad, measure_ugv, quad_sigmas, ugv_sigmas
+from tandem.vehicles.ugv import UgvParams, ugv_euler_step, ugv_linearizing_input
+from tandem.vehicles.wind import (
     DrydenParams,
     DrydenState,
     drag_accel,

@@ -9,7 +9,7 @@ Initial function (what each controller applies for t < τ, before the peer's
 first sample is due): every delayed term is zero. The UGV stands still
 (v̄ = 0); the quadrotor applies only its own undelayed terms (−k22 ẏ1 − k23 ÿ1
 − k24 y1⁽³⁾) and the e1 term is zero. In RFDE terms the history is
-ξ(θ) = 0 for θ ∈ [−τ, 0) with ξ(0) the initial state; `analysis.rfde_sim`
+ξ(θ) = 0 for θ ∈ [−τ, 0) with ξ(0) the initial state; `tandem.analysis.rfde_sim`
 integrates the delay equation with the same initial function.
 
 Radio samples (plain tuples, sim time first):
@@ -18,7 +18,7 @@ Radio samples (plain tuples, sim time first):
 - UGV → quadrotor, `UGV_SAMPLE_FIELDS`: t, X, Y, θ, v̄x, v̄y
 
 The quadrotor forms ẍ, x⁽³⁾ (and y's) from its attitude estimate, its measured
-rates and its exact dynamic-extension states (see `vehicles.quad_linearization`).
+rates and its exact dynamic-extension states (see `tandem.vehicles.quad_linearization`).
 The attitude estimate is a complementary filter, as autopilots use: the measured
 rates integrated, pulled towards the measured angles with crossover L
 (φ̂' = φ̇_m + L (φ_m − φ̂)); with noise-free measurements it equals the true
@@ -36,12 +36,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vehicles.joint import validate_gain
-from vehicles.landing import DeckParams, LandingParams, LandingPhase, LandingSupervisor
-from vehicles.quad_linearization import linearizing_input, output_derivatives
-from vehicles.quadrotor import QuadParams
-from vehicles.reference_filter import filter_coefficients, filter_euler_step, filter_rest_state
-from vehicles.ugv import UgvParams, ugv_linearizing_input
+from tandem.vehicles.joint import validate_gain
+from tandem.vehicles.landing import DeckParams, LandingParams, LandingPhase, LandingSupervisor
+from tandem.vehicles.quad_linearization import linearizing_input, output_derivatives
+from tandem.vehicles.quadrotor import QuadParams
+from tandem.vehicles.reference_filter import (
+    filter_coefficients,
+    filter_euler_step,
+    filter_rest_state,
+)
+from tandem.vehicles.ugv import UgvParams, ugv_linearizing_input
 
 __all__ = [
     "QUAD_SAMPLE_FIELDS",

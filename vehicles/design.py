@@ -11,7 +11,7 @@ from typing import Literal
 
 import numpy as np
 
-from vehicles.joint import JOINT_A, JOINT_B, rfde_matrices, validate_gain
+from tandem.vehicles.joint import JOINT_A, JOINT_B, rfde_matrices, validate_gain
 
 __all__ = [
     "DEFAULT_LQR_Q_DIAG",
@@ -55,7 +55,7 @@ class GainDesign:
         return np.array(self.K, dtype=float)
 
     def rfde(self) -> tuple[np.ndarray, np.ndarray]:
-        """A0, A1 of the delayed closed loop (see `vehicles.joint.rfde_matrices`)."""
+        """A0, A1 of the delayed closed loop (see `tandem.vehicles.joint.rfde_matrices`)."""
         return rfde_matrices(self.gain)
 
     def to_dict(self) -> dict:

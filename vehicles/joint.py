@@ -21,7 +21,7 @@ so the closed loop is the RFDE (11) ξ̇ = A0 ξ(t) + A1 ξ(t − τ) with
 
 `rfde_matrices` is the one function that builds A0 and A1; the analysis package
 calls it. The two halves of (13), as each onboard computer evaluates them from the
-samples it has, are in `vehicles.controllers` (scalar code on the hot path); the
+samples it has, are in `tandem.vehicles.controllers` (scalar code on the hot path); the
 test that the engine follows the RFDE built here ties the two together.
 """
 
@@ -87,7 +87,7 @@ def joint_states(
     quad_s: the 12-state (2); ugv_q: [X, Y, θ]; z1, z2: the dynamic-extension states.
     ÿ1 and y1⁽³⁾ come from the model's output map (`output_derivatives`).
     """
-    from vehicles.quad_linearization import output_derivatives
+    from tandem.vehicles.quad_linearization import output_derivatives
 
     ax, jx, ay, jy, _, _ = output_derivatives(quad_s[6], quad_s[7], quad_s[8], quad_s[9], z1, z2, g)
     xi_x = np.array([quad_s[0] - ugv_q[0], quad_s[1], ax, jx])

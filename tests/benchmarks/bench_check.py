@@ -24,8 +24,8 @@ def main() -> None:
     ap.add_argument("--scenario", default="seed-delay-1s")
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
-    from analysis.check import CHECK_TOPICS, check_run
-    from analysis.logread import read_log
+    from tandem.analysis.check import CHECK_TOPICS, check_run
+    from tandem.analysis.logformat.reader import read_log
 
     with tempfile.TemporaryDirectory() as tmp:
         log = args.log
@@ -35,7 +35,7 @@ def main() -> None:
                 [
                     sys.executable,
                     "-m",
-                    "sitl.cli",
+                    "tandem.sitl.cli.main",
                     "run",
                     args.scenario,
                     "--inprocess",
@@ -61,7 +61,7 @@ def main() -> None:
             rows["check"].append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             subprocess.run(
-                [sys.executable, "-m", "sitl.cli", "check", str(log)],
+                [sys.executable, "-m", "tandem.sitl.cli", "check", str(log)],
                 stdout=subprocess.DEVNULL,
                 check=False,
             )

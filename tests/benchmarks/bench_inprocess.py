@@ -13,10 +13,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from analysis.logschema import METADATA_SCENARIO
-from sitl.engine import run_inprocess
-from sitl.mcap_log import LogWriter
-from sitl.scenario import load_scenario
+from tandem.analysis.logformat.schema import METADATA_SCENARIO
+from tandem.analysis.logformat.writer import LogWriter
+from tandem.sitl.scenario import load_scenario
+from tandem.sitl.sim.engine import run_inprocess
 
 
 class _Timed:

@@ -22,8 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import numpy as np
 
-from analysis.margin import delay_margin
-from vehicles.design import lqr_design, place_design
+from tandem.analysis.margin import delay_margin
+from tandem.vehicles.design import lqr_design, place_design
 
 
 def _median_time_s(fn, runs: int) -> float:

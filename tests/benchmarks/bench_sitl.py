@@ -33,7 +33,7 @@ drag = true
 
 
 def _run(name: str, out: Path, duration: float) -> dict:
-    cmd = [sys.executable, "-m", "sitl.cli", "run", name, "--out", str(out), "--quiet",
+    cmd = [sys.executable, "-m", "tandem.sitl.cli", "run", name, "--out", str(out), "--quiet",
            "--json", "--force", "--duration", str(duration)]  # fmt: skip
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
@@ -46,7 +46,7 @@ def _run(name: str, out: Path, duration: float) -> dict:
 
 
 def _controller(port: int, n: int) -> None:
-    from comms.simlink import ControllerLink
+    from tandem.comms.simlink import ControllerLink
 
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     link = ControllerLink(1, ("127.0.0.1", port))
@@ -58,7 +58,7 @@ def _controller(port: int, n: int) -> None:
 
 def mavlink_round_trip_us(n: int = 20000) -> float:
     """Median-free mean of one lockstep state → controls round trip with no work (µs)."""
-    from comms.simlink import SimLink, StateMsg
+    from tandem.comms.simlink import SimLink, StateMsg
 
     saved = os.sched_getaffinity(0)
     os.sched_setaffinity(0, {sorted(saved)[0]})

@@ -1,9 +1,9 @@
 """The four vehicle processes: quad-sim, ugv-sim, quad-ctrl, ugv-ctrl.
 
-Sims own the plants (`sitl.plants`, the same code as the in-process engine), talk
-to their onboard controller over the lockstep MAVLink link (`comms.simlink`) and
-to ground stations (`comms.gcs`), and publish their true state to the recorder.
-Controllers run `vehicles.controllers` on the measurements they receive, and
+Sims own the plants (`tandem.sitl.sim.plants`, the same code as the in-process engine), talk
+to their onboard controller over the lockstep MAVLink link (`tandem.comms.simlink`) and
+to ground stations (`tandem.comms.gcs`), and publish their true state to the recorder.
+Controllers run `tandem.vehicles.controllers` on the measurements they receive, and
 exchange radio samples through the radio process over Zenoh.
 
 Lockstep: a sim sends the measured state of control step j and steps only when
@@ -26,20 +26,18 @@ import time
 
 import numpy as np
 
-from analysis.logschema import (
+from tandem.analysis.logformat.schema import (
     EVENT_ABORT,
     EVENT_BELOW_DECK,
     EVENT_DESCENT,
     EVENT_TOUCHDOWN,
     TOPICS,
 )
-from comms import frames
-from comms.bus import RowPublisher, RowSubscriber
-from comms.gcs import GcsEndpoint, Telemetry
-from comms.simlink import ControllerLink, SimLink, StateMsg, mavlink
-from sitl.engine import PHASE_CODE
-from sitl.plants import QuadPlant, UgvPlant
-from sitl.proc_common import (
+from tandem.comms import frames
+from tandem.comms.bus import RowPublisher, RowSubscriber
+from tandem.comms.gcs import GcsEndpoint, Telemetry
+from tandem.comms.simlink import ControllerLink, SimLink, StateMsg, mavlink
+from tandem.sitl.procs.common import (
     DONE_KEY,
     LogStreams,
     Stop,
@@ -51,7 +49,7 @@ from sitl.proc_common import (
     wait_for,
     wait_recorder,
 )
-from sitl.sitl_options import (
+from tandem.sitl.procs.options import (
     QUAD_SYSID,
     RADIO_TX,
     RADIO_USED_COLUMNS,
@@ -60,8 +58,10 @@ from sitl.sitl_options import (
     batch_rows,
     sim_address,
 )
-from vehicles.controllers import QuadController, UgvController
-from vehicles.landing import LandingPhase
+from tandem.sitl.sim.engine import PHASE_CODE
+from tandem.sitl.sim.plants import QuadPlant, UgvPlant
+from tandem.vehicles.controllers import QuadController, UgvController
+from tandem.vehicles.landing import LandingPhase
 
 __all__ = ["quad_ctrl_main", "quad_sim_main", "ugv_ctrl_main", "ugv_sim_main"]
 

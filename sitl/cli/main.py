@@ -24,10 +24,10 @@ class CliError(Exception):
 
 
 def _expected_errors() -> tuple[type[BaseException], ...]:
-    from analysis.errors import AnalysisError
-    from comms.errors import CommsError
-    from sitl.scenario import ScenarioError
-    from vehicles.design import DesignError
+    from tandem.analysis.errors import AnalysisError
+    from tandem.comms.errors import CommsError
+    from tandem.sitl.scenario import ScenarioError
+    from tandem.vehicles.design import DesignError
 
     return (
         CliError,
@@ -54,7 +54,10 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every subcommand registered."""
-    from sitl import analysis_cli, log_cli, proc_cli, run_cli
+    from tandem.sitl.cli import analysis as analysis_cli
+    from tandem.sitl.cli import log as log_cli
+    from tandem.sitl.cli import procs as proc_cli
+    from tandem.sitl.cli import run as run_cli
 
     parser = _Parser(
         prog="tandem",
@@ -89,11 +92,3 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"tandem {args.command}: interrupted", file=sys.stderr)
         return 130
-
-
-if __name__ == "__main__":
-    # under `python -m sitl.cli` this file is __main__: call the imported module's main,
-    # so that the error classes the commands raise are the ones main() catches
-    from sitl.cli import main as _main  # noqa: PLW0406
-
-    sys.exit(_main())

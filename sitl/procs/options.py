@@ -9,9 +9,9 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass
 
-from comms.bus import DEFAULT_ENDPOINT
-from sitl.scenario import Scenario, ScenarioError, load_scenario, with_overrides
-from vehicles.controllers import QUAD_SAMPLE_FIELDS, UGV_SAMPLE_FIELDS
+from tandem.comms.bus import DEFAULT_ENDPOINT
+from tandem.sitl.scenario import Scenario, ScenarioError, load_scenario, with_overrides
+from tandem.vehicles.controllers import QUAD_SAMPLE_FIELDS, UGV_SAMPLE_FIELDS
 
 __all__ = [
     "GCS_PORT",

@@ -1,4 +1,4 @@
-"""Write a run as one MCAP file with the topics of `analysis.logschema`, fast.
+"""Write a run as one MCAP file with the topics of `tandem.analysis.logformat.schema`, fast.
 
 Every physics step of every topic is a JSON message (JSON-schema channels that
 Foxglove plots), yet a 120 s, 1 kHz run must be written in well under a second.
@@ -15,7 +15,7 @@ chunks with numpy instead:
   (schemas, channels, statistics, chunk and metadata indexes) follows the MCAP
   specification, so any MCAP reader reads the file.
 
-`analysis.logread` parses such messages back with numpy (and falls back to
+`tandem.analysis.logformat.reader` parses such messages back with numpy (and falls back to
 `json.loads` for messages of any other shape).
 """
 
@@ -44,7 +44,7 @@ from mcap.records import (
     SummaryOffset,
 )
 
-from analysis.logschema import (
+from tandem.analysis.logformat.schema import (
     METADATA_DESIGN,
     METADATA_ENGINE,
     METADATA_SCENARIO,

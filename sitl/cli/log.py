@@ -1,7 +1,7 @@
 """`tandem check`, `tandem log info/export`, `tandem sweep`: logs and delay sweeps.
 
 The analysis lives in `analysis/` (logread, check, report); this module parses the
-arguments, wires the in-process engine (`sitl.engine`) to it for sweeps, and prints.
+arguments, wires the in-process engine (`tandem.sitl.sim.engine`) to it for sweeps, and prints.
 Exit statuses: 0 consistent / success, 1 inconsistent or undetermined, 2 bad input.
 """
 
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sitl.cli import EXIT_NEGATIVE, EXIT_OK, CliError
+from tandem.sitl.cli.main import EXIT_NEGATIVE, EXIT_OK, CliError
 
 __all__ = [
     "check_main",
@@ -90,7 +90,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _read(path: Path, topics=None):
-    from analysis.logread import read_log
+    from tandem.analysis.logformat.reader import read_log
 
     if path.is_dir():
         raise CliError(f"{path} is a folder, not a log file")
@@ -122,13 +122,13 @@ def _print_table(rows: list[tuple[str, str]]) -> None:
 
 def check_main(args: argparse.Namespace) -> int:
     """`tandem check LOG`: the verdict; exit 0 consistent, 1 otherwise."""
-    from analysis.check import CHECK_TOPICS, check_run
+    from tandem.analysis.check import CHECK_TOPICS, check_run
 
     log = _read(args.log, CHECK_TOPICS)
     result = check_run(log)
     out = result.to_dict()
     if args.report:
-        from analysis.report import write_report
+        from tandem.analysis.report import write_report
 
         out["report"] = [str(p) for p in write_report(log, result, args.report)]
     if args.json:
@@ -203,7 +203,7 @@ def _print_check(d: dict) -> None:
 
 
 def _topic_info(name: str, times_s: np.ndarray, encoding: str) -> dict:
-    from analysis.logread import EVENT_TOPICS
+    from tandem.analysis.logformat.reader import EVENT_TOPICS
 
     n = int(times_s.size)
     out: dict = {
@@ -330,7 +330,7 @@ def info_main(args: argparse.Namespace) -> int:
 
 def log_export_main(args: argparse.Namespace) -> int:
     """`tandem log export LOG --csv DIR`: DIR/<topic>.csv, header = the schema's columns."""
-    from analysis.logschema import TOPICS
+    from tandem.analysis.logformat.schema import TOPICS
 
     log = _read(args.log)
     out = args.csv
@@ -392,7 +392,7 @@ def sweep_scenario(sc, delay_s: float, seed: int, duration_s: float | None = Non
     Landing is disabled (timed trigger, descent at 1e9 s) so that the error is never frozen
     by a touchdown and its decay can be fitted over the whole run.
     """
-    from sitl.scenario import with_overrides
+    from tandem.sitl.scenario import with_overrides
 
     out = with_overrides(sc, delay_s=delay_s, duration_s=duration_s, seed=seed)
     landing = dataclasses.replace(out.landing, trigger="timed", descent_time_s=1e9)
@@ -401,8 +401,8 @@ def sweep_scenario(sc, delay_s: float, seed: int, duration_s: float | None = Non
 
 def _sweep_one(job: tuple) -> dict:
     """Worker: one run, observed error; returns a CSV row (dict)."""
-    from analysis.check import MARGINAL_RATE_PER_S, good_fit, observe_error
-    from sitl.engine import run_inprocess
+    from tandem.analysis.check import MARGINAL_RATE_PER_S, good_fit, observe_error
+    from tandem.sitl.sim.engine import run_inprocess
 
     sc, transient_s = job
     wall0 = time.perf_counter()
@@ -464,7 +464,7 @@ def _sweep_plot(rows, pred_curve, margin_s, limit, path: Path, title: str) -> Pa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from analysis.check import MARGINAL_RATE_PER_S
+    from tandem.analysis.check import MARGINAL_RATE_PER_S
 
     fig, ax = plt.subplots(figsize=(9, 5))
     d_fine, s_fine = pred_curve
@@ -530,10 +530,10 @@ def sweep_main(args: argparse.Namespace) -> int:
     """`tandem sweep SCENARIO --delays A:B:S`: runs, sweep.csv, sweep.png."""
     import multiprocessing
 
-    from analysis.check import predict
-    from analysis.roots import rightmost_roots
-    from sitl.scenario import ScenarioError, load_scenario
-    from vehicles.joint import rfde_matrices
+    from tandem.analysis.check import predict
+    from tandem.analysis.roots import rightmost_roots
+    from tandem.sitl.scenario import ScenarioError, load_scenario
+    from tandem.vehicles.joint import rfde_matrices
 
     delays = parse_delays(args.delays)
     if args.seeds < 1:

@@ -4,11 +4,11 @@ Explicit Euler at the physics rate (1 kHz by default, section IV); controllers r
 every `physics_per_control` steps and hold their inputs in between; the radio is
 an exact delay line of τ/Δt_control samples each way. Same `vehicles/` code as
 the SITL processes. Records every step of every topic (columns in the order of
-`analysis.logschema.TOPICS`) into flat lists; every `flush_steps` they become
+`tandem.analysis.logformat.schema.TOPICS`) into flat lists; every `flush_steps` they become
 arrays, handed to the optional `sink` (a log writer, e.g. in another process)
 and kept for the summary and plots.
 
-The plants (state, environment, sensors, deck contact) are `sitl.plants`, shared
+The plants (state, environment, sensors, deck contact) are `tandem.sitl.sim.plants`, shared
 with the SITL sim processes.
 """
 
@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from analysis.logschema import (
+from tandem.analysis.logformat.schema import (
     EVENT_ABORT,
     EVENT_BELOW_DECK,
     EVENT_DESCENT,
@@ -30,11 +30,11 @@ from analysis.logschema import (
     PHASE_LANDED,
     TOPICS,
 )
-from comms.delay_line import DelayLine
-from sitl.plants import QuadPlant, UgvPlant
-from sitl.scenario import Scenario
-from vehicles.controllers import QuadController, UgvController
-from vehicles.landing import LandingPhase
+from tandem.comms.delay_line import DelayLine
+from tandem.sitl.scenario import Scenario
+from tandem.sitl.sim.plants import QuadPlant, UgvPlant
+from tandem.vehicles.controllers import QuadController, UgvController
+from tandem.vehicles.landing import LandingPhase
 
 __all__ = ["PHASE_CODE", "RunRecord", "run_inprocess"]
 

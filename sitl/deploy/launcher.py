@@ -20,8 +20,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sitl.process_table import ProcessSpec, process_table
-from sitl.sitl_options import SitlOptions
+from tandem.sitl.deploy.process_table import ProcessSpec, process_table
+from tandem.sitl.procs.options import SitlOptions
 
 __all__ = ["LaunchError", "launch"]
 

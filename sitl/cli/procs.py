@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sitl.sitl_options import add_common_arguments, options_from_args
+from tandem.sitl.procs.options import add_common_arguments, options_from_args
 
 __all__ = ["register"]
 
@@ -64,15 +64,15 @@ def _run(args: argparse.Namespace) -> int:
     opts = options_from_args(args)
     name = args.process
     if name == "radio":
-        from comms.radio import Impairments
-        from sitl.radio_proc import radio_main
+        from tandem.comms.radio import Impairments
+        from tandem.sitl.procs.radio import radio_main
 
         return radio_main(opts, args.listen, Impairments(args.jitter, args.loss))
     if name == "recorder":
-        from sitl.recorder import recorder_main
+        from tandem.sitl.procs.recorder import recorder_main
 
         return recorder_main(opts, args.out, args.force)
-    from sitl import vehicle_procs
+    from tandem.sitl.procs import vehicles as vehicle_procs
 
     return {
         "quad-sim": vehicle_procs.quad_sim_main,

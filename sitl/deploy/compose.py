@@ -3,8 +3,8 @@
 `docker/docker-compose.yml` is this module's output, committed; a test checks that
 it still equals what the process table gives. Regenerate or check it with
 
-    python -m sitl.compose --write docker/docker-compose.yml
-    python -m sitl.compose --check docker/docker-compose.yml   # exit 1 + one line if stale
+    python -m tandem.sitl.deploy.compose --write docker/docker-compose.yml
+    python -m tandem.sitl.deploy.compose --check docker/docker-compose.yml  # exit 1 if stale
 
 One service per `ProcessSpec` (service name = process name = `tandem` subcommand,
 `command` = `[name, *args]` for the image's `tandem` entry point, `depends_on`
@@ -46,9 +46,9 @@ import re
 import sys
 from pathlib import Path, PurePosixPath
 
-from sitl.process_table import ProcessSpec, process_table
-from sitl.scenario import load_scenario
-from sitl.sitl_options import GCS_PORT, SitlOptions
+from tandem.sitl.deploy.process_table import ProcessSpec, process_table
+from tandem.sitl.procs.options import GCS_PORT, SitlOptions
+from tandem.sitl.scenario import load_scenario
 
 __all__ = [
     "COMPOSE_FILE",
@@ -78,7 +78,7 @@ CONTROLLER_SIM = {"quad-ctrl": "quad-sim", "ugv-ctrl": "ugv-sim"}
 SIMS = ("quad-sim", "ugv-sim")
 
 HEADER = (
-    "# Generated from sitl/process_table.py by `python -m sitl.compose --write "
+    "# Generated from sitl/process_table.py by `python -m tandem.sitl.deploy.compose --write "
     "docker/docker-compose.yml`: do not edit.\n"
     '# Run from the repository root: see README.md, "docker compose".\n'
 )
@@ -335,7 +335,7 @@ def check_file(path: Path) -> str | None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        prog="python -m sitl.compose",
+        prog="python -m tandem.sitl.deploy.compose",
         description="Write or check docker/docker-compose.yml from the process table.",
     )
     g = p.add_mutually_exclusive_group()
@@ -352,10 +352,10 @@ def main(argv: list[str] | None = None) -> int:
         try:
             diff = check_file(a.check)
         except OSError as exc:
-            print(f"python -m sitl.compose: error: {exc}", file=sys.stderr)
+            print(f"python -m tandem.sitl.deploy.compose: error: {exc}", file=sys.stderr)
             return 2
         if diff:
-            print(f"{diff} (regenerate: python -m sitl.compose --write {a.check})")
+            print(f"{diff} (regenerate: python -m tandem.sitl.deploy.compose --write {a.check})")
             return 1
         return 0
     sys.stdout.write(compose_yaml())

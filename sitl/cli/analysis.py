@@ -1,8 +1,8 @@
 """`tandem margin`, `tandem roots` and `tandem chart`: delay robustness of a gain design.
 
-Bad input raises `AnalysisError` (one line, exit status 2 through `sitl.cli`). Not
-`sitl.cli.CliError`: under `python -m sitl.cli` that module runs as `__main__`, so the
-`CliError` importable as `sitl.cli.CliError` is a different class from the one `main`
+Bad input raises `AnalysisError` (one line, exit status 2 through `tandem.sitl.cli.main`). Not
+`tandem.sitl.cli.main.CliError`: under `python -m` that module could run as `__main__`, so the
+`CliError` importable as `tandem.sitl.cli.main.CliError` is a different class from the one `main`
 catches, and it would escape as a traceback.
 
 All three take one design option (default: the default LQR design, Q = I4, R = 1000·I2):
@@ -28,11 +28,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from analysis.margin import MarginResult
+    from tandem.analysis.margin import MarginResult
 
-from analysis.errors import AnalysisError
-from analysis.roots import DEFAULT_NODES
-from vehicles.design import (
+from tandem.analysis.errors import AnalysisError
+from tandem.analysis.roots import DEFAULT_NODES
+from tandem.vehicles.design import (
     DEFAULT_LQR_Q_DIAG,
     DEFAULT_LQR_R_DIAG,
     GainDesign,
@@ -82,7 +82,7 @@ def _fmt_list(values) -> str:
 
 
 def _read_json(path: Path, option: str):
-    text = path.read_text(encoding="utf-8")  # OSError → one line from sitl.cli
+    text = path.read_text(encoding="utf-8")  # OSError → one line from tandem.sitl.cli.main
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
@@ -135,11 +135,13 @@ def _read_gains(path_text: str) -> GainDesign:
 
 def _scenario_design(name: str) -> GainDesign:
     try:
-        from sitl.scenario import ScenarioError, load_scenario
+        from tandem.sitl.scenario import ScenarioError, load_scenario
     except ModuleNotFoundError as exc:
-        if exc.name != "sitl.scenario":
+        if exc.name != "tandem.sitl.scenario":
             raise
-        raise AnalysisError("--scenario is not available: sitl.scenario is missing") from None
+        raise AnalysisError(
+            "--scenario is not available: tandem.sitl.scenario is missing"
+        ) from None
     try:
         return load_scenario(name).design
     except ScenarioError as exc:
@@ -182,7 +184,7 @@ def resolve_subject(args: argparse.Namespace) -> Subject:
     elif args.a0 is not None or args.a1 is not None:
         if args.a0 is None or args.a1 is None:
             raise AnalysisError("--a0 and --a1 must be given together")
-        from analysis.margin import check_rfde_matrices
+        from tandem.analysis.margin import check_rfde_matrices
 
         A0, A1 = check_rfde_matrices(_read_matrix(args.a0, "--a0"), _read_matrix(args.a1, "--a1"))
         return Subject(A0, A1, None, None, f"A0 {args.a0}, A1 {args.a1}")
@@ -263,7 +265,7 @@ def _print_design(subject: Subject) -> None:
 
 def _cmd_margin(args: argparse.Namespace) -> int:
     subject = resolve_subject(args)
-    from analysis.margin import delay_margin
+    from tandem.analysis.margin import delay_margin
 
     result = delay_margin(subject.A0, subject.A1, method=args.method)
     if args.json:
@@ -294,7 +296,7 @@ def _cmd_margin(args: argparse.Namespace) -> int:
 
 def _cmd_roots(args: argparse.Namespace) -> int:
     subject = resolve_subject(args)
-    from analysis.roots import rightmost_roots
+    from tandem.analysis.roots import rightmost_roots
 
     roots = rightmost_roots(subject.A0, subject.A1, args.tau, count=args.count, nodes=args.nodes)
     if args.json:
@@ -328,7 +330,7 @@ def _cmd_roots(args: argparse.Namespace) -> int:
 
 def _cmd_chart(args: argparse.Namespace) -> int:
     subject = resolve_subject(args)
-    from analysis.chart import write_charts
+    from tandem.analysis.chart import write_charts
 
     paths = write_charts(
         subject.A0, subject.A1, Path(args.out), poles=subject.poles, label=subject.label

@@ -18,12 +18,12 @@ import math
 
 import numpy as np
 
-from sitl.scenario import Scenario
-from vehicles.landing import inside_footprint
-from vehicles.quadrotor import hover_thrust, quad_euler_step
-from vehicles.sensors import quad_sigmas, ugv_sigmas
-from vehicles.ugv import ugv_euler_step
-from vehicles.wind import DrydenState, drag_accel, dryden_coefficients, dryden_euler_step
+from tandem.sitl.scenario import Scenario
+from tandem.vehicles.landing import inside_footprint
+from tandem.vehicles.quadrotor import hover_thrust, quad_euler_step
+from tandem.vehicles.sensors import quad_sigmas, ugv_sigmas
+from tandem.vehicles.ugv import ugv_euler_step
+from tandem.vehicles.wind import DrydenState, drag_accel, dryden_coefficients, dryden_euler_step
 
 __all__ = ["Normals", "QuadPlant", "UgvPlant", "random_streams"]
 

@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 
-from analysis.envelope import envelope_rate
-from analysis.logschema import TOPICS
+from tandem.analysis.envelope import envelope_rate
+from tandem.analysis.logformat.schema import TOPICS
 
 __all__ = ["TREND_RATE_PER_S", "summarize"]
 

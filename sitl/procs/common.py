@@ -10,8 +10,8 @@ import time
 
 import zenoh
 
-from analysis.logschema import TOPICS
-from comms.bus import BusConfig, RowPublisher, open_session
+from tandem.analysis.logformat.schema import TOPICS
+from tandem.comms.bus import BusConfig, RowPublisher, open_session
 
 __all__ = [
     "DONE_KEY",

@@ -12,7 +12,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from sitl.sitl_options import SitlOptions
+from tandem.sitl.procs.options import SitlOptions
 
 __all__ = ["ProcessSpec", "process_table"]
 
@@ -28,7 +28,7 @@ class ProcessSpec:
 
     def command(self) -> list[str]:
         """The command line that starts it with this Python."""
-        return [sys.executable, "-m", "sitl.cli", self.name, *self.args]
+        return [sys.executable, "-m", "tandem.sitl.cli", self.name, *self.args]
 
 
 def process_table(

@@ -1,6 +1,6 @@
 """The recorder process: every row every process logs, into one MCAP file per run.
 
-It subscribes to `tandem/log/**` (log topics, `analysis.logschema`) and to the
+It subscribes to `tandem/log/**` (log topics, `tandem.analysis.logformat.schema`) and to the
 controllers' records of the radio samples they used, writes blocks as they
 come (at most `FLUSH_S` of wall time or `FLUSH_ROWS` rows held per topic, in
 small chunks, so a SIGKILL loses little: the file stays readable up to its last
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from analysis.logschema import (
+from tandem.analysis.logformat.schema import (
     EVENT_BELOW_DECK,
     EVENT_TOUCHDOWN,
     METADATA_DESIGN,
@@ -31,11 +31,11 @@ from analysis.logschema import (
     METADATA_SCENARIO,
     TOPICS,
 )
-from sitl.engine import RunRecord
-from sitl.mcap_log import LogWriter
-from sitl.proc_common import DONE_KEY, RECORDER_COMPLETE_KEY, Stop, open_bus, say_ready
-from sitl.sitl_options import RADIO_USED_COLUMNS, SitlOptions
-from sitl.summary import summarize
+from tandem.analysis.logformat.writer import LogWriter
+from tandem.sitl.procs.common import DONE_KEY, RECORDER_COMPLETE_KEY, Stop, open_bus, say_ready
+from tandem.sitl.procs.options import RADIO_USED_COLUMNS, SitlOptions
+from tandem.sitl.sim.engine import RunRecord
+from tandem.sitl.sim.summary import summarize
 
 __all__ = ["PRODUCERS", "recorder_main"]
 

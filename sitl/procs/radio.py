@@ -19,9 +19,9 @@ import time
 import numpy as np
 import zenoh
 
-from comms.radio import DELIVERED, Impairments, RadioBuffer
-from sitl.proc_common import DONE_KEY, LogStreams, Stop, open_bus, publish_done, say_ready
-from sitl.sitl_options import RADIO_TX, SitlOptions
+from tandem.comms.radio import DELIVERED, Impairments, RadioBuffer
+from tandem.sitl.procs.common import DONE_KEY, LogStreams, Stop, open_bus, publish_done, say_ready
+from tandem.sitl.procs.options import RADIO_TX, SitlOptions
 
 __all__ = ["radio_main"]
 

@@ -9,9 +9,9 @@ import sys
 import time
 from pathlib import Path
 
-from analysis.textfmt import fmt_value
-from sitl.cli import CliError
-from sitl.scenario import ScenarioError, builtin_scenarios, load_scenario, with_overrides
+from tandem.analysis.textfmt import fmt_value
+from tandem.sitl.cli.main import CliError
+from tandem.sitl.scenario import ScenarioError, builtin_scenarios, load_scenario, with_overrides
 
 __all__ = ["register", "run_main"]
 
@@ -123,9 +123,9 @@ def _out_dir(args: argparse.Namespace, name: str) -> Path:
 
 def run_main(args: argparse.Namespace) -> int:
     """Run a scenario with the chosen engine, write the log, summary and plots."""
-    from sitl.engine import run_inprocess
-    from sitl.mcap_log import LogWriter
-    from sitl.summary import summarize
+    from tandem.analysis.logformat.writer import LogWriter
+    from tandem.sitl.sim.engine import run_inprocess
+    from tandem.sitl.sim.summary import summarize
 
     try:
         sc = with_overrides(load_scenario(args.scenario), args.delay, args.duration, args.seed)
@@ -140,7 +140,11 @@ def run_main(args: argparse.Namespace) -> int:
     progress = _Progress(not args.quiet)
     writer = LogWriter(log_path)
     try:
-        from analysis.logschema import METADATA_DESIGN, METADATA_ENGINE, METADATA_SCENARIO
+        from tandem.analysis.logformat.schema import (
+            METADATA_DESIGN,
+            METADATA_ENGINE,
+            METADATA_SCENARIO,
+        )
 
         writer.metadata(METADATA_SCENARIO, sc.to_dict())
         writer.metadata(METADATA_DESIGN, sc.design.to_dict())
@@ -154,7 +158,7 @@ def run_main(args: argparse.Namespace) -> int:
     summary = summarize(rec, str(log_path))
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if args.plots:
-        from analysis.plots import plot_run
+        from tandem.analysis.plots import plot_run
 
         twin = None
         if sc.noise_on or sc.wind_on or sc.drag_on:
@@ -171,8 +175,8 @@ def run_main(args: argparse.Namespace) -> int:
 
 def _run_sitl(args: argparse.Namespace, sc) -> int:
     """The multi-process SITL on loopback (lockstep, or --realtime)."""
-    from sitl.launcher import LaunchError, launch
-    from sitl.sitl_options import SitlOptions
+    from tandem.sitl.deploy.launcher import LaunchError, launch
+    from tandem.sitl.procs.options import SitlOptions
 
     out = _out_dir(args, sc.name)
     extra = {}
@@ -208,9 +212,9 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
     summary = json.loads(summary_path.read_text())
     summary["wall_s"] = wall  # the whole run, start-up of the processes included
     if args.plots:
-        from analysis.logread import read_log
-        from analysis.plots import plot_run
-        from sitl.engine import run_inprocess
+        from tandem.analysis.logformat.reader import read_log
+        from tandem.analysis.plots import plot_run
+        from tandem.sitl.sim.engine import run_inprocess
 
         twin = None
         if sc.noise_on or sc.wind_on or sc.drag_on:

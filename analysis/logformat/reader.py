@@ -10,9 +10,9 @@ take 15 s, so the reader never touches messages one by one when it need not:
   `truncated`. The chunk's channels come from the MessageIndex records that follow it,
   so chunks of topics nobody asked for are not even decompressed;
 - a chunk (zstd, lz4 or uncompressed; its CRC checked when written) whose Message
-  records all have one length — every chunk of `sitl.mcap_log`'s writer — is viewed as
+  records all have one length — every chunk of our writer (`.writer`) — is viewed as
   a numpy structured array: channel ids, log times and payloads in one step;
-- a payload with the fixed-width layout of `analysis.logschema` (keys in column order,
+- a payload with the fixed-width layout of `tandem.analysis.logformat.schema` (keys in column order,
   numbers right-aligned in `NUMBER_WIDTH` characters) is parsed by slicing the number
   fields of all messages at once (`.view("S20").astype(float)`, `null` → NaN).
 
@@ -39,8 +39,8 @@ import numpy as np
 import zstandard
 from mcap.opcode import Opcode
 
-from analysis.errors import AnalysisError
-from analysis.logschema import (
+from tandem.analysis.errors import AnalysisError
+from tandem.analysis.logformat.schema import (
     METADATA_DESIGN,
     METADATA_ENGINE,
     METADATA_SCENARIO,
@@ -120,7 +120,7 @@ class RunLog:
 
 
 def column(rows: dict[str, np.ndarray], topic: str, name: str) -> np.ndarray:
-    """Column `name` (n,) of `rows[topic]` (columns as in `analysis.logschema.TOPICS`)."""
+    """Column `name` (n,) of `rows[topic]` (columns as in `schema.TOPICS`)."""
     return rows[topic][:, TOPICS[topic].columns.index(name)]
 
 
@@ -352,7 +352,7 @@ def parse_fixed_width(
 ) -> np.ndarray:
     """float (n, len(columns)) from JSON messages uint8 (n, W) of one length.
 
-    Rows in the fixed-width layout of `analysis.logschema` are parsed vectorized;
+    Rows in the fixed-width layout of `tandem.analysis.logformat.schema` are parsed vectorized;
     any other row (other width, key order or number format) by `json.loads`.
     log_time_ns (n,) stands in for a missing t_s.
     """
@@ -430,7 +430,7 @@ def read_log(
 ) -> RunLog:
     """Read a run's log: metadata, every channel's times, and rows of `topics`.
 
-    topics: topic names of `analysis.logschema.TOPICS` to parse (None: all of them;
+    topics: topic names of `tandem.analysis.logformat.schema.TOPICS` to parse (None: all of them;
     an empty tuple: none, only times and metadata). Raises AnalysisError when the file
     is not MCAP, a metadata record is missing (with require_metadata) or a topic is not
     in the schema; FileNotFoundError etc. when it cannot be opened.

@@ -1,0 +1,1 @@
+"""The MCAP log format of a run: topic schema, writer and reader."""

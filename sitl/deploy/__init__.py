@@ -1,0 +1,1 @@
+"""Deployment: the process table, the local launcher, docker compose."""

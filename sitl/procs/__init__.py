@@ -1,0 +1,1 @@
+"""The SITL process programs: sims, onboard controllers, radio, recorder."""
