@@ -1,258 +1,295 @@
-# Generated from sitl/process_table.py by `python -m tandem.sitl.deploy.compose --write docker/docker-compose.yml`: do not edit.
+# Generated from sitl/deploy/process_table.py by `python -m tandem.sitl.deploy.compose --write docker/docker-compose.yml`: do not edit.
 # Run from the repository root: see README.md, "docker compose".
 services:
   zenoh-router:
-    image: "eclipse/zenoh:1.10.2"
-    command: ["-c", "/etc/zenoh/zenoh-router.json5"]
-    volumes: ["./zenoh-router.json5:/etc/zenoh/zenoh-router.json5:ro"]
-    ports: ["${TANDEM_ZENOH_PUBLISH:-127.0.0.1:7447}:7447"]
+    image: eclipse/zenoh:1.10.2
+    command:
+    - -c
+    - /etc/zenoh/zenoh-router.json5
+    volumes:
+    - ./zenoh-router.json5:/etc/zenoh/zenoh-router.json5:ro
+    ports:
+    - ${TANDEM_ZENOH_PUBLISH:-127.0.0.1:7447}:7447
     init: true
-    restart: "no"
+    restart: 'no'
   radio:
-    image: "tandem:latest"
+    image: tandem:latest
     build:
-      context: ".."
-      dockerfile: "docker/Dockerfile"
+      context: ..
+      dockerfile: docker/Dockerfile
     command:
-      - "radio"
-      - "${TANDEM_SCENARIO:-seed-delay-1s}"
-      - "--delay"
-      - "${TANDEM_DELAY:-}"
-      - "--zenoh"
-      - "${TANDEM_ZENOH:-tcp/zenoh-router:7447}"
-      - "--host"
-      - "0.0.0.0"
-      - "--quad-port"
-      - "14580"
-      - "--ugv-port"
-      - "14581"
-      - "--gcs"
-      - "${TANDEM_GCS:-host.docker.internal:14550}"
-      - "--peer-timeout"
-      - "20.0"
-      - "${TANDEM_CLOCK:---realtime}"
+    - radio
+    - ${TANDEM_SCENARIO:-seed-delay-1s}
+    - --delay
+    - ${TANDEM_DELAY:-}
+    - --zenoh
+    - ${TANDEM_ZENOH:-tcp/zenoh-router:7447}
+    - --host
+    - 0.0.0.0
+    - --quad-port
+    - '14580'
+    - --ugv-port
+    - '14581'
+    - --gcs
+    - ${TANDEM_GCS:-host.docker.internal:14550}
+    - --peer-timeout
+    - '20.0'
+    - ${TANDEM_CLOCK:---realtime}
     depends_on:
       zenoh-router:
-        condition: "service_started"
+        condition: service_started
     environment:
-      TANDEM_READY_FILE: "/tmp/ready"
+      TANDEM_READY_FILE: /tmp/ready
     healthcheck:
-      test: ["CMD", "test", "-f", "/tmp/ready"]
-      interval: "1s"
-      timeout: "2s"
+      test:
+      - CMD
+      - test
+      - -f
+      - /tmp/ready
+      interval: 1s
+      timeout: 2s
       retries: 60
-    tmpfs: ["/tmp"]
+    tmpfs:
+    - /tmp
     init: true
-    restart: "no"
+    restart: 'no'
   recorder:
-    image: "tandem:latest"
+    image: tandem:latest
     build:
-      context: ".."
-      dockerfile: "docker/Dockerfile"
+      context: ..
+      dockerfile: docker/Dockerfile
     command:
-      - "recorder"
-      - "${TANDEM_SCENARIO:-seed-delay-1s}"
-      - "--delay"
-      - "${TANDEM_DELAY:-}"
-      - "--zenoh"
-      - "${TANDEM_ZENOH:-tcp/zenoh-router:7447}"
-      - "--host"
-      - "0.0.0.0"
-      - "--quad-port"
-      - "14580"
-      - "--ugv-port"
-      - "14581"
-      - "--gcs"
-      - "${TANDEM_GCS:-host.docker.internal:14550}"
-      - "--peer-timeout"
-      - "20.0"
-      - "${TANDEM_CLOCK:---realtime}"
-      - "--out"
-      - "/runs/${TANDEM_RUN:-compose}"
+    - recorder
+    - ${TANDEM_SCENARIO:-seed-delay-1s}
+    - --delay
+    - ${TANDEM_DELAY:-}
+    - --zenoh
+    - ${TANDEM_ZENOH:-tcp/zenoh-router:7447}
+    - --host
+    - 0.0.0.0
+    - --quad-port
+    - '14580'
+    - --ugv-port
+    - '14581'
+    - --gcs
+    - ${TANDEM_GCS:-host.docker.internal:14550}
+    - --peer-timeout
+    - '20.0'
+    - ${TANDEM_CLOCK:---realtime}
+    - --out
+    - /runs/${TANDEM_RUN:-compose}
     depends_on:
       zenoh-router:
-        condition: "service_started"
+        condition: service_started
       radio:
-        condition: "service_healthy"
+        condition: service_healthy
     environment:
-      TANDEM_READY_FILE: "/tmp/ready"
+      TANDEM_READY_FILE: /tmp/ready
     healthcheck:
-      test: ["CMD", "test", "-f", "/tmp/ready"]
-      interval: "1s"
-      timeout: "2s"
+      test:
+      - CMD
+      - test
+      - -f
+      - /tmp/ready
+      interval: 1s
+      timeout: 2s
       retries: 60
-    tmpfs: ["/tmp"]
+    tmpfs:
+    - /tmp
     init: true
-    restart: "no"
-    user: "${TANDEM_UID:-1000}:${TANDEM_GID:-1000}"
-    volumes: ["../runs:/runs"]
+    restart: 'no'
+    user: ${TANDEM_UID:-1000}:${TANDEM_GID:-1000}
+    volumes:
+    - ../runs:/runs
   quad-sim:
-    image: "tandem:latest"
+    image: tandem:latest
     build:
-      context: ".."
-      dockerfile: "docker/Dockerfile"
+      context: ..
+      dockerfile: docker/Dockerfile
     command:
-      - "quad-sim"
-      - "${TANDEM_SCENARIO:-seed-delay-1s}"
-      - "--delay"
-      - "${TANDEM_DELAY:-}"
-      - "--zenoh"
-      - "${TANDEM_ZENOH:-tcp/zenoh-router:7447}"
-      - "--host"
-      - "0.0.0.0"
-      - "--quad-port"
-      - "14580"
-      - "--ugv-port"
-      - "14581"
-      - "--gcs"
-      - "${TANDEM_GCS:-host.docker.internal:14550}"
-      - "--peer-timeout"
-      - "20.0"
-      - "${TANDEM_CLOCK:---realtime}"
+    - quad-sim
+    - ${TANDEM_SCENARIO:-seed-delay-1s}
+    - --delay
+    - ${TANDEM_DELAY:-}
+    - --zenoh
+    - ${TANDEM_ZENOH:-tcp/zenoh-router:7447}
+    - --host
+    - 0.0.0.0
+    - --quad-port
+    - '14580'
+    - --ugv-port
+    - '14581'
+    - --gcs
+    - ${TANDEM_GCS:-host.docker.internal:14550}
+    - --peer-timeout
+    - '20.0'
+    - ${TANDEM_CLOCK:---realtime}
     depends_on:
       zenoh-router:
-        condition: "service_started"
+        condition: service_started
       radio:
-        condition: "service_healthy"
+        condition: service_healthy
       recorder:
-        condition: "service_healthy"
+        condition: service_healthy
     environment:
-      TANDEM_READY_FILE: "/tmp/ready"
+      TANDEM_READY_FILE: /tmp/ready
     healthcheck:
-      test: ["CMD", "test", "-f", "/tmp/ready"]
-      interval: "1s"
-      timeout: "2s"
+      test:
+      - CMD
+      - test
+      - -f
+      - /tmp/ready
+      interval: 1s
+      timeout: 2s
       retries: 60
-    tmpfs: ["/tmp"]
+    tmpfs:
+    - /tmp
     init: true
-    restart: "no"
-    extra_hosts: ["host.docker.internal:host-gateway"]
+    restart: 'no'
+    extra_hosts:
+    - host.docker.internal:host-gateway
   ugv-sim:
-    image: "tandem:latest"
+    image: tandem:latest
     build:
-      context: ".."
-      dockerfile: "docker/Dockerfile"
+      context: ..
+      dockerfile: docker/Dockerfile
     command:
-      - "ugv-sim"
-      - "${TANDEM_SCENARIO:-seed-delay-1s}"
-      - "--delay"
-      - "${TANDEM_DELAY:-}"
-      - "--zenoh"
-      - "${TANDEM_ZENOH:-tcp/zenoh-router:7447}"
-      - "--host"
-      - "0.0.0.0"
-      - "--quad-port"
-      - "14580"
-      - "--ugv-port"
-      - "14581"
-      - "--gcs"
-      - "${TANDEM_GCS:-host.docker.internal:14550}"
-      - "--peer-timeout"
-      - "20.0"
-      - "${TANDEM_CLOCK:---realtime}"
+    - ugv-sim
+    - ${TANDEM_SCENARIO:-seed-delay-1s}
+    - --delay
+    - ${TANDEM_DELAY:-}
+    - --zenoh
+    - ${TANDEM_ZENOH:-tcp/zenoh-router:7447}
+    - --host
+    - 0.0.0.0
+    - --quad-port
+    - '14580'
+    - --ugv-port
+    - '14581'
+    - --gcs
+    - ${TANDEM_GCS:-host.docker.internal:14550}
+    - --peer-timeout
+    - '20.0'
+    - ${TANDEM_CLOCK:---realtime}
     depends_on:
       zenoh-router:
-        condition: "service_started"
+        condition: service_started
       radio:
-        condition: "service_healthy"
+        condition: service_healthy
       recorder:
-        condition: "service_healthy"
+        condition: service_healthy
     environment:
-      TANDEM_READY_FILE: "/tmp/ready"
+      TANDEM_READY_FILE: /tmp/ready
     healthcheck:
-      test: ["CMD", "test", "-f", "/tmp/ready"]
-      interval: "1s"
-      timeout: "2s"
+      test:
+      - CMD
+      - test
+      - -f
+      - /tmp/ready
+      interval: 1s
+      timeout: 2s
       retries: 60
-    tmpfs: ["/tmp"]
+    tmpfs:
+    - /tmp
     init: true
-    restart: "no"
-    extra_hosts: ["host.docker.internal:host-gateway"]
+    restart: 'no'
+    extra_hosts:
+    - host.docker.internal:host-gateway
   quad-ctrl:
-    image: "tandem:latest"
+    image: tandem:latest
     build:
-      context: ".."
-      dockerfile: "docker/Dockerfile"
+      context: ..
+      dockerfile: docker/Dockerfile
     command:
-      - "quad-ctrl"
-      - "${TANDEM_SCENARIO:-seed-delay-1s}"
-      - "--delay"
-      - "${TANDEM_DELAY:-}"
-      - "--zenoh"
-      - "${TANDEM_ZENOH:-tcp/zenoh-router:7447}"
-      - "--host"
-      - "0.0.0.0"
-      - "--quad-port"
-      - "14580"
-      - "--ugv-port"
-      - "14581"
-      - "--gcs"
-      - "${TANDEM_GCS:-host.docker.internal:14550}"
-      - "--peer-timeout"
-      - "20.0"
-      - "${TANDEM_CLOCK:---realtime}"
-      - "--sim-host"
-      - "quad-sim"
+    - quad-ctrl
+    - ${TANDEM_SCENARIO:-seed-delay-1s}
+    - --delay
+    - ${TANDEM_DELAY:-}
+    - --zenoh
+    - ${TANDEM_ZENOH:-tcp/zenoh-router:7447}
+    - --host
+    - 0.0.0.0
+    - --quad-port
+    - '14580'
+    - --ugv-port
+    - '14581'
+    - --gcs
+    - ${TANDEM_GCS:-host.docker.internal:14550}
+    - --peer-timeout
+    - '20.0'
+    - ${TANDEM_CLOCK:---realtime}
+    - --sim-host
+    - quad-sim
     depends_on:
       zenoh-router:
-        condition: "service_started"
+        condition: service_started
       radio:
-        condition: "service_healthy"
+        condition: service_healthy
       recorder:
-        condition: "service_healthy"
+        condition: service_healthy
       quad-sim:
-        condition: "service_healthy"
+        condition: service_healthy
     environment:
-      TANDEM_READY_FILE: "/tmp/ready"
+      TANDEM_READY_FILE: /tmp/ready
     healthcheck:
-      test: ["CMD", "test", "-f", "/tmp/ready"]
-      interval: "1s"
-      timeout: "2s"
+      test:
+      - CMD
+      - test
+      - -f
+      - /tmp/ready
+      interval: 1s
+      timeout: 2s
       retries: 60
-    tmpfs: ["/tmp"]
+    tmpfs:
+    - /tmp
     init: true
-    restart: "no"
+    restart: 'no'
   ugv-ctrl:
-    image: "tandem:latest"
+    image: tandem:latest
     build:
-      context: ".."
-      dockerfile: "docker/Dockerfile"
+      context: ..
+      dockerfile: docker/Dockerfile
     command:
-      - "ugv-ctrl"
-      - "${TANDEM_SCENARIO:-seed-delay-1s}"
-      - "--delay"
-      - "${TANDEM_DELAY:-}"
-      - "--zenoh"
-      - "${TANDEM_ZENOH:-tcp/zenoh-router:7447}"
-      - "--host"
-      - "0.0.0.0"
-      - "--quad-port"
-      - "14580"
-      - "--ugv-port"
-      - "14581"
-      - "--gcs"
-      - "${TANDEM_GCS:-host.docker.internal:14550}"
-      - "--peer-timeout"
-      - "20.0"
-      - "${TANDEM_CLOCK:---realtime}"
-      - "--sim-host"
-      - "ugv-sim"
+    - ugv-ctrl
+    - ${TANDEM_SCENARIO:-seed-delay-1s}
+    - --delay
+    - ${TANDEM_DELAY:-}
+    - --zenoh
+    - ${TANDEM_ZENOH:-tcp/zenoh-router:7447}
+    - --host
+    - 0.0.0.0
+    - --quad-port
+    - '14580'
+    - --ugv-port
+    - '14581'
+    - --gcs
+    - ${TANDEM_GCS:-host.docker.internal:14550}
+    - --peer-timeout
+    - '20.0'
+    - ${TANDEM_CLOCK:---realtime}
+    - --sim-host
+    - ugv-sim
     depends_on:
       zenoh-router:
-        condition: "service_started"
+        condition: service_started
       radio:
-        condition: "service_healthy"
+        condition: service_healthy
       recorder:
-        condition: "service_healthy"
+        condition: service_healthy
       ugv-sim:
-        condition: "service_healthy"
+        condition: service_healthy
     environment:
-      TANDEM_READY_FILE: "/tmp/ready"
+      TANDEM_READY_FILE: /tmp/ready
     healthcheck:
-      test: ["CMD", "test", "-f", "/tmp/ready"]
-      interval: "1s"
-      timeout: "2s"
+      test:
+      - CMD
+      - test
+      - -f
+      - /tmp/ready
+      interval: 1s
+      timeout: 2s
       retries: 60
-    tmpfs: ["/tmp"]
+    tmpfs:
+    - /tmp
     init: true
-    restart: "no"
+    restart: 'no'

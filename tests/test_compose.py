@@ -107,7 +107,7 @@ def test_lockstep_switch_parses():
 def test_check_names_the_service_and_field(tmp_path):
     lines = COMPOSE_YML.read_text().splitlines(keepends=True)
     start = lines.index("  ugv-ctrl:\n")
-    i = next(j for j in range(start, len(lines)) if lines[j].strip() == '- "20.0"')
+    i = next(j for j in range(start, len(lines)) if lines[j].strip() == "- '20.0'")
     lines[i] = lines[i].replace("20.0", "30.0")  # ugv-ctrl's --peer-timeout
     edited = tmp_path / "docker-compose.yml"
     edited.write_text("".join(lines))
@@ -143,13 +143,41 @@ def test_first_difference_cases():
     assert compose.first_difference(doc, other).startswith("service quad-ctrl: depends_on")
 
 
-def test_yaml_subset_round_trip_and_errors():
-    doc = {"a": {"b c": [1, "x: y", True, None], "d": "${V:-w}"}, "e": []}
-    assert compose.parse_yaml(compose.compose_yaml(doc)) == doc
-    with pytest.raises(compose.YamlSubsetError, match="line 2"):
+def test_yaml_round_trip_and_errors():
+    # strings YAML 1.1 would read as another type stay strings; order is kept
+    doc = {
+        "z": {"b c": [1, "x: y", True, None, "no", "20.0", "14580", "-c"], "d": "${V:-w}"},
+        "a": [],
+        "m": {},
+    }
+    text = compose.compose_yaml(doc)
+    assert text.startswith(compose.HEADER)
+    back = compose.parse_yaml(text)
+    assert back == doc and list(back) == ["z", "a", "m"]
+    with pytest.raises(compose.ComposeYamlError, match="line 2: mapping values are not allowed"):
+        compose.parse_yaml("a: 1\nb: c: d\n")
+    with pytest.raises(compose.ComposeYamlError, match="line 3: expected ',' or ']'"):
         compose.parse_yaml("a:\n  b: [1, 2\n")
-    with pytest.raises(compose.YamlSubsetError, match="has no value"):
-        compose.parse_yaml("a:\nb: 1\n")
+    with pytest.raises(compose.ComposeYamlError, match=r"line 3: found duplicate key 'b'"):
+        compose.parse_yaml("a:\n  b: 1\n  b: 2\n")
+    with pytest.raises(compose.ComposeYamlError, match="not a mapping"):
+        compose.parse_yaml("- 1\n")
+    with pytest.raises(compose.ComposeYamlError, match="not a mapping"):
+        compose.parse_yaml("# only a comment\n")
+
+
+def test_check_file_same_content_other_formatting_and_bad_yaml(tmp_path):
+    flow = tmp_path / "flow.yml"
+    flow.write_text(json.dumps(compose.compose_document()))  # JSON is YAML
+    assert compose.check_file(flow).endswith("same content, different formatting")
+    dated = tmp_path / "dated.yml"  # YAML types JSON has not: still one line
+    dated.write_text(compose.compose_yaml().replace("interval: 1s", "interval: 2024-01-01", 1))
+    assert compose.check_file(dated).endswith(
+        'service radio: healthcheck.interval is "2024-01-01", expected "1s"'
+    )
+    dup = tmp_path / "dup.yml"
+    dup.write_text(compose.compose_yaml() + "services: {}\n")
+    assert "duplicate key 'services'" in compose.check_file(dup)
 
 
 # --- the compose topology as local processes -------------------------------------

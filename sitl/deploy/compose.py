@@ -33,9 +33,10 @@ Environment variables (compose interpolation `${VAR:-default}`):
     TANDEM_GCS        where the sims send ground-station MAVLink (host.docker.internal:14550)
     TANDEM_UID, TANDEM_GID  the recorder's user, owner of the files in runs/ (1000)
 
-The YAML is written by a small emitter (block mappings and sequences, every
-scalar a JSON value, which YAML reads the same), so that no YAML library is
-needed to write it or to read it back (`parse_yaml` reads exactly that subset).
+The YAML is written with PyYAML's `yaml.safe_dump` (block style, the document's
+order) under a generated header comment, and read back with `yaml.safe_load`'s
+loader (duplicate keys refused); `--check` compares the file's mapping with the
+generated one and names the first service and field that differ.
 """
 
 from __future__ import annotations
@@ -46,6 +47,8 @@ import re
 import sys
 from pathlib import Path, PurePosixPath
 
+import yaml
+
 from tandem.sitl.deploy.process_table import ProcessSpec, process_table
 from tandem.sitl.procs.options import GCS_PORT, SitlOptions
 from tandem.sitl.scenario import load_scenario
@@ -54,6 +57,7 @@ __all__ = [
     "COMPOSE_FILE",
     "DEFAULT_SCENARIO",
     "ROUTER_SERVICE",
+    "ComposeYamlError",
     "compose_document",
     "compose_options",
     "compose_yaml",
@@ -63,7 +67,8 @@ __all__ = [
     "with_defaults",
 ]
 
-COMPOSE_FILE = Path(__file__).resolve().parent.parent / "docker" / "docker-compose.yml"
+# in a source checkout: sitl/deploy/compose.py -> docker/docker-compose.yml
+COMPOSE_FILE = Path(__file__).resolve().parents[2] / "docker" / "docker-compose.yml"
 DEFAULT_SCENARIO = "seed-delay-1s"
 ROUTER_SERVICE = "zenoh-router"
 ROUTER_PORT = 7447
@@ -78,8 +83,8 @@ CONTROLLER_SIM = {"quad-ctrl": "quad-sim", "ugv-ctrl": "ugv-sim"}
 SIMS = ("quad-sim", "ugv-sim")
 
 HEADER = (
-    "# Generated from sitl/process_table.py by `python -m tandem.sitl.deploy.compose --write "
-    "docker/docker-compose.yml`: do not edit.\n"
+    "# Generated from sitl/deploy/process_table.py by "
+    "`python -m tandem.sitl.deploy.compose --write docker/docker-compose.yml`: do not edit.\n"
     '# Run from the repository root: see README.md, "docker compose".\n'
 )
 
@@ -149,7 +154,7 @@ def compose_document() -> dict:
     names = {spec.name for spec in table}
     missing = (set(CONTROLLER_SIM) | set(CONTROLLER_SIM.values()) | set(SIMS)) - names
     if missing:
-        raise ValueError(f"process table lacks {sorted(missing)}: update sitl/compose.py")
+        raise ValueError(f"process table lacks {sorted(missing)}: update sitl/deploy/compose.py")
     services: dict = {
         ROUTER_SERVICE: {
             "image": ZENOH_IMAGE,
@@ -174,96 +179,53 @@ def with_defaults(text: str, env: dict[str, str] | None = None) -> str:
     return _DEFAULT.sub(lambda m: env.get(m.group(1)) or m.group(2), text)
 
 
-# --- the YAML subset: block mappings and sequences, JSON scalars -----------------
-
-_PLAIN_KEY = re.compile(r"[A-Za-z0-9_.-]+")
-_FLOW_WIDTH = 60
+# --- the YAML file ---------------------------------------------------------------
 
 
-def _key(k: str) -> str:
-    return k if _PLAIN_KEY.fullmatch(k) else json.dumps(k)
+class ComposeYamlError(ValueError):
+    """A compose file that is not YAML, has a duplicate key, or is not a mapping."""
 
 
-def _emit(node, indent: int, lines: list[str]) -> None:
-    pad = " " * indent
-    if isinstance(node, dict):
-        for k, v in node.items():
-            if isinstance(v, list) and len(flow := json.dumps(v)) <= _FLOW_WIDTH:
-                lines.append(f"{pad}{_key(k)}: {flow}")  # a short list on one line
-            elif isinstance(v, (dict, list)) and v:
-                lines.append(f"{pad}{_key(k)}:")
-                _emit(v, indent + 2, lines)
-            else:
-                lines.append(f"{pad}{_key(k)}: {json.dumps(v)}")
-    else:
-        for item in node:
-            if isinstance(item, (dict, list)):
-                raise TypeError("the emitter writes sequences of scalars only")
-            lines.append(f"{pad}- {json.dumps(item)}")
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """yaml.safe_load, except that a mapping with a key twice is an error (PyYAML
+    keeps the last one silently; a drift check must not)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    "while constructing a mapping", node.start_mark,
+                    f"found duplicate key {key!r}", key_node.start_mark,
+                )  # fmt: skip
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
 
 
 def compose_yaml(doc: dict | None = None) -> str:
-    """The compose file's text (short lists in JSON flow style, commands one item a line)."""
-    lines: list[str] = []
-    _emit(compose_document() if doc is None else doc, 0, lines)
-    return HEADER + "\n".join(lines) + "\n"
-
-
-class YamlSubsetError(ValueError):
-    """Text outside the YAML subset `compose_yaml` writes."""
+    """The compose file's text: the header, then `yaml.safe_dump` of the document
+    (block style, in the document's order; strings that YAML would read as another
+    type, such as "no" or "20.0", quoted)."""
+    body = yaml.safe_dump(
+        compose_document() if doc is None else doc,
+        sort_keys=False, default_flow_style=False, allow_unicode=True, width=1_000_000,
+    )  # fmt: skip
+    return HEADER + body
 
 
 def parse_yaml(text: str) -> dict:
-    """Read back what `compose_yaml` writes (comments, block mappings and sequences,
-    JSON scalars); anything else is a YamlSubsetError naming the line."""
-    rows: list[tuple[int, int, str]] = []
-    for n, raw in enumerate(text.splitlines(), 1):
-        stripped = raw.strip()
-        if not stripped or stripped.startswith("#"):
-            continue
-        rows.append((n, len(raw) - len(raw.lstrip(" ")), stripped))
-    pos = 0
-
-    def scalar(n: int, s: str):
-        try:
-            return json.loads(s)
-        except json.JSONDecodeError:
-            raise YamlSubsetError(f"line {n}: not a JSON scalar: {s}") from None
-
-    def block(indent: int):
-        nonlocal pos
-        n, _, s = rows[pos]
-        if s.startswith("- "):
-            seq = []
-            while pos < len(rows) and rows[pos][1] == indent and rows[pos][2].startswith("- "):
-                seq.append(scalar(rows[pos][0], rows[pos][2][2:]))
-                pos += 1
-            return seq
-        out: dict = {}
-        while pos < len(rows) and rows[pos][1] == indent:
-            n, _, s = rows[pos]
-            m = re.fullmatch(r'("(?:[^"\\]|\\.)*"|[A-Za-z0-9_.-]+):(?: (.*))?', s)
-            if not m:
-                raise YamlSubsetError(f"line {n}: expected `key: value`: {s}")
-            key = json.loads(m.group(1)) if m.group(1).startswith('"') else m.group(1)
-            if key in out:
-                raise YamlSubsetError(f"line {n}: duplicate key {key}")
-            pos += 1
-            if m.group(2) is not None:
-                out[key] = scalar(n, m.group(2))
-            elif pos < len(rows) and rows[pos][1] > indent:
-                out[key] = block(rows[pos][1])
-            else:
-                raise YamlSubsetError(f"line {n}: {key} has no value")
-        return out
-
-    if not rows:
-        raise YamlSubsetError("empty document")
-    doc = block(rows[0][1])
-    if pos < len(rows):
-        raise YamlSubsetError(f"line {rows[pos][0]}: unexpected indentation: {rows[pos][2]}")
+    """The mapping a compose file holds (`yaml.safe_load`, duplicate keys refused);
+    anything else is a ComposeYamlError on one line, naming the line."""
+    try:
+        doc = yaml.load(text, Loader=_UniqueKeyLoader)  # safe: a yaml.SafeLoader
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}: " if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise ComposeYamlError(f"{where}{' '.join(problem.split())}") from None
     if not isinstance(doc, dict):
-        raise YamlSubsetError("the document is not a mapping")
+        raise ComposeYamlError("the document is not a mapping")
     return doc
 
 
@@ -278,7 +240,7 @@ def first_difference(expected: dict, actual: dict) -> str | None:
 def _differences(expected: dict, actual: dict):
     exp_s, act_s = expected.get("services", {}), actual.get("services", {})
     if set(expected) != set(actual):
-        yield f"top-level keys {sorted(actual)}, expected {sorted(expected)}"
+        yield f"top-level keys {sorted(actual, key=str)}, expected {sorted(expected)}"
     yield from (f"service {s}: missing" for s in exp_s if s not in act_s)
     yield from (f"service {s}: not in the process table" for s in act_s if s not in exp_s)
     if list(act_s) != list(exp_s):
@@ -317,7 +279,8 @@ def _wheres(path: str, a, e):
         if len(a) != len(e):
             yield f"{path} has {len(a)} items, expected {len(e)}"
     elif a != e or type(a) is not type(e):
-        yield f"{path} is {json.dumps(a)}, expected {json.dumps(e)}"
+        # default=str: YAML values JSON has not (a date, a set) in a hand-edited file
+        yield f"{path} is {json.dumps(a, default=str)}, expected {json.dumps(e, default=str)}"
 
 
 def check_file(path: Path) -> str | None:
@@ -325,7 +288,7 @@ def check_file(path: Path) -> str | None:
     text = Path(path).read_text()
     try:
         actual = parse_yaml(text)
-    except YamlSubsetError as exc:
+    except ComposeYamlError as exc:
         return f"{path}: {exc}"
     diff = first_difference(compose_document(), actual)
     if diff is None and text != compose_yaml():
