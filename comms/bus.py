@@ -6,14 +6,12 @@ process is a client connecting to it. Under docker compose a separate Zenoh
 router plays that role and every tandem process is a client. Multicast
 scouting is off, so nothing outside the machine is involved.
 
-Payloads are rows of float64 (C order), several rows per message: a row keeps
-its own sim time stamp, so batching changes no timing. Key expressions:
-
-    tandem/radio/tx/{quad,ugv}   samples a vehicle sends over the radio
-    tandem/radio/rx/{quad,ugv}   samples the radio delivers to a vehicle
-    tandem/log/<topic>           log rows (topic as in analysis/logformat/schema.py)
-    tandem/truth/ugv             the UGV's true pose, for the quadrotor sim's deck contact
-    tandem/ctl/<process>         control messages (JSON): ready, done, counters
+Log payloads are rows of float64 (C order), several rows per message
+(`RowPublisher`, `RowSubscriber`): a row keeps its own sim time stamp, so batching
+changes no timing. The radio's payloads are opaque bytes here (`BytesPublisher`,
+`BytesSubscriber`; MAVLink 2 frames of the tandem dialect, framed by
+`tandem.comms.mavframe`). The key expressions are spelled in `tandem.comms.keys`; the
+whole wire protocol is docs/wire-protocol.md.
 """
 
 from __future__ import annotations
@@ -32,6 +30,8 @@ from tandem.comms.errors import CommsError
 __all__ = [
     "DEFAULT_ENDPOINT",
     "BusConfig",
+    "BytesPublisher",
+    "BytesSubscriber",
     "RowPublisher",
     "RowSubscriber",
     "open_session",
@@ -140,6 +140,78 @@ class RowSubscriber:
 
     def try_recv(self) -> tuple[str, np.ndarray] | None:
         """A batch if one is waiting, else None."""
+        while True:
+            try:
+                item = self._q.get_nowait()
+            except queue.Empty:
+                return None
+            out = self._decode(item)
+            if out is not None:
+                return out
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class BytesPublisher:
+    """Publishes opaque payloads on one key, reliably (congestion control BLOCK)."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.key = key
+        self._pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.sent = 0  # messages
+
+    def put(self, data: bytes) -> None:
+        self._pub.put(data)
+        self.sent += 1
+
+    def close(self) -> None:
+        self._pub.undeclare()
+
+
+class BytesSubscriber:
+    """Receives payloads on a key expression, in order, each decoded by `decode`.
+
+    `decode(data) -> object | None`: None (or an exception it raises) counts the
+    payload in `bad` and skips it. The Zenoh callback only queues the bytes.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, decode=bytes) -> None:
+        self.key = key
+        self.decode = decode
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        put = self._q.put
+        self._sub = session.declare_subscriber(
+            key, lambda sample: put((str(sample.key_expr), sample.payload.to_bytes()))
+        )
+        self.bad = 0
+
+    def _decode(self, item) -> tuple[str, object] | None:
+        key, data = item
+        try:
+            out = self.decode(data)
+        except Exception:  # garbage must not end a run
+            out = None
+        if out is None:
+            self.bad += 1
+            return None
+        return key, out
+
+    def recv(self, timeout_s: float | None = None) -> tuple[str, object] | None:
+        """The next decoded payload (key, value); None on timeout."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            try:
+                item = self._q.get(timeout=left)
+            except queue.Empty:
+                return None
+            out = self._decode(item)
+            if out is not None:
+                return out
+
+    def try_recv(self) -> tuple[str, object] | None:
+        """A decoded payload if one is waiting, else None."""
         while True:
             try:
                 item = self._q.get_nowait()

@@ -7,6 +7,18 @@ both controllers have asked, i.e. subscribed to their deliveries) and `tandem/ct
 wall-clock start, fixed by the first query, for real-time pacing). Every sample
 it carries is logged on /radio/link. It ends when the recorder says it is done,
 or on SIGINT/SIGTERM.
+
+Payload (protocol version 2, docs/wire-protocol.md): MAVLink 2 frames of the tandem
+dialect, several per Zenoh message. The radio parses every message it receives on
+`tandem/radio/tx/<me>` to learn each sample's stamp (seq·Δt_c, exactly). Frames of
+another message or system id than the sender's (TANDEM_QUAD_STATE from sysid 1 on
+the quadrotor's key, TANDEM_UGV_STATE from sysid 2 on the UGV's) are dropped and
+counted as `foreign`; malformed frames and junk bytes are dropped and counted as
+`malformed` / `junk_bytes` (the done message's `frames` entry, and a log line).
+Lockstep: a message whose every byte is a valid frame of its sender is forwarded
+unchanged; otherwise only its valid frames are, re-packed (their own sysid, compid
+and payload; the radio's packet sequence numbers). Real time: due frames are
+re-packed, one message per direction and release.
 """
 
 from __future__ import annotations
@@ -19,15 +31,26 @@ import time
 import numpy as np
 import zenoh
 
+from tandem.comms import keys
+from tandem.comms.mavframe import (
+    MSG_TANDEM_QUAD_STATE,
+    MSG_TANDEM_UGV_STATE,
+    StateStats,
+    pack_states,
+    parse_states,
+)
 from tandem.comms.radio import DELIVERED, Impairments, RadioBuffer
-from tandem.sitl.procs.common import DONE_KEY, LogStreams, Stop, open_bus, publish_done, say_ready
-from tandem.sitl.procs.options import RADIO_TX, SitlOptions
+from tandem.sitl.procs.common import LogStreams, Stop, open_bus, publish_done, say_ready
+from tandem.sitl.procs.options import QUAD_SYSID, RADIO_TX, UGV_SYSID, SitlOptions
 
 __all__ = ["radio_main"]
 
 log = logging.getLogger(__name__)
 _DIRECTION = {"quad": 0, "ugv": 1}  # 0 quadrotor→UGV, 1 UGV→quadrotor
 _PEER = {"quad": "ugv", "ugv": "quad"}
+_MSGID = {"quad": MSG_TANDEM_QUAD_STATE, "ugv": MSG_TANDEM_UGV_STATE}  # what each end sends
+_SYSID = {"quad": QUAD_SYSID, "ugv": UGV_SYSID}
+_SENDER = ("quad", "ugv")  # by direction
 _EPOCH_LEAD_S = 0.5  # the epoch is set this far after the first query
 # Real time: a sample is passed on this much before its due wall time, so that it is
 # waiting in the receiver's buffer when the receiver's step at stamp + τ comes (the
@@ -47,17 +70,17 @@ def radio_main(opts: SitlOptions, listen: str | None, impairments: Impairments) 
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     subs = [
         session.declare_subscriber(
-            f"tandem/radio/tx/{me}",
+            keys.radio_tx(me),
             lambda s, me=me: inbox.put(("tx", me, s.payload.to_bytes())),
         )
         for me in RADIO_TX
     ]
     done_sub = session.declare_subscriber(
-        f"{DONE_KEY}/*", lambda s: inbox.put(("done", str(s.key_expr).rsplit("/", 1)[-1], b""))
+        keys.done("*"), lambda s: inbox.put(("done", str(s.key_expr).rsplit("/", 1)[-1], b""))
     )
     pubs = {
         me: session.declare_publisher(
-            f"tandem/radio/rx/{me}", congestion_control=zenoh.CongestionControl.BLOCK
+            keys.radio_rx(me), congestion_control=zenoh.CongestionControl.BLOCK
         )
         for me in RADIO_TX
     }
@@ -78,13 +101,15 @@ def radio_main(opts: SitlOptions, listen: str | None, impairments: Impairments) 
     def on_epoch(query: zenoh.Query) -> None:
         if not epoch:
             epoch.append(time.time() + _EPOCH_LEAD_S)
-        query.reply("tandem/ctl/epoch", repr(epoch[0]))
+        query.reply(keys.EPOCH, repr(epoch[0]))
 
     queryables = [
-        session.declare_queryable("tandem/ctl/radio_ready/*", on_ready),
-        session.declare_queryable("tandem/ctl/epoch", on_epoch),
+        session.declare_queryable(keys.radio_ready("*"), on_ready),
+        session.declare_queryable(keys.EPOCH, on_epoch),
     ]
     buf = RadioBuffer(sc.delay_s, impairments, np.random.default_rng(sc.seed + 7919))
+    rx = _Frames(sc.control_dt_s)
+    tau = sc.delay_s
     t_start = time.monotonic()
     ctrl_done: set[str] = set()
     try:
@@ -100,32 +125,31 @@ def radio_main(opts: SitlOptions, listen: str | None, impairments: Impairments) 
             except queue.Empty:
                 kind = None
             if kind == "tx":
-                ncols = len(RADIO_TX[who])
-                if len(data) == 0 or len(data) % (8 * ncols):
-                    continue
-                rows = np.frombuffer(data, dtype=np.float64).reshape(-1, ncols)
+                frames_in, clean = rx.parse(who, data)
                 wall = time.monotonic() - t_start
+                d = _DIRECTION[who]
                 if not opts.realtime:
-                    pubs[_PEER[who]].put(data)  # lockstep: the receiver holds until due
-                    for row in rows.tolist():
-                        logs.add("/radio/link", (row[0], _DIRECTION[who], row[0] + sc.delay_s,
-                                                 wall, DELIVERED))  # fmt: skip
-                    buf.counts["delivered"] += len(rows)
+                    if frames_in:  # lockstep: the receiver holds until due
+                        pubs[_PEER[who]].put(data if clean else rx.repack(d, frames_in))
+                    for stamp, _, _ in frames_in:
+                        logs.add("/radio/link", (stamp, d, stamp + tau, wall, DELIVERED))
+                    buf.counts["delivered"] += len(frames_in)
                 else:
                     now = time.time() - epoch[0] if epoch else 0.0
-                    for row in rows.tolist():
-                        due, status = buf.accept(_DIRECTION[who], tuple(row), now)
+                    for item in frames_in:
+                        due, status = buf.accept(d, item, now)
                         if status == 2:
-                            logs.add("/radio/link", (row[0], _DIRECTION[who], due, wall, status))
+                            logs.add("/radio/link", (item[0], d, due, wall, status))
             elif kind == "done":
                 if who in ("quad-ctrl", "ugv-ctrl"):
                     ctrl_done.add(who)
                     if len(ctrl_done) == 2:
-                        publish_done(session, "radio", {"counts": buf.counts}, [logs])
+                        info = {"counts": buf.counts, "frames": rx.as_dict()}
+                        publish_done(session, "radio", info, [logs])
                 elif who == "recorder":
                     break
             if opts.realtime and epoch:
-                _deliver(buf, pubs, logs, epoch[0], t_start, sc.delay_s)
+                _deliver(buf, rx, pubs, logs, epoch[0], t_start, sc.delay_s)
         return 0
     except KeyboardInterrupt:
         return 0
@@ -138,21 +162,90 @@ def radio_main(opts: SitlOptions, listen: str | None, impairments: Impairments) 
         for p in pubs.values():
             p.undeclare()
         session.close()
-        log.info("radio counts %s", json.dumps(buf.counts))
+        log.info("radio counts %s, frames %s", json.dumps(buf.counts), json.dumps(rx.as_dict()))
 
 
-def _deliver(buf: RadioBuffer, pubs, logs: LogStreams, epoch: float, t_start: float,
-             delay_s: float) -> None:  # fmt: skip
+class _Frames:
+    """Parsing and re-packing of the radio's MAVLink frames, with their counts."""
+
+    def __init__(self, dtc: float) -> None:
+        self.dtc = dtc
+        self.stats = {me: StateStats() for me in RADIO_TX}
+        self.foreign = {me: 0 for me in RADIO_TX}
+        self.empty = 0  # empty messages
+        self.repacked = 0  # messages forwarded re-packed (lockstep: not clean)
+        self._seq = [0, 0]  # the radio's packet sequence numbers, by direction
+
+    def parse(self, who: str, data: bytes) -> tuple[list[tuple], bool]:
+        """A tx message of `who` → ([(stamp_s, compid, fields)], clean).
+
+        clean: every byte was a valid frame of `who`'s message and system id.
+        """
+        st = self.stats[who]
+        before = _rejected(st)
+        try:
+            got = parse_states(data, st)
+        except Exception:  # parse_states does not raise on content; be sure
+            log.exception("radio: a %s message failed to parse", who)
+            st.truncated += 1
+            return [], False
+        if not data:
+            self.empty += 1
+        msgid, sysid, dtc = _MSGID[who], _SYSID[who], self.dtc
+        out = [(s[1] * dtc, c, s) for m, sy, c, s in got if m == msgid and sy == sysid]
+        foreign = len(got) - len(out)
+        self.foreign[who] += foreign
+        clean = bool(data) and not foreign and _rejected(st) == before
+        return out, clean
+
+    def repack(self, direction: int, items) -> bytes:
+        """MAVLink 2 frames of the sender's message for `items`, in order (runs of one compid)."""
+        who = _SENDER[direction]
+        msgid, sysid = _MSGID[who], _SYSID[who]
+        seq = self._seq[direction]
+        parts = []
+        i, n = 0, len(items)
+        while i < n:
+            compid = items[i][1]
+            j = i
+            while j < n and items[j][1] == compid:
+                j += 1
+            parts.append(pack_states(msgid, [it[2] for it in items[i:j]], sysid, compid, seq))
+            seq += j - i
+            i = j
+        self._seq[direction] = seq & 0xFF
+        self.repacked += 1
+        return b"".join(parts)
+
+    def as_dict(self) -> dict:
+        out = {}
+        for me, st in self.stats.items():
+            out[me] = {"frames": st.frames, "foreign": self.foreign[me],
+                       "malformed": st.bad_crc + st.bad_length + st.bad_flags + st.unknown
+                       + st.truncated, "junk_bytes": st.junk, "signed": st.signed}  # fmt: skip
+        out["empty_messages"] = self.empty
+        out["repacked_messages"] = self.repacked
+        return out
+
+
+def _rejected(st: StateStats) -> int:
+    """Everything parse_states refused: every byte of a message is either in an accepted
+    frame or counted here, so no change across a parse means the message was all frames."""
+    return st.bad_crc + st.bad_length + st.bad_flags + st.unknown + st.truncated + st.junk
+
+
+def _deliver(buf: RadioBuffer, rx: _Frames, pubs, logs: LogStreams, epoch: float,
+             t_start: float, delay_s: float) -> None:  # fmt: skip
     """Real time: pass on every sample whose time has come, one message per direction."""
     due = buf.pop_due(time.time() - epoch + RELEASE_LEAD_S)
     if not due:
         return
     wall = time.monotonic() - t_start
     by_dir: dict[int, list] = {0: [], 1: []}
-    for direction, row, status in due:
-        by_dir[direction].extend(row)
-        logs.add("/radio/link", (row[0], direction, row[0] + delay_s, wall, status))
-    for direction, flat in by_dir.items():
-        if flat:
+    for direction, item, status in due:
+        by_dir[direction].append(item)
+        logs.add("/radio/link", (item[0], direction, item[0] + delay_s, wall, status))
+    for direction, items in by_dir.items():
+        if items:
             receiver = "ugv" if direction == 0 else "quad"
-            pubs[receiver].put(np.asarray(flat, dtype=np.float64).tobytes())
+            pubs[receiver].put(rx.repack(direction, items))

@@ -1,0 +1,328 @@
+"""The onboard-controller process (quad-ctrl, ugv-ctrl): one program for both vehicles.
+
+It reads its vehicle's measured state over the lockstep MAVLink link
+(`tandem.comms.simlink`), converts it to the paper's frame, takes the peer's radio
+samples the radio delivered, and calls the one control step
+(`tandem.sitl.sim.control_step`) with the scenario's controller, exactly as the
+in-process engine does. What differs between the two vehicles is only the `_Vehicle`
+table below: which MAVLink fields make the measurement, which topics it logs.
+
+Lockstep: at step j ≥ N (N = τ in control steps) it waits for the peer's sample
+stamped exactly (j − N)·Δt and delivers it; streams the other side waits on are
+flushed at least every N/4 rows, so the two vehicle loops run in parallel with
+lookahead τ. Real time: it delivers every sample the radio has passed on whose stamp
+is ≤ t − τ (the radio holds each for τ of wall time, releasing it slightly early).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from tandem.comms import frames, keys
+from tandem.comms.bus import BytesPublisher, BytesSubscriber, RowPublisher
+from tandem.comms.mavframe import (
+    MSG_TANDEM_QUAD_STATE,
+    MSG_TANDEM_UGV_STATE,
+    StateStats,
+    pack_states,
+    parse_states,
+)
+from tandem.comms.simlink import ControllerLink, StateMsg, mavlink
+from tandem.sitl.procs.common import (
+    LogStreams,
+    Stop,
+    ask_yes,
+    open_bus,
+    publish_done,
+    say_ready,
+    wait_for,
+    wait_recorder,
+)
+from tandem.sitl.procs.options import (
+    QUAD_SYSID,
+    RADIO_USED_COLUMNS,
+    UGV_SYSID,
+    SitlOptions,
+    batch_rows,
+    counters_row,
+    sim_address,
+)
+from tandem.sitl.sim.control_step import QuadStep, UgvStep, build_controllers
+from tandem.vehicles.controller_api import (
+    QuadMeasurement,
+    QuadSample,
+    UgvMeasurement,
+    UgvSample,
+)
+
+__all__ = ["controller_main", "quad_ctrl_main", "ugv_ctrl_main"]
+
+_ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
+SETUP_TIMEOUT_S = 30.0
+
+
+def _quad_measurement(st: StateMsg) -> QuadMeasurement:
+    x, y, z = frames.ned_to_paper_position(st.north, st.east, st.down)
+    vx, vy, vz = frames.ned_to_paper_velocity(st.vn, st.ve, st.vd)
+    phi, theta, psi = frames.ned_to_paper_euler(st.roll, st.pitch, st.yaw)
+    dphi, dtheta, dpsi = frames.ned_to_paper_rates(st.rollspeed, st.pitchspeed, st.yawspeed)
+    return QuadMeasurement(x, vx, y, vy, z, vz, phi, dphi, theta, dtheta, psi, dpsi)
+
+
+def _ugv_measurement(st: StateMsg) -> UgvMeasurement:
+    return UgvMeasurement(*frames.ned_to_paper_ugv_pose(st.north, st.east, st.yaw))
+
+
+# --- the radio: MAVLink 2 frames of the tandem dialect (docs/wire-protocol.md) -------------
+
+RADIO_COMPID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
+RADIO_MSGID = {"quad": MSG_TANDEM_QUAD_STATE, "ugv": MSG_TANDEM_UGV_STATE}  # what `me` sends
+RADIO_SYSID = {"quad": QUAD_SYSID, "ugv": UGV_SYSID}
+
+
+def _quad_sample(s: tuple, dtc: float) -> QuadSample:
+    """TANDEM_QUAD_STATE (declaration order) → QuadSample; stamp = seq·Δt_c exactly."""
+    seq = s[1]
+    return QuadSample(seq, seq * dtc, *s[2:11], bool(s[11]))
+
+
+def _ugv_sample(s: tuple, dtc: float) -> UgvSample:
+    """TANDEM_UGV_STATE (declaration order) → UgvSample; stamp = seq·Δt_c exactly."""
+    seq = s[1]
+    return UgvSample(seq, seq * dtc, *s[2:])
+
+
+def _quad_fields(s: QuadSample) -> tuple:
+    """QuadSample → TANDEM_QUAD_STATE fields (declaration order; time_usec = stamp in µs)."""
+    return (round(s[1] * 1e6), s[0], *s[2:11], 1 if s[11] else 0)
+
+
+def _ugv_fields(s: UgvSample) -> tuple:
+    """UgvSample → TANDEM_UGV_STATE fields (declaration order; time_usec = stamp in µs)."""
+    return (round(s[1] * 1e6), s[0], *s[2:])
+
+
+_ENCODE = {"quad": _quad_fields, "ugv": _ugv_fields}
+
+
+class RadioOut:
+    """The tx publisher: this vehicle's samples as MAVLink 2 frames, `batch` per message.
+
+    Frames carry the vehicle's system id, component 191 and a running packet sequence
+    number (mod 256) that continues across messages.
+    """
+
+    def __init__(self, session, me: str, batch: int) -> None:
+        self.pub = BytesPublisher(session, keys.radio_tx(me))
+        self.msgid, self.sysid = RADIO_MSGID[me], RADIO_SYSID[me]
+        self.encode = _ENCODE[me]
+        self.batch = max(1, int(batch))
+        self.mav_seq = 0
+        self.sent_frames = 0
+        self._rows: list[tuple] = []
+
+    def add(self, sample) -> None:
+        """Queue one sample; publishes when the batch is full."""
+        self._rows.append(self.encode(sample))
+        if len(self._rows) >= self.batch:
+            self.flush()
+
+    def flush(self) -> None:
+        rows = self._rows
+        if rows:
+            self.pub.put(pack_states(self.msgid, rows, self.sysid, RADIO_COMPID, self.mav_seq))
+            self.mav_seq = (self.mav_seq + len(rows)) & 0xFF
+            self.sent_frames += len(rows)
+            rows.clear()
+
+    def close(self) -> None:
+        self.flush()
+        self.pub.close()
+
+
+class RadioDecoder:
+    """Bytes from the radio → the peer's samples (QuadSample/UgvSample), in frame order.
+
+    Malformed frames (`parse_states`' rejections) and frames of another message or
+    system id than the peer's are counted and dropped; a payload with no valid frame
+    decodes to None (the subscriber counts it in `bad`).
+    """
+
+    def __init__(self, peer: str, sample, dtc: float) -> None:
+        self.msgid, self.sysid, self.dtc = RADIO_MSGID[peer], RADIO_SYSID[peer], dtc
+        self.sample = sample  # _quad_sample or _ugv_sample
+        self.stats = StateStats()
+        self.foreign = 0
+
+    def __call__(self, data: bytes) -> list | None:
+        msgid, sysid, dtc, sample = self.msgid, self.sysid, self.dtc, self.sample
+        out = []
+        for m, sys_, _, s in parse_states(data, self.stats):
+            if m == msgid and sys_ == sysid:
+                out.append(sample(s, dtc))
+            else:
+                self.foreign += 1
+        return out or None
+
+    def as_dict(self) -> dict:
+        st = self.stats
+        return {"frames": st.frames, "foreign": self.foreign,
+                "malformed": st.bad_crc + st.bad_length + st.bad_flags + st.unknown
+                + st.truncated, "junk_bytes": st.junk}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class _Vehicle:
+    """What makes quad-ctrl and ugv-ctrl different."""
+
+    name: str  # process name
+    me: str  # radio end: "quad" or "ugv"
+    peer: str
+    sysid: int
+    topics: tuple[str, ...]  # log topics the control step writes (plus /mavlink)
+    measurement: Callable[[StateMsg], tuple]
+    peer_sample: Callable[[tuple, float], tuple]  # the peer's radio fields → its sample
+
+
+QUAD = _Vehicle("quad-ctrl", "quad", "ugv", QUAD_SYSID,
+                ("/quad/measured", "/quad/command", "/joint", "/landing"),
+                _quad_measurement, _ugv_sample)  # fmt: skip
+UGV = _Vehicle("ugv-ctrl", "ugv", "quad", UGV_SYSID, ("/ugv/measured", "/ugv/command"),
+               _ugv_measurement, _quad_sample)  # fmt: skip
+
+
+class RadioIn:
+    """The peer's samples as they arrive from the radio, kept until their due step.
+
+    `sub.recv`/`try_recv` give (key, samples), each sample indexable with the sender's
+    step (seq) first (a `BytesSubscriber` with a `RadioDecoder`); `decode` is applied to
+    a sample when it is delivered.
+    """
+
+    def __init__(self, sub, decode, dtc: float, timeout_s: float) -> None:
+        self.sub, self.decode, self.dtc, self.timeout_s = sub, decode, dtc, timeout_s
+        self.rows: dict[int, tuple] = {}  # by the sender's step (seq)
+        self.duplicates = 0
+
+    def _take(self, arr) -> None:
+        for row in arr.tolist() if isinstance(arr, np.ndarray) else arr:
+            seq = int(row[0])
+            if seq in self.rows:
+                self.duplicates += 1
+            self.rows[seq] = row
+
+    def exact(self, seq: int) -> tuple:
+        """Lockstep: the sample of the peer's step `seq`, waiting for it; older ones dropped."""
+        while seq not in self.rows:
+            item = self.sub.recv(self.timeout_s)
+            if item is None:
+                have = f"{min(self.rows)}..{max(self.rows)}" if self.rows else "none"
+                raise OSError(
+                    f"no radio sample of step {seq} for {self.timeout_s:g} s "
+                    f"(holding steps {have}; {self.sub.bad} malformed batches)"
+                )
+            self._take(item[1])
+        row = self.rows.pop(seq)
+        for old in [s for s in self.rows if s < seq]:
+            del self.rows[old]
+        return (self.decode(row),)
+
+    def released(self, t_s: float, tau_s: float) -> tuple:
+        """Real time: every sample delivered so far with stamp ≤ t − τ, oldest first."""
+        while (item := self.sub.try_recv()) is not None:
+            self._take(item[1])
+        limit = math.floor((t_s - tau_s) / self.dtc + 1e-9)  # never a sample stamped later
+        due = sorted(s for s in self.rows if s <= limit)
+        return tuple(self.decode(self.rows.pop(s)) for s in due)
+
+
+def _delivered(sample):
+    """RadioIn's decode: the RadioDecoder already made the sample."""
+    return sample
+
+
+def _wait_radio_ready(session, me: str, timeout_s: float) -> None:
+    """Wait until the radio has heard from both controllers (after their subscriptions)."""
+    key = keys.radio_ready(me)
+    wait_for("the radio to hear from both controllers", lambda: ask_yes(session, key), timeout_s)
+
+
+def controller_main(opts: SitlOptions, v: _Vehicle) -> int:
+    """Run one vehicle's onboard computer until the run ends (or a signal)."""
+    stop = Stop()
+    sc = opts.resolve()
+    quad_ctrl, ugv_ctrl = build_controllers(sc)
+    session = open_bus(opts.endpoint)
+    b = batch_rows(sc)
+    tx = RadioOut(session, v.me, b)
+    rx_decode = RadioDecoder(v.peer, v.peer_sample, sc.control_dt_s)
+    rx = BytesSubscriber(session, keys.radio_rx(v.me), rx_decode)
+    logs = LogStreams(session, [*v.topics, "/mavlink"], b)
+    used = RowPublisher(session, keys.radio_used(v.me), len(RADIO_USED_COLUMNS), b)
+    link = None
+    try:
+        port = opts.quad_port if v.me == "quad" else opts.ugv_port
+        link = ControllerLink(v.sysid, sim_address(opts, port), bind=(opts.host, 0),
+                              peer_timeout_s=opts.peer_timeout_s)  # fmt: skip
+        emit = {topic: logs.pubs[topic].add for topic in v.topics}
+        step = QuadStep(quad_ctrl, emit) if v.me == "quad" else UgvStep(ugv_ctrl, emit)
+        radio = RadioIn(rx, _delivered, sc.control_dt_s, opts.peer_timeout_s)
+        wait_recorder(session, SETUP_TIMEOUT_S)
+        _wait_radio_ready(session, v.me, SETUP_TIMEOUT_S)
+        say_ready(v.name)
+        N, dtc = sc.delay_steps, sc.control_dt_s
+        steps = math.ceil(sc.n_steps / sc.physics_per_control)
+        none = ()
+        for j in range(steps):
+            st = link.recv_state(first=(j == 0))
+            t = j * dtc
+            if st.time_ms != round(t * 1000):
+                raise OSError(f"{v.name}: sim sent step {st.time_ms} ms, expected "
+                              f"{round(t * 1000)} ms")  # fmt: skip
+            if opts.realtime:
+                peer = radio.released(t, sc.delay_s)
+            else:
+                peer = radio.exact(j - N) if j >= N else none
+            meas = v.measurement(st)
+            if v.me == "quad":
+                out = step(j, t, meas, st.landed_state == _ON_GROUND, peer)
+            else:
+                out = step(j, t, meas, peer)
+            link.send_controls(round(t * 1e6), out.command)
+            tx.add(out.sample)
+            latest = step.latest
+            if latest is not None:
+                used.add((t, latest.t_s, t - latest.t_s))
+            if j % sc.control_rate_hz == 0:
+                logs.add("/mavlink", counters_row(t, v.name, link.counters))
+            if stop.requested:
+                break
+        tx.flush()
+        publish_done(session, v.name, {
+            "counters": link.counters.as_dict(), "radio_duplicates": radio.duplicates,
+            "radio_rx": {**rx_decode.as_dict(), "bad_messages": rx.bad},
+            "radio_tx_frames": tx.sent_frames,
+        }, [logs, used])  # fmt: skip
+        return 0
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        for c in (tx, rx, logs, used):
+            c.close()
+        if link is not None:
+            link.close()
+        session.close()
+
+
+def quad_ctrl_main(opts: SitlOptions) -> int:
+    """The quadrotor's onboard computer (the scenario's quadrotor controller)."""
+    return controller_main(opts, QUAD)
+
+
+def ugv_ctrl_main(opts: SitlOptions) -> int:
+    """The UGV's onboard computer (the scenario's UGV controller)."""
+    return controller_main(opts, UGV)
