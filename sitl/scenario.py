@@ -17,6 +17,12 @@ and are usable by name; any other path to a `.toml` file works too.
     [wind]         DrydenParams fields
     [altitude]     AltitudeGains fields     [yaw]    YawGains fields
     [estimator]    EstimatorParams fields
+    [controller]   quad, ugv ("pkg.module:Class" or "path/file.py:Class"; default the
+                   built-in halves of (13)), quad_params, ugv_params (tables passed to them)
+
+A controller reference is resolved on load (module importable with the current folder
+and the scenario file's folder on the import path, class with the interface of
+`tandem.vehicles.controller_api`), so a bad one is a ScenarioError before anything runs.
 """
 
 from __future__ import annotations
@@ -28,8 +34,7 @@ from dataclasses import dataclass, field, fields
 from importlib import resources
 from pathlib import Path
 
-import numpy as np
-
+from tandem.sitl.sim.control_step import BUILTIN_CONTROLLERS, ControllerError, controller_class
 from tandem.vehicles.controllers import AltitudeGains, EstimatorParams, YawGains
 from tandem.vehicles.design import DesignError, GainDesign, from_gains, lqr_design, place_design
 from tandem.vehicles.landing import DeckParams, LandingParams
@@ -39,6 +44,7 @@ from tandem.vehicles.ugv import UgvParams
 from tandem.vehicles.wind import DrydenParams
 
 __all__ = [
+    "ControllerSpec",
     "Scenario",
     "ScenarioError",
     "builtin_scenarios",
@@ -49,6 +55,34 @@ __all__ = [
 
 class ScenarioError(ValueError):
     """A scenario that cannot be loaded; the message names the field."""
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """Which onboard controllers a run uses: import references and their params tables."""
+
+    quad: str = BUILTIN_CONTROLLERS["quad"]
+    ugv: str = BUILTIN_CONTROLLERS["ugv"]
+    quad_params: dict = field(default_factory=dict)
+    ugv_params: dict = field(default_factory=dict)
+    search_path: tuple[Path, ...] = field(default=(), compare=False)  # import folders
+
+    @property
+    def builtin(self) -> bool:
+        """Whether both are the paper's law (13), for which a margin is predicted."""
+        return self.quad == BUILTIN_CONTROLLERS["quad"] and self.ugv == BUILTIN_CONTROLLERS["ugv"]
+
+    def to_dict(self) -> dict:
+        return {"quad": self.quad, "ugv": self.ugv, "quad_params": dict(self.quad_params),
+                "ugv_params": dict(self.ugv_params)}  # fmt: skip
+
+    def check(self) -> None:
+        """Import both references and check their interface (ScenarioError if bad)."""
+        try:
+            controller_class(self.quad, "quad", self.search_path)
+            controller_class(self.ugv, "ugv", self.search_path)
+        except ControllerError as exc:
+            raise ScenarioError(str(exc)) from None
 
 
 @dataclass(frozen=True)
@@ -79,6 +113,7 @@ class Scenario:
     altitude: AltitudeGains = AltitudeGains()
     yaw: YawGains = YawGains()
     estimator: EstimatorParams = EstimatorParams()
+    controller: ControllerSpec = ControllerSpec()
     source: str = field(default="", compare=False)
 
     @property
@@ -121,7 +156,7 @@ class Scenario:
         out = {}
         for f in fields(self):
             v = getattr(self, f.name)
-            if isinstance(v, GainDesign):
+            if isinstance(v, GainDesign | ControllerSpec):
                 out[f.name] = v.to_dict()
             elif dataclasses.is_dataclass(v):
                 out[f.name] = dataclasses.asdict(v)
@@ -253,8 +288,30 @@ def _design(where: str, table: dict) -> GainDesign:
         raise ScenarioError(f"{where}: {exc}") from None
 
 
+def _controller(table, folder: Path) -> ControllerSpec:
+    if not isinstance(table, dict):
+        raise ScenarioError("controller: expected a table")
+    allowed = ("quad", "ugv", "quad_params", "ugv_params")
+    kw: dict = {}
+    for key, value in table.items():
+        if key not in allowed:
+            raise ScenarioError(f"controller.{key}: unknown key (allowed: {', '.join(allowed)})")
+        if key.endswith("_params"):
+            if not isinstance(value, dict):
+                raise ScenarioError(f"controller.{key}: expected a table")
+        elif not isinstance(value, str):
+            raise ScenarioError(f"controller.{key}: expected 'pkg.module:Class', got {value!r}")
+        elif ".py:" in value and not Path(value.split(":")[0]).is_absolute():
+            kw[key] = str(folder / value)  # a file path is relative to the scenario's folder
+            continue
+        kw[key] = value
+    spec = ControllerSpec(**kw, search_path=(Path.cwd(), folder))
+    spec.check()
+    return spec
+
+
 def _resolve(raw: dict, source: str, default_name: str) -> Scenario:
-    allowed = {"name", "description", "run", "environment", "design", *_SECTIONS}
+    allowed = {"name", "description", "run", "environment", "design", "controller", *_SECTIONS}
     for key in raw:
         if key not in allowed:
             raise ScenarioError(f"{key}: unknown key (allowed: {', '.join(sorted(allowed))})")
@@ -284,6 +341,7 @@ def _resolve(raw: dict, source: str, default_name: str) -> Scenario:
         kwargs[{"quadrotor": "quad"}.get(sec, sec)] = obj
         for key, v in extras.items():
             kwargs[f"{ {'quadrotor': 'quad'}.get(sec, sec) }_{key}"] = v
+    controller = _controller(raw.get("controller", {}), Path(source).resolve().parent)
     scenario = Scenario(
         name=name,
         description=desc,
@@ -296,6 +354,7 @@ def _resolve(raw: dict, source: str, default_name: str) -> Scenario:
         wind_on=env["wind"],
         drag_on=env["drag"],
         design=design,
+        controller=controller,
         source=source,
         **kwargs,
     )
@@ -360,9 +419,27 @@ def with_overrides(
     delay_s: float | None = None,
     duration_s: float | None = None,
     seed: int | None = None,
+    quad_controller: str | None = None,
+    ugv_controller: str | None = None,
 ) -> Scenario:
-    """The scenario with command-line overrides applied and checked."""
-    changes = {}
+    """The scenario with command-line overrides applied and checked.
+
+    A controller given here replaces the scenario's (its params table is dropped, since it
+    was written for the other class); references resolve from the current folder.
+    """
+    changes: dict = {}
+    if quad_controller is not None or ugv_controller is not None:
+        c = s.controller
+        spec = dataclasses.replace(
+            c,
+            quad=quad_controller or c.quad,
+            ugv=ugv_controller or c.ugv,
+            quad_params=c.quad_params if quad_controller is None else {},
+            ugv_params=c.ugv_params if ugv_controller is None else {},
+            search_path=(Path.cwd(), *c.search_path),
+        )
+        spec.check()
+        changes["controller"] = spec
     if delay_s is not None:
         changes["delay_s"] = float(delay_s)
     if duration_s is not None:
@@ -374,8 +451,3 @@ def with_overrides(
     out = dataclasses.replace(s, **changes)
     validate(out)
     return out
-
-
-def design_matrix(s: Scenario) -> np.ndarray:
-    """K (2×4) of the scenario's design."""
-    return s.design.gain

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tandem.comms.radio import DELIVERED, DROPPED, LATE, Impairments, RadioBuffer
-from tandem.sitl.procs.vehicles import _RadioIn
+from tandem.sitl.procs.controller import RadioIn
 
 
 class _Batches:
@@ -32,22 +32,24 @@ class _Batches:
 
 def test_the_receiver_uses_exactly_the_sample_due_and_counts_duplicates():
     dt = 0.001
-    rows = [[k * dt, float(k)] for k in range(10)]
+    rows = [[float(k), k * dt, 10.0 * k] for k in range(10)]  # seq, stamp, value
     # out of order, with a duplicate of step 6
     batches = [rows[5:10], [rows[6]], rows[0:5]]
-    rin = _RadioIn(_Batches(batches), dt, timeout_s=0.01)
-    assert rin.exact(4)[1] == 4.0
-    assert rin.exact(7)[1] == 7.0
+    rin = RadioIn(_Batches(batches), tuple, dt, timeout_s=0.01)
+    assert rin.exact(4)[0][2] == 40.0
+    assert rin.exact(7)[0][2] == 70.0
     assert rin.duplicates == 1
-    with pytest.raises(OSError, match="stamped step 42"):
+    with pytest.raises(OSError, match="step 42"):
         rin.exact(42)
 
 
 def test_real_time_uses_the_newest_sample_not_later_than_t_minus_tau():
     dt = 0.01
-    rin = _RadioIn(_Batches([[[k * dt, float(k)] for k in range(100)]]), dt, timeout_s=0.01)
-    row = rin.latest_due(t_s=0.555, tau_s=0.3)
-    assert row[0] == pytest.approx(0.25)  # stamp 0.25 ≤ 0.555 − 0.3 < 0.26
+    rows = [[float(k), k * dt] for k in range(100)]
+    rin = RadioIn(_Batches([rows]), tuple, dt, timeout_s=0.01)
+    got = rin.released(t_s=0.555, tau_s=0.3)
+    assert [r[0] for r in got] == list(range(26))  # stamps ≤ 0.555 − 0.3 < 0.26, in order
+    assert rin.released(t_s=0.555, tau_s=0.3) == ()  # each is delivered once
 
 
 def test_radio_buffer_holds_until_due_and_counts_impairments():

@@ -8,6 +8,7 @@ generators.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -17,6 +18,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tandem.comms.delay_line import DelayLine
+from tandem.sitl.scenario import load_scenario
+from tandem.vehicles.controller_api import (
+    QuadInput,
+    QuadMeasurement,
+    QuadSample,
+    UgvInput,
+    UgvMeasurement,
+    UgvSample,
+)
 from tandem.vehicles.controllers import QuadController, UgvController
 from tandem.vehicles.design import (
     DesignError,
@@ -27,6 +37,8 @@ from tandem.vehicles.design import (
 )
 from tandem.vehicles.joint import JOINT_A, JOINT_B, rfde_matrices, split_gain, validate_gain
 from tandem.vehicles.landing import (
+    EVENT_TOUCHDOWN,
+    PHASE_CODE,
     DeckParams,
     LandingParams,
     LandingPhase,
@@ -674,93 +686,122 @@ def test_landing_params_validation():
 # --------------------------------------------------------------------------- controllers
 
 K_LQR = lqr_design().gain
+S0 = [5.0, 0.0, 4.0, 0.0, 5.0, 0.0, 0.17, 0.0, 0.17, 0.0, 0.17, 0.0]
 
 
-def _quad_ctrl(delay_steps=5, dt=1e-3, s0=None):
-    p = QuadParams()
-    s0 = s0 or [5.0, 0.0, 4.0, 0.0, 5.0, 0.0, 0.17, 0.0, 0.17, 0.0, 0.17, 0.0]
-    ctrl = QuadController(
-        K_LQR,
-        delay_steps,
-        dt,
-        p,
-        z1_0=hover_thrust(p, s0[6], s0[8]),
-        z_ref_0_m=s0[4],
-        landing=LandingParams(),
-        deck=DeckParams(),
-    )
-    return ctrl, p, s0
+def _scenario(delay_steps: int, dt: float, s0=S0):
+    """A scenario with control period dt, τ = delay_steps·dt and initial state s0."""
+    rate = round(1.0 / dt)
+    base = load_scenario("ideal-delay-1s")
+    return dataclasses.replace(
+        base, control_rate_hz=rate, physics_rate_hz=rate, delay_s=delay_steps * dt,
+        quad_position_m=(s0[0], s0[2], s0[4]),
+        quad_attitude_deg=tuple(math.degrees(s0[i]) for i in (6, 8, 10)),
+    )  # fmt: skip
+
+
+def _quad_ctrl(delay_steps=5, dt=1e-3):
+    sc = _scenario(delay_steps, dt)
+    return QuadController(sc, {}), sc.quad, sc.quad_initial_state()
+
+
+def _quad_in(j, dt, s, ugv=None, on_deck=False, latest=None):
+    peer = () if ugv is None else (ugv,)
+    return QuadInput(j, j * dt, QuadMeasurement(*s), on_deck, peer, ugv or latest)
+
+
+def _ugv_in(j, dt, own, quad=None):
+    return UgvInput(j, j * dt, UgvMeasurement(*own), () if quad is None else (quad,), quad)
 
 
 def test_ugv_controller_stands_still_before_first_sample():
-    ugv = UgvController(K_LQR, 3, UgvParams())
+    ugv = UgvController(_scenario(3, 1e-3), {})
     for k in range(10):
-        vc, sample, diag = ugv.step(k * 0.001, [1.0, 2.0, 0.7], None)
-        assert vc == (0.0, 0.0)
-        assert diag == (0.0, 0.0, 0.0, 0.0)
-        assert sample == (k * 0.001, 1.0, 2.0, 0.7, 0.0, 0.0)
+        out = ugv.step(_ugv_in(k, 1e-3, [1.0, 2.0, 0.7]))
+        assert out.command == (0.0, 0.0)
+        assert out.report == (0.0, 0.0)
+        assert out.sample == UgvSample(k, k * 0.001, 1.0, 2.0, 0.7, 0.0, 0.0)
 
 
 def test_ugv_controller_law_13_and_stop_on_landed():
-    n = 3
-    ugv = UgvController(K_LQR, n, UgvParams())
-    k11, k12, k13, k14 = K_LQR[0]
+    n, dt = 3, 0.01
+    ugv = UgvController(_scenario(n, dt), {})
+    k11, k12, k13, k14 = ugv.k1
     own = [[0.1 * k, -0.2 * k, 0.3] for k in range(12)]
     for k in range(n):
-        ugv.step(k * 0.01, own[k], None)
-    quad = (0.0, 5.0, 0.5, 0.1, 0.01, 4.0, -0.5, -0.1, 0.02, 5.0, False)
-    vc, sample, diag = ugv.step(n * 0.01, own[n], quad)
-    e1x, e1y = 5.0 - own[0][0], 4.0 - own[0][1]  # own pose delayed by n steps
+        ugv.step(_ugv_in(k, dt, own[k]))
+    quad = QuadSample(0, 0.0, 5.0, 0.5, 0.1, 0.01, 4.0, -0.5, -0.1, 0.02, 5.0, False)
+    out = ugv.step(_ugv_in(n, dt, own[n], quad))
+    e1x, e1y = 5.0 - own[0][0], 4.0 - own[0][1]  # own pose at the sample's stamp
     vbx = -(k11 * e1x + k12 * 0.5 + k13 * 0.1 + k14 * 0.01)
     vby = -(k11 * e1y + k12 * -0.5 + k13 * -0.1 + k14 * 0.02)
-    assert diag == pytest.approx((vbx, vby, e1x, e1y), rel=1e-14)
-    assert vc == pytest.approx(ugv_linearizing_input((vbx, vby), 0.3, UgvParams()), rel=1e-14)
-    assert sample[4:] == pytest.approx((vbx, vby))
+    assert out.report == pytest.approx((vbx, vby), rel=1e-14)
+    assert out.command == pytest.approx(
+        ugv_linearizing_input((vbx, vby), 0.3, UgvParams()), rel=1e-14
+    )
+    assert (out.sample.vbar_x_mps, out.sample.vbar_y_mps) == pytest.approx((vbx, vby))
     # a sample saying "landed" stops the UGV for good
-    landed = (*quad[:10], True)
-    vc, sample, diag = ugv.step((n + 1) * 0.01, own[n + 1], landed)
-    assert vc == (0.0, 0.0)
+    landed = quad._replace(seq=1, t_s=dt, landed=True)
+    out = ugv.step(_ugv_in(n + 1, dt, own[n + 1], landed))
+    assert out.command == (0.0, 0.0)
     assert ugv.stopped
-    vc, _, _ = ugv.step((n + 2) * 0.01, own[n + 2], quad)
-    assert vc == (0.0, 0.0)
+    out = ugv.step(_ugv_in(n + 2, dt, own[n + 2], quad._replace(seq=2, t_s=2 * dt)))
+    assert out.command == (0.0, 0.0)
 
 
 def test_quad_controller_uses_zero_e1_before_first_sample():
     ctrl, p, s0 = _quad_ctrl()
     _, k22, k23, k24 = K_LQR[1]
-    u, sample, diag = ctrl.step(0.0, s0, None)
-    v1, v2, _, e1x, e1y, _, _ = diag
-    assert (e1x, e1y) == (0.0, 0.0)
+    out = ctrl.step(_quad_in(0, 1e-3, s0))
+    r = out.report
+    assert (r.e1x_delayed_m, r.e1y_delayed_m) == (0.0, 0.0)
     ax, jx, ay, jy, *_ = output_derivatives(
         s0[6], s0[7], s0[8], s0[9], hover_thrust(p, s0[6], s0[8]), 0.0, p.gravity_mps2
     )
-    assert v1 == pytest.approx(-(k22 * s0[1] + k23 * ax + k24 * jx), rel=1e-14)
-    assert v2 == pytest.approx(-(k22 * s0[3] + k23 * ay + k24 * jy), rel=1e-14)
-    assert sample[:3] == (0.0, s0[0], s0[1])
-    assert sample[3] == pytest.approx(ax)
-    assert sample[10] is False
-    assert u[0] == hover_thrust(p, s0[6], s0[8])
+    assert r.v1 == pytest.approx(-(k22 * s0[1] + k23 * ax + k24 * jx), rel=1e-14)
+    assert r.v2 == pytest.approx(-(k22 * s0[3] + k23 * ay + k24 * jy), rel=1e-14)
+    assert (out.sample.seq, out.sample.t_s, out.sample.x_m, out.sample.vx_mps) == (
+        0,
+        0.0,
+        s0[0],
+        s0[1],
+    )
+    assert out.sample.ax_mps2 == pytest.approx(ax)
+    assert out.sample.landed is False
+    assert out.command.u1_mps2 == hover_thrust(p, s0[6], s0[8])
+    assert r.event == 0 and math.isnan(r.est_error_m)
 
 
 def test_quad_controller_attitude_filter_exact_without_noise():
     dt = 1e-3
     ctrl, p, s = _quad_ctrl(delay_steps=50, dt=dt)
-    ugv_sample = (0.0, 0.0, 1.0, 0.7, 0.1, -0.1)
     for k in range(400):
-        u, _, _ = ctrl.step(k * dt, list(s), ugv_sample if k >= 50 else None)
-        s = quad_euler_step(s, u, p, (0.0, 0.0, 0.0), dt)
+        ugv = UgvSample(k - 50, (k - 50) * dt, 0.0, 1.0, 0.7, 0.1, -0.1) if k >= 50 else None
+        out = ctrl.step(_quad_in(k, dt, s, ugv))
+        s = quad_euler_step(s, out.command, p, (0.0, 0.0, 0.0), dt)
         # the estimate after step k is the attitude it will use at step k + 1
         assert ctrl.att == (s[6], s[8], s[10])
     assert abs(s[7]) > 1e-3  # the attitude did move: the check was not trivial
 
 
-def test_quad_controller_landed_cuts_motors():
+def test_quad_controller_landed_cuts_motors_and_reports_touchdown():
     ctrl, _, s0 = _quad_ctrl()
-    ctrl.touchdown()
-    u, sample, _ = ctrl.step(0.0, s0, None)
-    assert u == (0.0, 0.0, 0.0, 0.0)
-    assert sample[10] is True
+    out = ctrl.step(_quad_in(0, 1e-3, s0, on_deck=True))
+    assert out.command == (0.0, 0.0, 0.0, 0.0)
+    assert out.sample.landed is True
     assert ctrl.phase is LandingPhase.LANDED
+    assert (
+        out.report.event == EVENT_TOUCHDOWN and out.report.phase == PHASE_CODE[LandingPhase.LANDED]
+    )
+    assert ctrl.step(_quad_in(1, 1e-3, s0, on_deck=True)).report.event == 0  # reported once
+
+
+def test_builtin_controllers_take_no_params():
+    sc = _scenario(3, 1e-3)
+    with pytest.raises(ValueError, match="takes no params"):
+        QuadController(sc, {"gain": 1.0})
+    with pytest.raises(ValueError, match="takes no params"):
+        UgvController(sc, {"gain": 1.0})
 
 
 # --------------------------------------------------------------------------- delay line

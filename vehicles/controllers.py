@@ -1,9 +1,9 @@
 """The two onboard controllers: local linearization plus each one's half of (13).
 
-Both engines (in-process and SITL) run exactly this code. A controller is called
-once per control step with its own noisy measurement and the peer's radio sample
-stamped exactly τ earlier (None while t < τ), and returns its plant input and the
-radio sample it sends now.
+The built-in implementations of the interface of `tandem.vehicles.controller_api`:
+every engine (in-process, lockstep and real-time SITL) drives them through
+`step(inp)`. Each uses the newest peer sample delivered (stamped τ earlier in
+lockstep) and its own history at that sample's stamp for the delayed error e1.
 
 Initial function (what each controller applies for t < τ, before the peer's
 first sample is due): every delayed term is zero. The UGV stands still
@@ -12,10 +12,8 @@ first sample is due): every delayed term is zero. The UGV stands still
 ξ(θ) = 0 for θ ∈ [−τ, 0) with ξ(0) the initial state; `tandem.analysis.rfde_sim`
 integrates the delay equation with the same initial function.
 
-Radio samples (plain tuples, sim time first):
-
-- quadrotor → UGV, `QUAD_SAMPLE_FIELDS`: t, x, ẋ, ẍ, x⁽³⁾, y, ẏ, ÿ, y⁽³⁾, z, landed
-- UGV → quadrotor, `UGV_SAMPLE_FIELDS`: t, X, Y, θ, v̄x, v̄y
+Radio samples: `QuadSample` (t, x, ẋ, ẍ, x⁽³⁾, y, ẏ, ÿ, y⁽³⁾, z, landed) and
+`UgvSample` (t, X, Y, θ, v̄x, v̄y) of `tandem.vehicles.controller_api`.
 
 The quadrotor forms ẍ, x⁽³⁾ (and y's) from its attitude estimate, its measured
 rates and its exact dynamic-extension states (see `tandem.vehicles.quad_linearization`).
@@ -31,37 +29,49 @@ receives from the other (section IV).
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
-import numpy as np
-
+from tandem.vehicles.controller_api import (
+    NO_EVENT,
+    QuadCommand,
+    QuadInput,
+    QuadOutput,
+    QuadReport,
+    QuadSample,
+    UgvCommand,
+    UgvInput,
+    UgvOutput,
+    UgvReport,
+    UgvSample,
+)
 from tandem.vehicles.joint import validate_gain
-from tandem.vehicles.landing import DeckParams, LandingParams, LandingPhase, LandingSupervisor
+from tandem.vehicles.landing import (
+    EVENT_ABORT,
+    EVENT_DESCENT,
+    EVENT_TOUCHDOWN,
+    PHASE_CODE,
+    LandingPhase,
+    LandingSupervisor,
+)
 from tandem.vehicles.quad_linearization import linearizing_input, output_derivatives
-from tandem.vehicles.quadrotor import QuadParams
+from tandem.vehicles.quadrotor import hover_thrust
 from tandem.vehicles.reference_filter import (
     filter_coefficients,
     filter_euler_step,
     filter_rest_state,
 )
-from tandem.vehicles.ugv import UgvParams, ugv_linearizing_input
+from tandem.vehicles.ugv import ugv_linearizing_input
 
 __all__ = [
-    "QUAD_SAMPLE_FIELDS",
-    "UGV_SAMPLE_FIELDS",
     "AltitudeGains",
     "EstimatorParams",
     "QuadController",
     "UgvController",
     "YawGains",
 ]
-
-QUAD_SAMPLE_FIELDS = (
-    "t_s", "x_m", "vx_mps", "ax_mps2", "jx_mps3",
-    "y_m", "vy_mps", "ay_mps2", "jy_mps3", "z_m", "landed",
-)  # fmt: skip
-UGV_SAMPLE_FIELDS = ("t_s", "X_m", "Y_m", "heading_rad", "vbar_x_mps", "vbar_y_mps")
 
 
 @dataclass(frozen=True)
@@ -94,76 +104,106 @@ class YawGains:
     k_psi2: float = 144.0  # on ψ − ψ_d
 
 
-class QuadController:
-    """Quadrotor onboard computer: (3)–(5), the dynamic extension and v1 of (13)."""
+def _no_params(name: str, params: dict[str, Any] | None) -> None:
+    if params:
+        raise ValueError(f"the built-in {name} controller takes no params, got {sorted(params)}")
 
-    def __init__(
-        self,
-        K: np.ndarray,
-        delay_steps: int,
-        dt_s: float,
-        params: QuadParams,
-        z1_0: float,
-        z_ref_0_m: float,
-        landing: LandingParams,
-        deck: DeckParams,
-        altitude: AltitudeGains = AltitudeGains(),
-        yaw: YawGains = YawGains(),
-        estimator: EstimatorParams = EstimatorParams(),
-    ) -> None:
-        K = validate_gain(K)
-        self.att_gain = estimator.attitude_crossover_radps * dt_s
+
+class _OwnHistory:
+    """A vehicle's own (x, y) of the last `depth` control steps, looked up by step."""
+
+    def __init__(self, depth: int) -> None:
+        self._xy: deque = deque(maxlen=depth)
+        self._last = -1  # step of the newest entry
+
+    def append(self, step: int, x: float, y: float) -> None:
+        self._xy.append((x, y))
+        self._last = step
+
+    def __len__(self) -> int:
+        return len(self._xy)
+
+    def at(self, step: int) -> tuple[float, float]:
+        """(x, y) at `step`, or the oldest kept if `step` is older."""
+        back = self._last - step
+        if back >= len(self._xy):
+            return self._xy[0]
+        return self._xy[-1 - back]
+
+
+class QuadController:
+    """Quadrotor onboard computer: (3)–(5), the dynamic extension and v1 of (13).
+
+    Built from a scenario: K of its design, τ, the control period, the quadrotor,
+    landing, deck, altitude, yaw and estimator parameters. The dynamic extension starts
+    at hover thrust for the initial attitude and the altitude reference at rest at the
+    initial height (the scenario's initial state).
+    """
+
+    vehicle = "quad"
+
+    def __init__(self, scenario: Any, params: dict[str, Any] | None = None) -> None:
+        _no_params("quadrotor", params)
+        sc = scenario
+        K = validate_gain(sc.design.gain)
+        dt_s = sc.control_dt_s
+        s0 = sc.quad_initial_state()
+        self.att_gain = sc.estimator.attitude_crossover_radps * dt_s
         self.att = None  # (φ̂, θ̂, ψ̂) rad, set from the first measurement
         self.k21 = float(K[1, 0])
         self.k2d = tuple(float(v) for v in K[1, 1:])
-        self.delay_steps = int(delay_steps)
+        self.delay_steps = int(sc.delay_steps)
+        self.tau_s = self.delay_steps * dt_s
         self.dt_s = dt_s
-        self.params = params
-        self.altitude = altitude
-        self.yaw = yaw
-        self.z1 = z1_0  # u1 (m/s²), dynamic extension state
+        self.params = sc.quad
+        self.altitude = sc.altitude
+        self.yaw = sc.yaw
+        self.z1 = hover_thrust(sc.quad, s0[6], s0[8])  # u1 (m/s²), dynamic extension state
         self.z2 = 0.0  # u̇1 (m/s³)
-        self.ref = filter_rest_state(z_ref_0_m)
-        self.ref_coeffs = filter_coefficients(altitude.filter_pole_radps)
-        self.supervisor = LandingSupervisor(landing, deck, dt_s)
-        self._own = deque(maxlen=self.delay_steps + 1)  # own (x, y) samples, oldest first
+        self.ref = filter_rest_state(s0[4])
+        self.ref_coeffs = filter_coefficients(sc.altitude.filter_pole_radps)
+        self.supervisor = LandingSupervisor(sc.landing, sc.deck, dt_s)
+        self._own = _OwnHistory(2 * self.delay_steps + 1)
         self.landed = False
 
-    def step(
-        self, t_s: float, meas: list[float], ugv: tuple | None
-    ) -> tuple[tuple[float, float, float, float], tuple, tuple]:
-        """One control step.
-
-        meas: the 12 measured states (2); ugv: the UGV sample stamped t − τ or None.
-        Returns (u = [u1, u2, u3, u4], radio sample, diagnostics
-        (v1, v2, v3, e1x_delayed, e1y_delayed, z_ref, w1)).
-        """
-        x, vx, y, vy, z, vz, phim, dphi, thm, dth, psim, dpsi = meas
+    def step(self, inp: QuadInput) -> QuadOutput:
+        """One control step (see `tandem.vehicles.controller_api`)."""
+        m = inp.measured
+        t_s = inp.t_s
+        x, vx, y, vy, z, vz = m.x_m, m.vx_mps, m.y_m, m.vy_mps, m.z_m, m.vz_mps
+        dphi, dth, dpsi = m.dphi_radps, m.dtheta_radps, m.dpsi_radps
+        event = NO_EVENT
+        if inp.on_deck and not self.landed:
+            self.landed = True
+            self.supervisor.touchdown()
+            event = EVENT_TOUCHDOWN
         if self.att is None:
-            self.att = (phim, thm, psim)
+            self.att = (m.phi_rad, m.theta_rad, m.psi_rad)
         phi, th, psi = self.att
         a_ = self.att_gain
         self.att = (
-            phi + self.dt_s * dphi + a_ * (phim - phi),
-            th + self.dt_s * dth + a_ * (thm - th),
-            psi + self.dt_s * dpsi + a_ * (psim - psi),
+            phi + self.dt_s * dphi + a_ * (m.phi_rad - phi),
+            th + self.dt_s * dth + a_ * (m.theta_rad - th),
+            psi + self.dt_s * dpsi + a_ * (m.psi_rad - psi),
         )
         g = self.params.gravity_mps2
         ax, jx, ay, jy, az, jz = output_derivatives(phi, dphi, th, dth, self.z1, self.z2, g)
-        self._own.append((x, y))
-        sample = (t_s, x, vx, ax, jx, y, vy, ay, jy, z, self.landed)
+        self._own.append(inp.step, x, y)
+        sample = QuadSample(inp.step, t_s, x, vx, ax, jx, y, vy, ay, jy, z, self.landed)
+        sup = self.supervisor
         if self.landed:
-            self.supervisor.touchdown()
-            return (0.0, 0.0, 0.0, 0.0), sample, (0.0, 0.0, 0.0, 0.0, 0.0, self.ref[0], 0.0)
+            report = QuadReport(0.0, 0.0, 0.0, 0.0, self.ref[0], PHASE_CODE[sup.phase],
+                                0.0, 0.0, ax, jx, ay, jy, event, self._est_error(),
+                                sup.aborts)  # fmt: skip
+            return QuadOutput(QuadCommand(0.0, 0.0, 0.0, 0.0), sample, report)
         k22, k23, k24 = self.k2d
+        ugv = inp.peer_latest
         if ugv is not None and len(self._own) > self.delay_steps:
-            xd, yd = self._own[0]
-            e1x = xd - ugv[1]
-            e1y = yd - ugv[2]
-            tau = self.delay_steps * self.dt_s
-            rel_pos = (x - ugv[1] - tau * ugv[4], y - ugv[2] - tau * ugv[5])
-            rel_vel = (vx - ugv[4], vy - ugv[5])
-            heading = ugv[3]
+            e1x, e1y = self.joint_error(ugv, x, y)
+            tau = self.tau_s
+            rel_pos = (x - ugv.X_m - tau * ugv.vbar_x_mps, y - ugv.Y_m - tau * ugv.vbar_y_mps)
+            rel_vel = (vx - ugv.vbar_x_mps, vy - ugv.vbar_y_mps)
+            heading = ugv.heading_rad
         else:
             e1x = e1y = 0.0
             rel_pos = rel_vel = None
@@ -171,9 +211,12 @@ class QuadController:
         v1 = -self.k21 * e1x - (k22 * vx + k23 * ax + k24 * jx)
         v2 = -self.k21 * e1y - (k22 * vy + k23 * ay + k24 * jy)
         # altitude: supervisor command → reference filter → tracking law (4)
-        cmd = self.supervisor.update(t_s, rel_pos, rel_vel, heading)
-        if self.supervisor.just_aborted:
+        phase_before = sup.phase
+        cmd = sup.update(t_s, rel_pos, rel_vel, heading)
+        if sup.just_aborted:
             self.ref = filter_rest_state(self.ref[0])
+        if sup.phase is not phase_before:
+            event = EVENT_DESCENT if sup.phase is LandingPhase.DESCENT else EVENT_ABORT
         r = self.ref
         a = self.altitude
         v3 = r[4] - a.k1 * (jz - r[3]) - a.k2 * (az - r[2]) - a.k3 * (vz - r[1]) - a.k4 * (z - r[0])
@@ -182,15 +225,26 @@ class QuadController:
             (v1, v2, v3), phi, dphi, th, dth, self.z1, self.z2, self.params.arm_length_m
         )
         u4 = -self.yaw.k_psi1 * dpsi - self.yaw.k_psi2 * psi  # (5) with ψ_d = 0
-        u = (self.z1, u2, u3, u4)
+        command = QuadCommand(self.z1, u2, u3, u4)
         self.z1 += self.dt_s * self.z2
         self.z2 += self.dt_s * w1
-        return u, sample, (v1, v2, v3, e1x, e1y, r[0], w1)
+        report = QuadReport(v1, v2, v3, w1, r[0], PHASE_CODE[sup.phase], e1x, e1y,
+                            ax, jx, ay, jy, event, self._est_error(), sup.aborts)  # fmt: skip
+        return QuadOutput(command, sample, report)
 
-    def touchdown(self) -> None:
-        """The plant reports contact with the deck: motors off from the next step."""
-        self.landed = True
-        self.supervisor.touchdown()
+    def joint_error(self, ugv: UgvSample, x_m: float, y_m: float) -> tuple[float, float]:
+        """e1 of (13) per axis: own position at the sample's stamp minus the UGV's (m).
+
+        The one place a variant of the law changes (see examples/predictive_quad.py);
+        x_m, y_m: the current measured position.
+        """
+        xd, yd = self._own.at(ugv.seq)
+        return xd - ugv.X_m, yd - ugv.Y_m
+
+    def _est_error(self) -> float:
+        """The supervisor's estimated horizontal error (m), NaN before any UGV sample."""
+        err = self.supervisor.estimate_m
+        return math.nan if err is None else math.hypot(*err)
 
     @property
     def phase(self) -> LandingPhase:
@@ -199,37 +253,42 @@ class QuadController:
 
 
 class UgvController:
-    """UGV onboard computer: v̄ of (13) from τ-old samples, then the law (8)."""
+    """UGV onboard computer: v̄ of (13) from τ-old samples, then the law (8).
 
-    def __init__(self, K: np.ndarray, delay_steps: int, params: UgvParams) -> None:
-        K = validate_gain(K)
+    Once a sample says the quadrotor has landed, the UGV stops (v̄ = 0).
+    """
+
+    vehicle = "ugv"
+
+    def __init__(self, scenario: Any, params: dict[str, Any] | None = None) -> None:
+        _no_params("UGV", params)
+        K = validate_gain(scenario.design.gain)
         self.k1 = tuple(float(v) for v in K[0])
-        self.delay_steps = int(delay_steps)
-        self.params = params
-        self._own = deque(maxlen=self.delay_steps + 1)  # own (X, Y), oldest first
+        self.delay_steps = int(scenario.delay_steps)
+        self.params = scenario.ugv
+        self._own = _OwnHistory(2 * self.delay_steps + 1)
         self.stopped = False
 
-    def step(
-        self, t_s: float, meas: list[float], quad: tuple | None
-    ) -> tuple[tuple[float, float], tuple, tuple]:
-        """One control step.
-
-        meas: measured [X, Y, θ]; quad: the quadrotor sample stamped t − τ or None.
-        Returns ([v_x, ω], radio sample, diagnostics (v̄x, v̄y, e1x_delayed, e1y_delayed)).
-        Once a sample says the quadrotor has landed, the UGV stops (v̄ = 0).
-        """
-        X, Y, th = meas
-        self._own.append((X, Y))
-        if quad is not None and quad[10]:
+    def step(self, inp: UgvInput) -> UgvOutput:
+        """One control step (see `tandem.vehicles.controller_api`)."""
+        m = inp.measured
+        X, Y, th = m.X_m, m.Y_m, m.heading_rad
+        self._own.append(inp.step, X, Y)
+        quad = inp.peer_latest
+        if quad is not None and quad.landed:
             self.stopped = True
         if self.stopped or quad is None or len(self._own) <= self.delay_steps:
-            vbx = vby = e1x = e1y = 0.0
+            vbx = vby = 0.0
         else:
-            Xd, Yd = self._own[0]
+            Xd, Yd = self._own.at(quad.seq)
             k11, k12, k13, k14 = self.k1
-            e1x = quad[1] - Xd
-            e1y = quad[5] - Yd
-            vbx = -(k11 * e1x + k12 * quad[2] + k13 * quad[3] + k14 * quad[4])
-            vby = -(k11 * e1y + k12 * quad[6] + k13 * quad[7] + k14 * quad[8])
-        vc = ugv_linearizing_input((vbx, vby), th, self.params)
-        return vc, (t_s, X, Y, th, vbx, vby), (vbx, vby, e1x, e1y)
+            vbx = -(k11 * (quad.x_m - Xd) + k12 * quad.vx_mps + k13 * quad.ax_mps2
+                    + k14 * quad.jx_mps3)  # fmt: skip
+            vby = -(k11 * (quad.y_m - Yd) + k12 * quad.vy_mps + k13 * quad.ay_mps2
+                    + k14 * quad.jy_mps3)  # fmt: skip
+        v, w = ugv_linearizing_input((vbx, vby), th, self.params)
+        return UgvOutput(
+            UgvCommand(v, w),
+            UgvSample(inp.step, inp.t_s, X, Y, th, vbx, vby),
+            UgvReport(vbx, vby),
+        )

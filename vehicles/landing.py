@@ -32,6 +32,11 @@ from dataclasses import dataclass
 from enum import Enum
 
 __all__ = [
+    "EVENT_ABORT",
+    "EVENT_BELOW_DECK",
+    "EVENT_DESCENT",
+    "EVENT_TOUCHDOWN",
+    "PHASE_CODE",
     "DeckParams",
     "LandingParams",
     "LandingPhase",
@@ -87,6 +92,12 @@ class LandingPhase(Enum):
     LANDED = "landed"
 
 
+# The codes the log carries (/quad/command phase; /landing and /contact event), defined once
+# here and re-exported by the log schema.
+PHASE_CODE = {LandingPhase.APPROACH: 0, LandingPhase.DESCENT: 1, LandingPhase.LANDED: 2}
+EVENT_DESCENT, EVENT_ABORT, EVENT_TOUCHDOWN, EVENT_BELOW_DECK = 1, 2, 3, 4
+
+
 def inside_footprint(
     dx_m: float, dy_m: float, heading_rad: float, deck: DeckParams, margin_m: float = 0.0
 ) -> bool:
@@ -122,6 +133,11 @@ class LandingSupervisor:
         if self.phase is LandingPhase.APPROACH:
             return self.params.approach_altitude_m
         return self.deck.top_m - self.params.press_m
+
+    @property
+    def estimate_m(self) -> tuple[float, float] | None:
+        """The filtered relative-position estimate (dx, dy) (m); None before any sample."""
+        return self._err
 
     def touchdown(self) -> None:
         """The plant reported contact with the deck."""

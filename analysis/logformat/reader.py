@@ -63,7 +63,7 @@ log = logging.getLogger(__name__)
 MAGIC = b"\x89MCAP0\r\n"
 # Topics whose messages are events, not samples at a rate: they neither define where a
 # truncated log stops being intact nor have "gaps".
-EVENT_TOPICS = ("/landing",)
+EVENT_TOPICS = ("/landing", "/contact")
 
 _REC_HEAD = 9  # opcode (1) + record length (8)
 _MSG_FIXED = 22  # channel (2) + sequence (4) + log time (8) + publish time (8)

@@ -16,6 +16,15 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
+from tandem.vehicles.landing import (
+    EVENT_ABORT,
+    EVENT_BELOW_DECK,
+    EVENT_DESCENT,
+    EVENT_TOUCHDOWN,
+    PHASE_CODE,
+    LandingPhase,
+)
+
 __all__ = [
     "EVENT_ABORT",
     "EVENT_BELOW_DECK",
@@ -43,9 +52,10 @@ METADATA_ENGINE = "engine"
 NUMBER_WIDTH = 20
 NUMBER_DECIMALS = 9
 
-# codes written in /landing's `event` and /quad/command's `phase`
-EVENT_DESCENT, EVENT_ABORT, EVENT_TOUCHDOWN, EVENT_BELOW_DECK = 1, 2, 3, 4
-PHASE_APPROACH, PHASE_DESCENT, PHASE_LANDED = 0, 1, 2
+# codes written in /landing's and /contact's `event` and /quad/command's `phase`
+PHASE_APPROACH = PHASE_CODE[LandingPhase.APPROACH]
+PHASE_DESCENT = PHASE_CODE[LandingPhase.DESCENT]
+PHASE_LANDED = PHASE_CODE[LandingPhase.LANDED]
 
 
 @dataclass(frozen=True)
@@ -139,9 +149,17 @@ TOPICS: dict[str, Topic] = {
         ),
         Topic(
             "/landing",
-            ("event", "exy_m", "aborts"),
-            "Landing events: 1 descent started, 2 aborted, 3 touchdown, 4 below deck height "
-            "outside the footprint",
+            ("event", "est_error_m", "aborts"),
+            "The quadrotor controller's landing events, at the control step it took them: "
+            "1 descent started, 2 aborted, 3 touchdown seen; est_error_m = its estimated "
+            "horizontal error (NaN if it has none), aborts = its abort count",
+        ),
+        Topic(
+            "/contact",
+            ("event", "dx_m", "dy_m", "offset_m"),
+            "The plant's contact events, at the physics step they happen: 3 touchdown on the "
+            "deck, 4 below deck height outside the footprint; true offset quadrotor − UGV "
+            "centre (paper frame)",
         ),
     )
 }

@@ -27,6 +27,7 @@ def _expected_errors() -> tuple[type[BaseException], ...]:
     from tandem.analysis.errors import AnalysisError
     from tandem.comms.errors import CommsError
     from tandem.sitl.scenario import ScenarioError
+    from tandem.sitl.sim.control_step import ControllerError
     from tandem.vehicles.design import DesignError
 
     return (
@@ -34,6 +35,7 @@ def _expected_errors() -> tuple[type[BaseException], ...]:
         DesignError,
         AnalysisError,
         ScenarioError,
+        ControllerError,
         CommsError,
         FileNotFoundError,
         IsADirectoryError,

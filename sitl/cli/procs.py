@@ -72,11 +72,11 @@ def _run(args: argparse.Namespace) -> int:
         from tandem.sitl.procs.recorder import recorder_main
 
         return recorder_main(opts, args.out, args.force)
-    from tandem.sitl.procs import vehicles as vehicle_procs
+    from tandem.sitl.procs import controller, sims
 
     return {
-        "quad-sim": vehicle_procs.quad_sim_main,
-        "ugv-sim": vehicle_procs.ugv_sim_main,
-        "quad-ctrl": vehicle_procs.quad_ctrl_main,
-        "ugv-ctrl": vehicle_procs.ugv_ctrl_main,
+        "quad-sim": sims.quad_sim_main,
+        "ugv-sim": sims.ugv_sim_main,
+        "quad-ctrl": controller.quad_ctrl_main,
+        "ugv-ctrl": controller.ugv_ctrl_main,
     }[name](opts)

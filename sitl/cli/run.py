@@ -12,6 +12,7 @@ from pathlib import Path
 from tandem.analysis.textfmt import fmt_value
 from tandem.sitl.cli.main import CliError
 from tandem.sitl.scenario import ScenarioError, builtin_scenarios, load_scenario, with_overrides
+from tandem.sitl.sim.control_step import add_controller_arguments
 
 __all__ = ["register", "run_main"]
 
@@ -33,6 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--delay", type=float, metavar="S", help="override the radio delay τ (s)")
     p.add_argument("--duration", type=float, metavar="S", help="override the duration (s)")
     p.add_argument("--seed", type=int, metavar="N", help="override the random seed")
+    add_controller_arguments(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--plots", action="store_true", help="write the paper's figures as PNG")
     p.add_argument("--quiet", action="store_true", help="no progress line")
@@ -128,7 +130,8 @@ def run_main(args: argparse.Namespace) -> int:
     from tandem.sitl.sim.summary import summarize
 
     try:
-        sc = with_overrides(load_scenario(args.scenario), args.delay, args.duration, args.seed)
+        sc = with_overrides(load_scenario(args.scenario), args.delay, args.duration, args.seed,
+                            args.quad_controller, args.ugv_controller)  # fmt: skip
     except ScenarioError as exc:
         raise CliError(f"scenario {args.scenario}: {exc}") from None
     if not args.inprocess:
@@ -194,7 +197,8 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
             raise CliError(f"--ports must be QUAD,UGV port numbers, got {args.ports!r}") from None
     opts = SitlOptions(
         scenario=args.scenario, delay_s=args.delay, duration_s=args.duration, seed=args.seed,
-        realtime=args.realtime, **extra,
+        realtime=args.realtime, quad_controller=args.quad_controller,
+        ugv_controller=args.ugv_controller, **extra,
     )  # fmt: skip
     status = _Progress(not args.quiet)
     try:

@@ -5,37 +5,24 @@ from __future__ import annotations
 import json
 import logging
 import signal
-import sys
 import time
 
 import zenoh
 
 from tandem.analysis.logformat.schema import TOPICS
+from tandem.comms import keys
 from tandem.comms.bus import BusConfig, RowPublisher, open_session
 
 __all__ = [
-    "DONE_KEY",
-    "READY_KEY",
-    "RECORDER_COMPLETE_KEY",
     "LogStreams",
     "Stop",
     "ask_yes",
-    "log_key",
     "say_ready",
     "wait_for",
     "wait_recorder",
 ]
 
 log = logging.getLogger(__name__)
-
-DONE_KEY = "tandem/ctl/done"
-RECORDER_COMPLETE_KEY = "tandem/ctl/recorder_complete"
-READY_KEY = "tandem/ctl/ready"
-
-
-def log_key(topic: str) -> str:
-    """Zenoh key of a log topic: /quad/state → tandem/log/quad/state."""
-    return "tandem/log" + topic
 
 
 class Stop:
@@ -56,7 +43,7 @@ class LogStreams:
 
     def __init__(self, session: zenoh.Session, topics: list[str], batch: int) -> None:
         self.pubs = {
-            t: RowPublisher(session, log_key(t), len(TOPICS[t].columns), batch) for t in topics
+            t: RowPublisher(session, keys.log(t), len(TOPICS[t].columns), batch) for t in topics
         }
 
     def add(self, topic: str, row) -> None:
@@ -93,7 +80,7 @@ def ask_yes(session: zenoh.Session, key: str) -> bool:
 def wait_recorder(session: zenoh.Session, timeout_s: float) -> None:
     """Wait until the recorder answers: its subscriptions are then known to the router
     (declared before its queryable, on the same link), so no log row is lost."""
-    wait_for("the recorder", lambda: ask_yes(session, "tandem/ctl/recorder_ready"), timeout_s)
+    wait_for("the recorder", lambda: ask_yes(session, keys.RECORDER_READY), timeout_s)
 
 
 def say_ready(name: str) -> None:
@@ -123,12 +110,12 @@ def publish_done(
             pub.flush()
             rows[pub.key] = rows.get(pub.key, 0) + pub.sent_rows
     payload = {**info, "cpu_s": time.process_time(), "rows": rows}
-    session.put(f"{DONE_KEY}/{name}", json.dumps(payload),
+    session.put(keys.done(name), json.dumps(payload),
                 congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
     if not rows:
         return True
     try:
-        wait_for("the recorder to confirm", lambda: ask_yes(session, RECORDER_COMPLETE_KEY),
+        wait_for("the recorder to confirm", lambda: ask_yes(session, keys.RECORDER_COMPLETE),
                  timeout_s)  # fmt: skip
     except OSError as exc:
         log.warning("%s: %s", name, exc)
@@ -139,9 +126,3 @@ def publish_done(
 def open_bus(endpoint: str, router: bool = False) -> zenoh.Session:
     """The process's Zenoh session."""
     return open_session(BusConfig(endpoint=endpoint, router=router))
-
-
-def fail(name: str, exc: BaseException) -> int:
-    """Report an expected failure as one line on stderr; exit status 2."""
-    print(f"tandem {name}: error: {exc}", file=sys.stderr, flush=True)
-    return 2

@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 from tandem.comms.bus import DEFAULT_ENDPOINT
 from tandem.sitl.scenario import Scenario, ScenarioError, load_scenario, with_overrides
-from tandem.vehicles.controllers import QUAD_SAMPLE_FIELDS, UGV_SAMPLE_FIELDS
+from tandem.sitl.sim.control_step import add_controller_arguments
+from tandem.vehicles.controller_api import QuadSample, UgvSample
 
 __all__ = [
     "GCS_PORT",
@@ -22,6 +23,7 @@ __all__ = [
     "SitlOptions",
     "add_common_arguments",
     "batch_rows",
+    "counters_row",
     "options_from_args",
     "sim_address",
 ]
@@ -31,8 +33,14 @@ QUAD_SIM_PORT, UGV_SIM_PORT = 14580, 14581  # onboard-controller links (UDP)
 GCS_PORT = 14550  # where QGroundControl / MAVProxy listen (PX4 SITL sends there)
 
 # internal streams (not log topics): name → columns
-RADIO_TX = {"quad": QUAD_SAMPLE_FIELDS, "ugv": UGV_SAMPLE_FIELDS}
+RADIO_TX = {"quad": QuadSample._fields, "ugv": UgvSample._fields}  # float64 row columns
 RADIO_USED_COLUMNS = ("t_s", "stamp_s", "delay_s")  # a controller's use of a radio sample
+PROCESS_CODE = {"quad-sim": 1, "ugv-sim": 2, "quad-ctrl": 3, "ugv-ctrl": 4}  # /mavlink process
+
+
+def counters_row(t_s: float, process: str, c) -> tuple:
+    """The /mavlink row of a link's traffic counters."""
+    return (t_s, PROCESS_CODE[process], c.tx, c.rx, c.rx_bad, c.rx_stale, c.rx_foreign)
 
 
 @dataclass(frozen=True)
@@ -51,10 +59,13 @@ class SitlOptions:
     gcs: str = f"127.0.0.1:{GCS_PORT}"
     peer_timeout_s: float = 20.0
     sim_host: str | None = None  # controllers: where their sim is (default: host)
+    quad_controller: str | None = None  # "pkg.module:Class" instead of the scenario's
+    ugv_controller: str | None = None
 
     def resolve(self) -> Scenario:
         """The scenario with the overrides, validated (ScenarioError if bad)."""
-        sc = with_overrides(load_scenario(self.scenario), self.delay_s, self.duration_s, self.seed)
+        sc = with_overrides(load_scenario(self.scenario), self.delay_s, self.duration_s,
+                            self.seed, self.quad_controller, self.ugv_controller)  # fmt: skip
         if sc.control_rate_hz > 1000:
             raise ScenarioError(
                 "run.control_rate_hz: the SITL carries sim time in MAVLink time_boot_ms, "
@@ -81,6 +92,10 @@ class SitlOptions:
         out += ["--gcs", self.gcs, "--peer-timeout", repr(self.peer_timeout_s)]
         if self.sim_host is not None:
             out += ["--sim-host", self.sim_host]
+        if self.quad_controller is not None:
+            out += ["--quad-controller", self.quad_controller]
+        if self.ugv_controller is not None:
+            out += ["--ugv-controller", self.ugv_controller]
         if self.realtime:
             out.append("--realtime")
         return out
@@ -125,6 +140,7 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
                    help="controllers: the host of their sim (default: --host)")  # fmt: skip
     p.add_argument("--peer-timeout", type=float, default=20.0, metavar="S",
                    help="wall seconds a lockstep peer may stay silent")  # fmt: skip
+    add_controller_arguments(p)
 
 
 def options_from_args(a: argparse.Namespace) -> SitlOptions:
@@ -142,6 +158,8 @@ def options_from_args(a: argparse.Namespace) -> SitlOptions:
         gcs=a.gcs,
         peer_timeout_s=a.peer_timeout,
         sim_host=a.sim_host,
+        quad_controller=a.quad_controller,
+        ugv_controller=a.ugv_controller,
     )
 
 

@@ -32,9 +32,10 @@ from tandem.analysis.logformat.schema import (
     TOPICS,
 )
 from tandem.analysis.logformat.writer import LogWriter
-from tandem.sitl.procs.common import DONE_KEY, RECORDER_COMPLETE_KEY, Stop, open_bus, say_ready
+from tandem.comms import keys
+from tandem.sitl.procs.common import Stop, open_bus, say_ready
 from tandem.sitl.procs.options import RADIO_USED_COLUMNS, SitlOptions
-from tandem.sitl.sim.engine import RunRecord
+from tandem.sitl.sim.engine import RunRecord, landing_counts
 from tandem.sitl.sim.summary import summarize
 
 __all__ = ["PRODUCERS", "recorder_main"]
@@ -85,17 +86,17 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     subs = [
         session.declare_subscriber(
-            "tandem/log/**", lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))
+            keys.LOG_ALL, lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))
         ),
         session.declare_subscriber(
-            "tandem/log_internal/**", lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))
+            keys.LOG_INTERNAL_ALL, lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))
         ),
         session.declare_subscriber(
-            f"{DONE_KEY}/*", lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))
+            keys.done("*"), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))
         ),
     ]
     ready_q = session.declare_queryable(
-        "tandem/ctl/recorder_ready", lambda q: q.reply("tandem/ctl/recorder_ready", "yes")
+        keys.RECORDER_READY, lambda q: q.reply(keys.RECORDER_READY, "yes")
     )
     received: dict[str, int] = {}  # rows per Zenoh key
     expected: dict[str, int] = {}  # rows per key the producers said they sent
@@ -104,12 +105,13 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
         return all(received.get(k, 0) >= n for k, n in expected.items())
 
     complete_q = session.declare_queryable(
-        RECORDER_COMPLETE_KEY,
-        lambda q: q.reply(RECORDER_COMPLETE_KEY, "yes" if complete() else "no"),
+        keys.RECORDER_COMPLETE,
+        lambda q: q.reply(keys.RECORDER_COMPLETE, "yes" if complete() else "no"),
     )
-    ncols = {"tandem/log" + name: len(t.columns) for name, t in TOPICS.items()}
-    ncols["tandem/log_internal/radio_used/quad"] = len(RADIO_USED_COLUMNS)
-    ncols["tandem/log_internal/radio_used/ugv"] = len(RADIO_USED_COLUMNS)
+    ncols = {keys.log(name): len(t.columns) for name, t in TOPICS.items()}
+    used_ugv, used_quad = keys.radio_used("ugv"), keys.radio_used("quad")
+    for vehicle in ("quad", "ugv"):
+        ncols[keys.radio_used(vehicle)] = len(RADIO_USED_COLUMNS)
     pending: dict[str, list[np.ndarray]] = {name: [] for name in TOPICS}
     kept: dict[str, list[np.ndarray]] = {name: [] for name in TOPICS}
     held = dict.fromkeys(TOPICS, 0)
@@ -163,7 +165,7 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
                 key, data = inbox.get(timeout=FLUSH_S)
             except queue.Empty:
                 key = None
-            if key is not None and key.startswith(DONE_KEY):
+            if key is not None and key.startswith(keys.DONE):
                 info = json.loads(data or b"{}")
                 done[key.rsplit("/", 1)[-1]] = info
                 for k, n in info.get("rows", {}).items():
@@ -174,10 +176,10 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
                     continue
                 arr = np.frombuffer(data, dtype=np.float64).reshape(-1, n)
                 received[key] = received.get(key, 0) + len(arr)
-                if key.startswith("tandem/log_internal/radio_used/"):
-                    rad.add("a" if key.endswith("/ugv") else "b", arr, radio)
+                if key in (used_ugv, used_quad):
+                    rad.add("a" if key == used_ugv else "b", arr, radio)
                     continue
-                topic = key[len("tandem/log") :]
+                topic = key[len(keys.log("")) :]
                 put(topic, arr)
                 if topic == "/quad/state":
                     rel.add("a", arr, relative)
@@ -193,7 +195,7 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
         flush(force_all=True)
     finally:
         writer.close()
-        session.put(f"{DONE_KEY}/recorder", json.dumps({"log": str(path)}))
+        session.put(keys.done("recorder"), json.dumps({"log": str(path)}))
         ready_q.undeclare()
         complete_q.undeclare()
         for s in subs:
@@ -205,7 +207,7 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
     }
     for t in ("/quad/state", "/ugv/state", "/relative"):  # blocks may interleave
         rows[t] = rows[t][np.argsort(rows[t][:, 0], kind="stable")]
-    rec = _record(sc, engine, rows, done, time.perf_counter() - wall0)
+    rec = _record(sc, engine, rows, time.perf_counter() - wall0)
     if len(rows["/relative"]):
         summary = summarize(rec, str(path))
         loop = done.get("quad-sim", {}).get("loop_wall_s")
@@ -220,23 +222,17 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
     return 0
 
 
-def _record(sc, engine: str, rows: dict, done: dict, wall_s: float) -> RunRecord:
-    """A RunRecord of the SITL run, for `summarize`."""
+def _record(sc, engine: str, rows: dict, wall_s: float) -> RunRecord:
+    """A RunRecord of the SITL run, for `summarize` (the same fields as the engine's)."""
     rec = RunRecord(scenario=sc, engine=engine, rows=rows, wall_s=wall_s)
-    land = rows["/landing"]
-    touch = land[land[:, 1] == EVENT_TOUCHDOWN] if len(land) else land
+    contact = rows["/contact"]
+    event = contact[:, 1] if len(contact) else contact
+    touch = contact[event == EVENT_TOUCHDOWN] if len(contact) else contact
     if len(touch):
-        t = float(touch[0, 0])
-        rec.touchdown_time_s = t
-        q = rows["/quad/state"]
-        u = rows["/ugv/state"]
-        i = min(np.searchsorted(q[:, 0], t), len(q) - 1)
-        j = min(np.searchsorted(u[:, 0], t), len(u) - 1)
-        rec.touchdown_offset_m = (float(q[i, 1] - u[j, 1]), float(q[i, 3] - u[j, 2]))
-    rec.below_deck_outside_footprint = bool(len(land) and np.any(land[:, 1] == EVENT_BELOW_DECK))
-    info = done.get("quad-ctrl", {})
-    rec.aborts = int(info.get("aborts", 0))
-    rec.descents = int(info.get("descents", 0))
+        rec.touchdown_time_s = float(touch[0, 0])
+        rec.touchdown_offset_m = (float(touch[0, 2]), float(touch[0, 3]))
+    rec.below_deck_outside_footprint = bool(len(contact) and np.any(event == EVENT_BELOW_DECK))
+    rec.descents, rec.aborts = landing_counts(rows["/landing"])
     rel = rows["/relative"]
     rec.end_time_s = float(rel[-1, 0]) if len(rel) else 0.0
     return rec

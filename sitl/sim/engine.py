@@ -2,8 +2,9 @@
 
 Explicit Euler at the physics rate (1 kHz by default, section IV); controllers run
 every `physics_per_control` steps and hold their inputs in between; the radio is
-an exact delay line of τ/Δt_control samples each way. Same `vehicles/` code as
-the SITL processes. Records every step of every topic (columns in the order of
+an exact delay line of τ/Δt_control samples each way. The controllers are driven
+through the one control step (`tandem.sitl.sim.control_step`), as in the SITL
+processes. Records every step of every topic (columns in the order of
 `tandem.analysis.logformat.schema.TOPICS`) into flat lists; every `flush_steps` they become
 arrays, handed to the optional `sink` (a log writer, e.g. in another process)
 and kept for the summary and plots.
@@ -20,29 +21,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tandem.analysis.logformat.schema import (
-    EVENT_ABORT,
-    EVENT_BELOW_DECK,
-    EVENT_DESCENT,
-    EVENT_TOUCHDOWN,
-    PHASE_APPROACH,
-    PHASE_DESCENT,
-    PHASE_LANDED,
-    TOPICS,
-)
+from tandem.analysis.logformat.schema import EVENT_ABORT, EVENT_DESCENT, TOPICS
 from tandem.comms.delay_line import DelayLine
 from tandem.sitl.scenario import Scenario
-from tandem.sitl.sim.plants import QuadPlant, UgvPlant
-from tandem.vehicles.controllers import QuadController, UgvController
-from tandem.vehicles.landing import LandingPhase
+from tandem.sitl.sim.control_step import QuadStep, UgvStep, build_controllers
+from tandem.sitl.sim.plants import QuadPlant, UgvPlant, contact_row
 
-__all__ = ["PHASE_CODE", "RunRecord", "run_inprocess"]
+__all__ = ["RunRecord", "landing_counts", "run_inprocess"]
 
-PHASE_CODE = {
-    LandingPhase.APPROACH: PHASE_APPROACH,
-    LandingPhase.DESCENT: PHASE_DESCENT,
-    LandingPhase.LANDED: PHASE_LANDED,
-}
+
+def landing_counts(landing_rows: np.ndarray) -> tuple[int, int]:
+    """(descents, aborts) the quadrotor's controller reported on /landing."""
+    if not len(landing_rows):
+        return 0, 0
+    event = landing_rows[:, TOPICS["/landing"].columns.index("event")]
+    return int(np.sum(event == EVENT_DESCENT)), int(np.sum(event == EVENT_ABORT))
 
 
 @dataclass
@@ -106,31 +99,25 @@ def run_inprocess(
     wall0 = time.perf_counter()
     dt = sc.dt_s
     ppc = sc.physics_per_control
-    K = sc.design.gain
     qp, up = QuadPlant(sc), UgvPlant(sc)
-    quad = QuadController(
-        K, sc.delay_steps, sc.control_dt_s, sc.quad,
-        z1_0=qp.initial_thrust, z_ref_0_m=qp.state[4],
-        landing=sc.landing, deck=sc.deck, altitude=sc.altitude, yaw=sc.yaw,
-        estimator=sc.estimator,
-    )  # fmt: skip
-    ugv = UgvController(K, sc.delay_steps, sc.ugv)
+    rows = _Rows(sink)
+    R = rows.flat
+    emit = {name: flat.extend for name, flat in R.items()}
+    quad_ctrl, ugv_ctrl = build_controllers(sc)
+    quad_step, ugv_step = QuadStep(quad_ctrl, emit), UgvStep(ugv_ctrl, emit)
     q2u = DelayLine(sc.delay_steps)
     u2q = DelayLine(sc.delay_steps)
     rec = RunRecord(scenario=sc, engine="inprocess")
-    rows = _Rows(sink)
-    R = rows.flat
-    r_qstate, r_qmeas, r_qcmd = R["/quad/state"], R["/quad/measured"], R["/quad/command"]
-    r_ustate, r_umeas, r_ucmd = R["/ugv/state"], R["/ugv/measured"], R["/ugv/command"]
-    r_joint, r_rel, r_env, r_radio, r_land = (
-        R["/joint"], R["/relative"], R["/environment"], R["/radio"], R["/landing"]
+    r_qstate, r_ustate, r_rel, r_env, r_radio, r_contact = (
+        R["/quad/state"], R["/ugv/state"], R["/relative"], R["/environment"], R["/radio"],
+        R["/contact"],
     )  # fmt: skip
     deck_top = sc.deck.top_m
-    phase_seen = quad.phase
     u = (0.0, 0.0, 0.0, 0.0)
     vc = (0.0, 0.0)
     n = sc.n_steps
     tick = max(1, n // 100)
+    none = ()
     for k in range(n + 1):
         t = k * dt
         qs, us = qp.state, up.state
@@ -145,50 +132,35 @@ def run_inprocess(
         if not exy < divergence_m:  # also catches NaN
             rec.diverged, rec.diverged_time_s = True, t
             break
-        # -- control step
+        # -- control step: the radio delivers the sample pushed τ ago, exactly
         if k % ppc == 0:
-            qm = qp.measure()
-            um = up.measure()
+            j = k // ppc
             q_in = u2q.due()
             u_in = q2u.due()
-            u, qsample, qdiag = quad.step(t, qm, q_in)
-            vc, usample, udiag = ugv.step(t, um, u_in)
-            q2u.push(qsample)
-            u2q.push(usample)
-            r_qmeas += (t, *qm)
-            r_qcmd += (t, *u, *qdiag[:3], qdiag[6], qdiag[5], PHASE_CODE[quad.phase])
-            r_umeas += (t, *um)
-            r_ucmd += (t, vc[0], vc[1], udiag[0], udiag[1])
-            r_joint += (t, qdiag[3], qdiag[4], qsample[3], qsample[4], qsample[7], qsample[8])
+            qout = quad_step(j, t, qp.measure(), qp.landed, none if q_in is None else (q_in,))
+            uout = ugv_step(j, t, up.measure(), none if u_in is None else (u_in,))
+            q2u.push(qout.sample)
+            u2q.push(uout.sample)
+            u, vc = qout.command, uout.command
             if q_in is not None and u_in is not None:
-                r_radio += (t, u_in[0], t - u_in[0], q_in[0], t - q_in[0])
-            if quad.phase is not phase_seen:
-                if quad.phase is LandingPhase.DESCENT:
-                    r_land += (t, EVENT_DESCENT, exy, quad.supervisor.aborts)
-                elif quad.phase is LandingPhase.APPROACH:
-                    r_land += (t, EVENT_ABORT, exy, quad.supervisor.aborts)
-                phase_seen = quad.phase
+                r_radio += (t, u_in.t_s, t - u_in.t_s, q_in.t_s, t - q_in.t_s)
         # -- plants
         up.step(vc)
         event = qp.step(u, us, up.state)
         r_env += (t, *qp.gust, *qp.drag)
-        if event == "touchdown":
-            quad.touchdown()
-            rec.touchdown_time_s = (k + 1) * dt
-            rec.touchdown_offset_m = qp.touchdown_offset_m
-            r_land += ((k + 1) * dt, EVENT_TOUCHDOWN, math.hypot(*qp.touchdown_offset_m),
-                       quad.supervisor.aborts)  # fmt: skip
-        elif event == "below_deck":
-            rec.below_deck_outside_footprint = True
-            r_land += ((k + 1) * dt, EVENT_BELOW_DECK, math.hypot(*qp.below_offset_m),
-                       quad.supervisor.aborts)  # fmt: skip
+        if event is not None:
+            r_contact += contact_row(event, (k + 1) * dt, qp)
+            if event == "touchdown":
+                rec.touchdown_time_s = (k + 1) * dt
+                rec.touchdown_offset_m = qp.touchdown_offset_m
+            else:
+                rec.below_deck_outside_footprint = True
         if k % flush_steps == flush_steps - 1:
             rows.flush()
         if progress is not None and k % tick == 0:
             progress(t, sc.duration_s)
     rec.rows = rows.arrays()
-    rec.aborts = quad.supervisor.aborts
-    rec.descents = quad.supervisor.descents
+    rec.descents, rec.aborts = landing_counts(rec.rows["/landing"])
     rec.end_time_s = float(rec.rows["/quad/state"][-1, 0])
     rec.wall_s = time.perf_counter() - wall0
     return rec

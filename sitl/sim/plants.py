@@ -15,17 +15,19 @@ change the numbers either.
 from __future__ import annotations
 
 import math
+from operator import add
 
 import numpy as np
 
 from tandem.sitl.scenario import Scenario
-from tandem.vehicles.landing import inside_footprint
+from tandem.vehicles.controller_api import QuadMeasurement, UgvMeasurement
+from tandem.vehicles.landing import EVENT_BELOW_DECK, EVENT_TOUCHDOWN, inside_footprint
 from tandem.vehicles.quadrotor import hover_thrust, quad_euler_step
 from tandem.vehicles.sensors import quad_sigmas, ugv_sigmas
 from tandem.vehicles.ugv import ugv_euler_step
 from tandem.vehicles.wind import DrydenState, drag_accel, dryden_coefficients, dryden_euler_step
 
-__all__ = ["Normals", "QuadPlant", "UgvPlant", "random_streams"]
+__all__ = ["Normals", "QuadPlant", "UgvPlant", "contact_row", "random_streams"]
 
 _BLOCK = 4096
 
@@ -85,9 +87,9 @@ class QuadPlant:
         s = self.sc.quad_initial_state()
         return hover_thrust(self.sc.quad, s[6], s[8])
 
-    def measure(self) -> list[float]:
+    def measure(self) -> QuadMeasurement:
         """The noisy measurement of the current state (draws one noise row)."""
-        return [a + b for a, b in zip(self.state, self.noise.next(), strict=True)]
+        return QuadMeasurement._make(map(add, self.state, self.noise.next()))
 
     def needs_ugv(self) -> bool:
         """Whether the next `step` needs the UGV's pose (contact possible or riding)."""
@@ -138,13 +140,22 @@ class UgvPlant:
         self.state = sc.ugv_initial_state()
         self.noise = Normals(ru if sc.noise_on else None, 3, ugv_sigmas(sc.noise))
 
-    def measure(self) -> list[float]:
+    def measure(self) -> UgvMeasurement:
         """The noisy measurement [X, Y, θ] (draws one noise row)."""
-        return [a + b for a, b in zip(self.state, self.noise.next(), strict=True)]
+        return UgvMeasurement._make(map(add, self.state, self.noise.next()))
 
     def step(self, vc) -> None:
         """Advance one physics step with [v_x, ω]."""
         self.state = ugv_euler_step(self.state, vc, self.sc.ugv, self.sc.dt_s)
+
+
+def contact_row(event: str, t_s: float, plant: QuadPlant) -> tuple:
+    """The /contact row of a `QuadPlant.step` event ("touchdown" or "below_deck") at t_s."""
+    if event == "touchdown":
+        code, (dx, dy) = EVENT_TOUCHDOWN, plant.touchdown_offset_m
+    else:
+        code, (dx, dy) = EVENT_BELOW_DECK, plant.below_offset_m
+    return (t_s, code, dx, dy, math.hypot(dx, dy))
 
 
 def _ride(

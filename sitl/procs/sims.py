@@ -1,0 +1,242 @@
+"""The two simulator processes: quad-sim and ugv-sim, the vehicles a MAVLink client sees.
+
+Each owns its plant (`tandem.sitl.sim.plants`, the same code as the in-process
+engine), talks to its onboard controller over the lockstep MAVLink link
+(`tandem.comms.simlink`) and to ground stations (`tandem.comms.gcs`), and publishes
+its true state to the recorder. Lockstep: a sim sends the measured state of control
+step j and steps only when its controller answered for j. Real time (`--realtime`):
+each physics step is paced to the shared epoch plus its sim time.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+
+import numpy as np
+
+from tandem.analysis.logformat.schema import TOPICS
+from tandem.comms import frames, keys
+from tandem.comms.bus import RowSubscriber
+from tandem.comms.gcs import GcsEndpoint, Telemetry
+from tandem.comms.simlink import SimLink, StateMsg, mavlink
+from tandem.sitl.procs.common import (
+    LogStreams,
+    Stop,
+    open_bus,
+    publish_done,
+    say_ready,
+    wait_recorder,
+)
+from tandem.sitl.procs.controller import SETUP_TIMEOUT_S
+from tandem.sitl.procs.options import QUAD_SYSID, UGV_SYSID, SitlOptions, batch_rows, counters_row
+from tandem.sitl.sim.plants import QuadPlant, UgvPlant, contact_row
+
+__all__ = ["quad_sim_main", "ugv_sim_main"]
+
+log = logging.getLogger(__name__)
+
+_ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
+_IN_AIR = mavlink.MAV_LANDED_STATE_IN_AIR
+
+
+def _epoch(session, timeout_s: float) -> float:
+    """The run's shared wall-clock start (time.time()), from the radio's queryable."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for reply in session.get(keys.EPOCH, timeout=1.0):
+            if reply.ok is not None:
+                return float(reply.ok.payload.to_string())
+        time.sleep(0.05)
+    raise OSError("no epoch from the radio (is the radio process running?)")
+
+
+def _pace(epoch: float, t_s: float) -> None:
+    """Sleep until wall time epoch + t_s (real-time mode)."""
+    delay = epoch + t_s - time.time()
+    if delay > 0.0005:
+        time.sleep(delay)
+
+
+def quad_sim_main(opts: SitlOptions) -> int:
+    """The quadrotor simulator: model (1), wind, drag, sensors, deck contact, MAVLink."""
+    sc = opts.resolve()
+    stop = Stop()
+    link = SimLink(QUAD_SYSID, (opts.host, opts.quad_port), opts.peer_timeout_s)
+    session = open_bus(opts.endpoint)
+    batch = batch_rows(sc) * sc.physics_per_control
+    logs = LogStreams(session, ["/quad/state", "/environment", "/contact", "/mavlink"], batch)
+    truth = RowSubscriber(session, keys.log("/ugv/state"), len(TOPICS["/ugv/state"].columns))
+    gcs = GcsEndpoint(QUAD_SYSID, "quadrotor", remote=opts.gcs_address,
+                      bind=(opts.host, 0))  # fmt: skip
+    plant = QuadPlant(sc)
+    ugv_rows: dict[int, list] = {}
+    try:
+        wait_recorder(session, SETUP_TIMEOUT_S)
+        say_ready("quad-sim")
+        link.wait_for_controller(SETUP_TIMEOUT_S)
+        epoch = _epoch(session, SETUP_TIMEOUT_S) if opts.realtime else 0.0
+        dt, ppc, n = sc.dt_s, sc.physics_per_control, sc.n_steps
+        u = (0.0, 0.0, 0.0, 0.0)
+        loop0 = time.perf_counter()
+        for k in range(n + 1):
+            t = k * dt
+            qs = plant.state
+            logs.add("/quad/state", (t, *qs, 1.0 if plant.landed else 0.0))
+            if k == n or stop.requested:
+                break
+            if k % ppc == 0:
+                if opts.realtime:
+                    _pace(epoch, t)
+                if k == 0:
+                    loop0 = time.perf_counter()  # stepping starts (after the epoch wait)
+                m = plant.measure()
+                roll, pitch, yaw = frames.paper_to_ned_euler(m[6], m[8], m[10])
+                p, q, r = frames.paper_to_ned_rates(m[7], m[9], m[11])
+                north, east, down = frames.paper_to_ned_position(m[0], m[2], m[4])
+                vn, ve, vd = frames.paper_to_ned_velocity(m[1], m[3], m[5])
+                link.send_state(StateMsg(
+                    round(t * 1000), roll, pitch, yaw, p, q, r, north, east, down, vn, ve, vd,
+                    _ON_GROUND if plant.landed else _IN_AIR,
+                ))  # fmt: skip
+                u = tuple(link.recv_controls(round(t * 1e6))[:4])
+                if t >= gcs.next_due_s:
+                    gcs.update(t, _quad_telemetry(qs, plant.landed))
+                if k % (ppc * 50) == 0:
+                    gcs.poll()
+            if plant.needs_ugv():
+                now, nxt = _ugv_pose(truth, ugv_rows, k, dt, opts.peer_timeout_s)
+            else:
+                now = nxt = None
+                if k % 1000 == 0:
+                    _drain(truth, ugv_rows, k, dt)
+            event = plant.step(u, now, nxt)
+            logs.add("/environment", (t, *plant.gust, *plant.drag))
+            if event is not None:
+                logs.add("/contact", contact_row(event, (k + 1) * dt, plant))
+            if k % round(1.0 / dt) == 0:
+                logs.add("/mavlink", counters_row(t, "quad-sim", link.counters))
+                print(f"PROGRESS {t:.3f}", flush=True)
+        logs.flush()
+        publish_done(session, "quad-sim", {
+            "counters": link.counters.as_dict(), "gcs": dict(gcs.counters),
+            "loop_wall_s": time.perf_counter() - loop0,
+        }, [logs])  # fmt: skip
+        return 0
+    except KeyboardInterrupt:
+        logs.flush()
+        return 0
+    finally:
+        logs.close()
+        truth.close()
+        link.close()
+        gcs.close()
+        session.close()
+
+
+def _quad_telemetry(qs: list[float], landed: bool) -> Telemetry:
+    n, e, d = frames.paper_to_ned_position(qs[0], qs[2], qs[4])
+    vn, ve, vd = frames.paper_to_ned_velocity(qs[1], qs[3], qs[5])
+    roll, pitch, yaw = frames.paper_to_ned_euler(qs[6], qs[8], qs[10])
+    p, q, r = frames.paper_to_ned_rates(qs[7], qs[9], qs[11])
+    return Telemetry(n, e, d, vn, ve, vd, roll, pitch, yaw, p, q, r,
+                     landed_state=_ON_GROUND if landed else _IN_AIR, armed=not landed)  # fmt: skip
+
+
+def _drain(sub: RowSubscriber, rows: dict[int, list], k: int, dt: float) -> None:
+    """Take the UGV truth batches that arrived; forget poses older than step k."""
+    while (item := sub.try_recv()) is not None:
+        _store(rows, item[1], dt)
+    for old in [s for s in rows if s < k]:
+        del rows[old]
+
+
+def _store(rows: dict[int, list], arr: np.ndarray, dt: float) -> None:
+    for row in arr.tolist():
+        rows[round(row[0] / dt)] = row  # keyed by physics step
+
+
+def _ugv_pose(sub: RowSubscriber, rows: dict, k: int, dt: float, timeout_s: float):
+    """The UGV's true [X, Y, θ] at physics steps k and k + 1 (waits for the UGV sim)."""
+    while k not in rows or k + 1 not in rows:
+        item = sub.recv(timeout_s)
+        if item is None:
+            raise OSError(f"ugv-sim sent no true pose for {timeout_s:g} s")
+        _store(rows, item[1], dt)
+    return rows[k][1:4], rows[k + 1][1:4]
+
+
+def ugv_sim_main(opts: SitlOptions) -> int:
+    """The UGV simulator: model (6), pose sensor, MAVLink."""
+    sc = opts.resolve()
+    stop = Stop()
+    link = SimLink(UGV_SYSID, (opts.host, opts.ugv_port), opts.peer_timeout_s)
+    session = open_bus(opts.endpoint)
+    batch = batch_rows(sc) * sc.physics_per_control
+    logs = LogStreams(session, ["/ugv/state", "/mavlink"], batch)
+    # the quad-sim reads our true pose for the deck contact until its very end: keep the
+    # session open until it is done (a session closed at once can lose its last batch)
+    quad_done = threading.Event()
+    done_sub = session.declare_subscriber(keys.done("quad-sim"), lambda _s: quad_done.set())
+    gcs = GcsEndpoint(UGV_SYSID, "rover", remote=opts.gcs_address,
+                      bind=(opts.host, 0))  # fmt: skip
+    plant = UgvPlant(sc)
+    try:
+        wait_recorder(session, SETUP_TIMEOUT_S)
+        say_ready("ugv-sim")
+        link.wait_for_controller(SETUP_TIMEOUT_S)
+        epoch = _epoch(session, SETUP_TIMEOUT_S) if opts.realtime else 0.0
+        dt, ppc, n = sc.dt_s, sc.physics_per_control, sc.n_steps
+        vc = (0.0, 0.0)
+        stopped_state = _ON_GROUND
+        for k in range(n + 1):
+            t = k * dt
+            us = plant.state
+            logs.add("/ugv/state", (t, *us))
+            if k == n or stop.requested:
+                break
+            if k % ppc == 0:
+                if opts.realtime:
+                    _pace(epoch, t)
+                m = plant.measure()
+                north, east, yaw = frames.paper_to_ned_ugv_pose(m[0], m[1], m[2])
+                zero = 0.0
+                link.send_state(
+                    StateMsg(round(t * 1000), zero, zero, yaw, zero, zero, zero,
+                             north, east, zero, zero, zero, zero, stopped_state)
+                )  # fmt: skip
+                c = link.recv_controls(round(t * 1e6))
+                vc = (c[0], c[1])
+                if t >= gcs.next_due_s:
+                    gcs.update(t, _ugv_telemetry(us, vc))
+                if k % (ppc * 50) == 0:
+                    gcs.poll()
+            plant.step(vc)
+            if k % round(1.0 / dt) == 0:
+                logs.add("/mavlink", counters_row(t, "ugv-sim", link.counters))
+        logs.flush()
+        publish_done(session, "ugv-sim", {"counters": link.counters.as_dict(),
+                                          "gcs": dict(gcs.counters)}, [logs])  # fmt: skip
+        if not quad_done.wait(opts.peer_timeout_s):
+            log.warning("ugv-sim: the quad-sim did not finish within %g s", opts.peer_timeout_s)
+        return 0
+    except KeyboardInterrupt:
+        logs.flush()
+        return 0
+    finally:
+        done_sub.undeclare()
+        logs.close()
+        link.close()
+        gcs.close()
+        session.close()
+
+
+def _ugv_telemetry(us: list[float], vc) -> Telemetry:
+    n, e, yaw = frames.paper_to_ned_ugv_pose(us[0], us[1], us[2])
+    c, s = math.cos(us[2]), math.sin(us[2])
+    vn, ve, _ = frames.paper_to_ned_velocity(c * vc[0], s * vc[0], 0.0)
+    moving = abs(vc[0]) > 1e-6 or abs(vc[1]) > 1e-6
+    return Telemetry(n, e, 0.0, vn, ve, 0.0, 0.0, 0.0, yaw, 0.0, 0.0, -vc[1],
+                     landed_state=_ON_GROUND, armed=moving)  # fmt: skip
