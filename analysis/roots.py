@@ -157,5 +157,8 @@ def rightmost_roots(
                 complex(s), float(residual), bool(step_ok and residual <= _CONVERGED_RESIDUAL)
             )
         )
-    roots.sort(key=lambda r: (-r.root.real, -r.root.imag))
-    return tuple(roots[:count])
+    # A candidate Newton cannot refine is a spurious eigenvalue of the collocation (seen:
+    # 0.76 + 2.5j for s = −0.262 e^{−0.05 s}); it is reported only to fill `count`.
+    good = sorted((r for r in roots if r.converged), key=lambda r: (-r.root.real, -r.root.imag))
+    bad = sorted((r for r in roots if not r.converged), key=lambda r: (-r.root.real, -r.root.imag))
+    return tuple((good + bad)[:count])

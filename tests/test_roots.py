@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.special import lambertw
 
@@ -45,6 +45,7 @@ def test_root_on_axis_at_closed_form_margin():
 
 
 @settings(max_examples=40, deadline=None)
+@example(a=0.0, b=-0.2620418725845828, tau=0.05)  # a spurious candidate, seen
 @given(a=st.floats(-2.0, 1.0), b=st.floats(-3.0, -0.2), tau=st.floats(0.05, 5.0))
 def test_scalar_rightmost_is_principal_lambert_branch(a, b, tau):
     # For a real scalar DDE the principal branch W_0 gives the rightmost root.
