@@ -1,4 +1,5 @@
-"""PNG figures of a run like the paper's figures 1–5 (matplotlib, no screen needed).
+"""PNG figures of a run like the paper's figures 1–5, and of a delay sweep (matplotlib,
+no screen needed); `save_figure`, the one way every figure of the package is written.
 
 Inputs are the per-topic arrays of a run (columns as in `tandem.analysis.logformat.schema`).
 Paper figures: 1 and 4 relative position, 2 and 5 ground tracks, 3 the
@@ -7,6 +8,8 @@ quadrotor's position; figures 1–3 are its τ = 1 s run, 4–5 its τ = 6.2 s r
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from pathlib import Path
 
 import matplotlib
@@ -15,13 +18,20 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from tandem.analysis.logformat.schema import TOPICS
+from tandem.analysis.logformat.reader import column
+from tandem.analysis.trend import STEADY_RATE_PER_S
 
-__all__ = ["plot_run"]
+__all__ = ["plot_run", "plot_sweep", "save_figure"]
+
+DPI = 110
 
 
-def _col(rows: dict[str, np.ndarray], topic: str, name: str) -> np.ndarray:
-    return rows[topic][:, TOPICS[topic].columns.index(name)]
+def save_figure(fig: plt.Figure, path: Path) -> Path:
+    """Lay out fig, write it to path (PNG at `DPI`), close it; return path."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
 
 
 def plot_run(
@@ -36,53 +46,99 @@ def plot_run(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
-    t = _col(rows, "/relative", "t_s")
+    t = column(rows, "/relative", "t_s")
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    ax.plot(t, _col(rows, "/relative", "ex_m"), label="x − X")
-    ax.plot(t, _col(rows, "/relative", "ey_m"), label="y − Y")
+    ax.plot(t, column(rows, "/relative", "ex_m"), label="x − X")
+    ax.plot(t, column(rows, "/relative", "ey_m"), label="y − Y")
     if twin is not None:
-        tt = _col(twin, "/relative", "t_s")
+        tt = column(twin, "/relative", "t_s")
         ax.plot(
-            tt, _col(twin, "/relative", "ex_m"), "--", color="C0", label=f"x − X ({twin_label})"
+            tt, column(twin, "/relative", "ex_m"), "--", color="C0", label=f"x − X ({twin_label})"
         )
         ax.plot(
-            tt, _col(twin, "/relative", "ey_m"), "--", color="C1", label=f"y − Y ({twin_label})"
+            tt, column(twin, "/relative", "ey_m"), "--", color="C1", label=f"y − Y ({twin_label})"
         )
     ax.axhline(0.0, color="k", lw=0.5)
     ax.set(xlabel="time (s)", ylabel="relative position (m)",
            title=f"{title}: quadrotor − UGV (paper figs. 1, 4)")  # fmt: skip
     ax.legend()
     ax.grid(True, alpha=0.3)
-    paths.append(_save(fig, out_dir / "relative_position.png"))
+    paths.append(save_figure(fig, out_dir / "relative_position.png"))
 
     fig, ax = plt.subplots(figsize=(6, 6))
-    ax.plot(_col(rows, "/quad/state", "x_m"), _col(rows, "/quad/state", "y_m"), "--",
+    ax.plot(column(rows, "/quad/state", "x_m"), column(rows, "/quad/state", "y_m"), "--",
             label="quadrotor")  # fmt: skip
-    ax.plot(_col(rows, "/ugv/state", "X_m"), _col(rows, "/ugv/state", "Y_m"), "-", label="UGV")
+    ax.plot(column(rows, "/ugv/state", "X_m"), column(rows, "/ugv/state", "Y_m"), "-", label="UGV")
     ax.plot(*rows["/quad/state"][0, [1, 3]], "o", color="C0")
     ax.plot(*rows["/ugv/state"][0, [1, 2]], "o", color="C1")
     ax.set(xlabel="x (m)", ylabel="y (m)", title=f"{title}: ground tracks (paper figs. 2, 5)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.legend()
     ax.grid(True, alpha=0.3)
-    paths.append(_save(fig, out_dir / "ground_tracks.png"))
+    paths.append(save_figure(fig, out_dir / "ground_tracks.png"))
 
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
-    tq = _col(rows, "/quad/state", "t_s")
+    tq = column(rows, "/quad/state", "t_s")
     for ax, name, label in zip(axes, ("x_m", "y_m", "z_m"), ("x (m)", "y (m)", "z (m)"),
                                strict=True):  # fmt: skip
-        ax.plot(tq, _col(rows, "/quad/state", name))
+        ax.plot(tq, column(rows, "/quad/state", name))
         ax.set_ylabel(label)
         ax.grid(True, alpha=0.3)
     axes[0].set_title(f"{title}: quadrotor position (paper fig. 3)")
     axes[-1].set_xlabel("time (s)")
-    paths.append(_save(fig, out_dir / "quad_position.png"))
+    paths.append(save_figure(fig, out_dir / "quad_position.png"))
     return paths
 
 
-def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+def plot_sweep(
+    runs: Sequence[dict],
+    predicted: tuple[np.ndarray, Sequence[float]],
+    margin_s: float,
+    limit: tuple[float | None, float | None],
+    path: Path,
+    title: str,
+) -> Path:
+    """Observed decay rate of each run against the predicted one, over the delay; write path.
+
+    runs: rows with delay_s, seed and observed_decay_rate_per_s (None: not drawn);
+    predicted: (delays (m,), the rightmost root's real part at each (m,));
+    limit: (the empirical limit, the first delay past it), either None.
+    """
+    fig, ax = plt.subplots(figsize=(9, 5))
+    d_fine, s_fine = predicted
+    ax.plot(d_fine, s_fine, "-", color="k", lw=1.2, label="predicted: rightmost root's real part")
+    seeds = sorted({r["seed"] for r in runs})
+    for i, seed in enumerate(seeds):
+        sel = [r for r in runs if r["seed"] == seed and r["observed_decay_rate_per_s"] is not None]
+        ax.plot(
+            [r["delay_s"] for r in sel],
+            [r["observed_decay_rate_per_s"] for r in sel],
+            "o",
+            ms=5,
+            color=f"C{i % 10}",
+            alpha=0.8,
+            label=f"observed (seed {seed})" if len(seeds) > 1 else "observed decay rate",
+        )
+    ax.axhspan(
+        -STEADY_RATE_PER_S,
+        STEADY_RATE_PER_S,
+        color="0.9",
+        zorder=0,
+        label=f"steady band ±{STEADY_RATE_PER_S:g} /s",
+    )
+    ax.axhline(0.0, color="0.5", lw=0.6)
+    if math.isfinite(margin_s):
+        ax.axvline(margin_s, color="C3", lw=1.2, label=f"predicted margin {margin_s:.5g} s")
+    last, bad = limit
+    if last is not None:
+        text = f"empirical limit ≥ {last:g} s" + (f" (< {bad:g} s)" if bad is not None else "")
+        ax.axvline(last, color="C2", ls="--", lw=1.2, label=text)
+    ax.set(
+        xlabel="delay τ (s)",
+        ylabel="decay rate (1/s)",
+        title=f"{title}: observed decay rate vs predicted",
+    )
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    return save_figure(fig, path)

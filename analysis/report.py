@@ -28,17 +28,10 @@ import numpy as np
 
 from tandem.analysis.check import CheckResult
 from tandem.analysis.logformat.reader import RunLog, column
-from tandem.analysis.plots import plot_run
+from tandem.analysis.plots import plot_run, save_figure
 from tandem.analysis.textfmt import fmt_value as _fmt
 
 __all__ = ["write_report"]
-
-
-def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
 
 
 def _envelope_figure(log: RunLog, result: CheckResult, path: Path) -> Path:
@@ -92,7 +85,7 @@ def _envelope_figure(log: RunLog, result: CheckResult, path: Path) -> Path:
     for a in (a1, a2):
         a.grid(True, alpha=0.3)
         a.legend(loc="upper right", fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _delay_figure(log: RunLog, result: CheckResult, path: Path) -> Path:
@@ -123,7 +116,7 @@ def _delay_figure(log: RunLog, result: CheckResult, path: Path) -> Path:
     )
     ax.legend(fontsize=8)
     ax.grid(True, alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _table(result: CheckResult) -> list[tuple[str, str, str]]:

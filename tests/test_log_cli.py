@@ -10,8 +10,9 @@ import sys
 import pytest
 
 from tandem.analysis.logformat.schema import TOPICS
-from tandem.sitl.cli.log import empirical_limit, parse_delays
+from tandem.sitl.cli.log import parse_delays
 from tandem.sitl.cli.main import main
+from tandem.sitl.sim.sweep import empirical_limit
 from tests.test_logread import forged_log, ideal_log, truncated_log
 
 

@@ -32,6 +32,7 @@ if TYPE_CHECKING:
 
 from tandem.analysis.errors import AnalysisError
 from tandem.analysis.roots import DEFAULT_NODES
+from tandem.analysis.textfmt import fmt_list
 from tandem.vehicles.design import (
     DEFAULT_LQR_Q_DIAG,
     DEFAULT_LQR_R_DIAG,
@@ -70,15 +71,6 @@ def _complex_arg(text: str) -> complex:
         return complex(text.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-
-
-def _fmt_num(z: complex) -> str:
-    z = complex(z)
-    return f"{z.real:g}" if z.imag == 0.0 else f"{z.real:g}{z.imag:+g}j"
-
-
-def _fmt_list(values) -> str:
-    return ", ".join(f"{v:g}" for v in values)
 
 
 def _read_json(path: Path, option: str):
@@ -167,14 +159,12 @@ def resolve_subject(args: argparse.Namespace) -> Subject:
     if args.poles is not None:
         design = place_design(args.poles)
         poles = design.poles
-        label = "place {" + ", ".join(_fmt_num(p) for p in args.poles) + "}"
+        label = "place {" + fmt_list(args.poles) + "}"
     elif args.lqr_q is not None or args.lqr_r is not None:
         q = DEFAULT_LQR_Q_DIAG if args.lqr_q is None else tuple(args.lqr_q)
         r = DEFAULT_LQR_R_DIAG if args.lqr_r is None else tuple(args.lqr_r)
         design = lqr_design(q, r)
-        label = (
-            f"LQR Q=diag({', '.join(f'{v:g}' for v in q)}) R=diag({', '.join(f'{v:g}' for v in r)})"
-        )
+        label = f"LQR Q=diag({fmt_list(q)}) R=diag({fmt_list(r)})"
     elif args.gains is not None:
         design = _read_gains(args.gains)
         label = f"K from {args.gains}"
@@ -257,8 +247,8 @@ def _print_design(subject: Subject) -> None:
     print(f"design        {subject.label}")
     if subject.design is not None:
         K = subject.design.gain
-        print(f"K             [{', '.join(f'{v:.6g}' for v in K[0])}]")
-        print(f"              [{', '.join(f'{v:.6g}' for v in K[1])}]")
+        print(f"K             [{fmt_list(K[0])}]")
+        print(f"              [{fmt_list(K[1])}]")
     else:
         print(f"matrices      n = {subject.A0.shape[0]}")
 

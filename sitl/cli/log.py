@@ -1,15 +1,13 @@
 """`tandem check`, `tandem log info/export`, `tandem sweep`: logs and delay sweeps.
 
-The analysis lives in `analysis/` (logread, check, report); this module parses the
-arguments, wires the in-process engine (`tandem.sitl.sim.engine`) to it for sweeps, and prints.
+The analysis lives in `analysis/` (logformat, check, report) and the sweep in
+`tandem.sitl.sim.sweep`; this module parses the arguments, calls them, and prints.
 Exit statuses: 0 consistent / success, 1 inconsistent or undetermined, 2 bad input.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
-import dataclasses
 import json
 import math
 import sys
@@ -18,17 +16,16 @@ from pathlib import Path
 
 import numpy as np
 
+from tandem.analysis.textfmt import fmt_value
 from tandem.sitl.cli.main import EXIT_NEGATIVE, EXIT_OK, CliError
 
 __all__ = [
     "check_main",
-    "empirical_limit",
     "info_main",
     "log_export_main",
     "parse_delays",
     "register",
     "sweep_main",
-    "sweep_scenario",
 ]
 
 GAP_FACTOR = 1.5  # an interval longer than 1.5 × the topic's median period is a gap
@@ -99,18 +96,6 @@ def _read(path: Path, topics=None):
     return read_log(path, topics)
 
 
-def _fmt(v, unit: str = "") -> str:
-    if v is None:
-        return "—"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, float):
-        if math.isinf(v):
-            return "∞"
-        return f"{v:.6g}{unit}"
-    return f"{v}{unit}"
-
-
 def _print_table(rows: list[tuple[str, str]]) -> None:
     width = max(len(k) for k, _ in rows)
     for k, v in rows:
@@ -148,20 +133,20 @@ def _print_check(d: dict) -> None:
         ("verdict", d["verdict"]),
         (
             "delay τ",
-            f"{_fmt(p['delay_s'])} s nominal; realized mean {_fmt(dl['mean'])} s, "
-            f"p99 {_fmt(dl['p99'])} s, max {_fmt(dl['max'])} s; "
+            f"{fmt_value(p['delay_s'])} s nominal; realized mean {fmt_value(dl['mean'])} s, "
+            f"p99 {fmt_value(dl['p99'])} s, max {fmt_value(dl['max'])} s; "
             f"{dl['dropped']} of {dl['expected_steps']} steps dropped",
         ),
-        ("delay margin", f"{_fmt(p['delay_margin_s'])} s"),
-        ("stable", f"predicted {_fmt(p['stable'])}, observed {_fmt(o['stable'])}"),
+        ("delay margin", f"{fmt_value(p['delay_margin_s'])} s"),
+        ("stable", f"predicted {fmt_value(p['stable'])}, observed {fmt_value(o['stable'])}"),
         (
             "decay rate",
-            f"predicted {_fmt(root[0])} /s, fitted {_fmt(o['decay_rate_per_s'])} /s "
+            f"predicted {fmt_value(root[0])} /s, fitted {fmt_value(o['decay_rate_per_s'])} /s "
             f"(±{d['rate_tolerance_per_s']:.3g})",
         ),
         (
             "frequency",
-            f"predicted {_fmt(root[1])} rad/s, fitted {_fmt(o['frequency_rad_s'])} rad/s",
+            f"predicted {fmt_value(root[1])} rad/s, fitted {fmt_value(o['frequency_rad_s'])} rad/s",
         ),
         (
             "fit",
@@ -170,10 +155,10 @@ def _print_check(d: dict) -> None:
             else f"R² {fit['r_squared']:.4f} over "
             f"{fit['t_start_s']:.1f}–{fit['t_end_s']:.1f} s ({fit['periods']:.2f} periods)",
         ),
-        ("final xy error", f"{_fmt(o['final_xy_error_m'])} m"),
+        ("final xy error", f"{fmt_value(o['final_xy_error_m'])} m"),
         (
             "landed",
-            _fmt(o["landed"]) + (f" at {o['touchdown_time_s']:.3f} s" if o["landed"] else ""),
+            fmt_value(o["landed"]) + (f" at {o['touchdown_time_s']:.3f} s" if o["landed"] else ""),
         ),
     ]
     if d["rfde"] is not None:
@@ -299,7 +284,7 @@ def info_main(args: argparse.Namespace) -> int:
             ("messages", str(info["messages"])),
             (
                 "scenario",
-                f"{s['name']}: τ = {_fmt(s['delay_s'])} s, {_fmt(s['duration_s'])} s at "
+                f"{s['name']}: τ = {fmt_value(s['delay_s'])} s, {fmt_value(s['duration_s'])} s at "
                 f"{s['physics_rate_hz']}/{s['control_rate_hz']} Hz, seed {s['seed']}, "
                 f"noise/wind/drag {env}",
             ),
@@ -310,7 +295,7 @@ def info_main(args: argparse.Namespace) -> int:
     print()
     print(f"{'topic':<16} {'count':>8} {'rate (Hz)':>10} {'first (s)':>10} {'last (s)':>10}  gaps")
     for t in topics:
-        rate = "events" if t["events"] else _fmt(t["rate_hz"])
+        rate = "events" if t["events"] else fmt_value(t["rate_hz"])
         gaps = "" if t["events"] else str(t["gaps"])
         if t["gaps"]:
             g = max(t["largest_gaps"], key=lambda x: x["length_s"])
@@ -319,8 +304,8 @@ def info_main(args: argparse.Namespace) -> int:
                 f"at {g['from_s']:.3f} s)"
             )
         print(
-            f"{t['topic']:<16} {t['count']:>8} {rate:>10} {_fmt(t['first_s']):>10} "
-            f"{_fmt(t['last_s']):>10}  {gaps}"
+            f"{t['topic']:<16} {t['count']:>8} {rate:>10} {fmt_value(t['first_s']):>10} "
+            f"{fmt_value(t['last_s']):>10}  {gaps}"
         )
     return EXIT_OK
 
@@ -386,129 +371,9 @@ def parse_delays(text: str) -> list[float]:
     return [round(start + k * step, 12) for k in range(n)]
 
 
-def sweep_scenario(sc, delay_s: float, seed: int, duration_s: float | None = None):
-    """The scenario at this delay and seed with landing disabled (checked by with_overrides).
-
-    Landing is disabled (timed trigger, descent at 1e9 s) so that the error is never frozen
-    by a touchdown and its decay can be fitted over the whole run.
-    """
-    from tandem.sitl.scenario import with_overrides
-
-    out = with_overrides(sc, delay_s=delay_s, duration_s=duration_s, seed=seed)
-    landing = dataclasses.replace(out.landing, trigger="timed", descent_time_s=1e9)
-    return dataclasses.replace(out, landing=landing)
-
-
-def _sweep_one(job: tuple) -> dict:
-    """Worker: one run, observed error; returns a CSV row (dict)."""
-    from tandem.analysis.check import MARGINAL_RATE_PER_S, good_fit, observe_error
-    from tandem.sitl.sim.engine import run_inprocess
-
-    sc, transient_s = job
-    wall0 = time.perf_counter()
-    rec = run_inprocess(sc)
-    noisy = sc.noise_on or sc.wind_on
-    obs = observe_error(rec.rows, transient_s=transient_s, noisy=noisy)
-    fit = obs.fit
-    good = good_fit(fit)
-    rate = fit.decay_rate_per_s if good else obs.envelope_rate_per_s
-    if obs.diverged:
-        trend = "diverged"
-    elif rate is None:
-        trend = "unknown"
-    elif rate > MARGINAL_RATE_PER_S:
-        trend = "diverging"
-    elif rate < -MARGINAL_RATE_PER_S:
-        trend = "converging"
-    else:
-        trend = "steady"
-    return {
-        "delay_s": sc.delay_s,
-        "seed": sc.seed,
-        "observed_decay_rate_per_s": rate,
-        "rate_source": "fit" if good else "envelope",
-        "fit_decay_rate_per_s": None if fit is None else fit.decay_rate_per_s,
-        "fit_frequency_rad_s": None if fit is None else fit.frequency_rad_s,
-        "fit_r_squared": None if fit is None else fit.r_squared,
-        "envelope_rate_per_s": obs.envelope_rate_per_s,
-        "observed_trend": trend,
-        "observed_stable": trend in ("converging", "steady"),
-        "final_xy_error_m": obs.final_xy_error_m,
-        "max_xy_error_m": obs.max_xy_error_m,
-        "diverged": obs.diverged,
-        "landed": obs.landed,
-        "end_time_s": rec.end_time_s,
-        "wall_s": time.perf_counter() - wall0,
-    }
-
-
-def empirical_limit(rows: list[dict]) -> tuple[float | None, float | None]:
-    """(last, first_bad): the largest swept delay up to which every run (all seeds, all
-    smaller delays) is converging or steady, and the smallest delay with a run that is not.
-
-    last is None when already the smallest delay fails; first_bad None when none fails.
-    """
-    delays = sorted({r["delay_s"] for r in rows})
-    last = None
-    for d in delays:
-        if all(r["observed_stable"] for r in rows if r["delay_s"] == d):
-            last = d
-        else:
-            return last, d
-    return last, None
-
-
-def _sweep_plot(rows, pred_curve, margin_s, limit, path: Path, title: str) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from tandem.analysis.check import MARGINAL_RATE_PER_S
-
-    fig, ax = plt.subplots(figsize=(9, 5))
-    d_fine, s_fine = pred_curve
-    ax.plot(d_fine, s_fine, "-", color="k", lw=1.2, label="predicted: rightmost root's real part")
-    seeds = sorted({r["seed"] for r in rows})
-    for i, seed in enumerate(seeds):
-        sel = [r for r in rows if r["seed"] == seed and r["observed_decay_rate_per_s"] is not None]
-        ax.plot(
-            [r["delay_s"] for r in sel],
-            [r["observed_decay_rate_per_s"] for r in sel],
-            "o",
-            ms=5,
-            color=f"C{i % 10}",
-            alpha=0.8,
-            label=f"observed (seed {seed})" if len(seeds) > 1 else "observed decay rate",
-        )
-    ax.axhspan(
-        -MARGINAL_RATE_PER_S,
-        MARGINAL_RATE_PER_S,
-        color="0.9",
-        zorder=0,
-        label=f"steady band ±{MARGINAL_RATE_PER_S:g} /s",
-    )
-    ax.axhline(0.0, color="0.5", lw=0.6)
-    if math.isfinite(margin_s):
-        ax.axvline(margin_s, color="C3", lw=1.2, label=f"predicted margin {margin_s:.5g} s")
-    last, bad = limit
-    if last is not None:
-        text = f"empirical limit ≥ {last:g} s" + (f" (< {bad:g} s)" if bad is not None else "")
-        ax.axvline(last, color="C2", ls="--", lw=1.2, label=text)
-    ax.set(
-        xlabel="delay τ (s)",
-        ylabel="decay rate (1/s)",
-        title=f"{title}: observed decay rate vs predicted",
-    )
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
 class _SweepProgress:
+    """One stderr line per finished run (when enabled)."""
+
     def __init__(self, total: int, enabled: bool) -> None:
         self.total, self.enabled, self.done = total, enabled, 0
         self.t0 = time.perf_counter()
@@ -528,12 +393,8 @@ class _SweepProgress:
 
 def sweep_main(args: argparse.Namespace) -> int:
     """`tandem sweep SCENARIO --delays A:B:S`: runs, sweep.csv, sweep.png."""
-    import multiprocessing
-
-    from tandem.analysis.check import predict
-    from tandem.analysis.roots import rightmost_roots
     from tandem.sitl.scenario import ScenarioError, load_scenario
-    from tandem.vehicles.joint import rfde_matrices
+    from tandem.sitl.sim.sweep import plan_sweep, run_sweep
 
     delays = parse_delays(args.delays)
     if args.seeds < 1:
@@ -542,100 +403,31 @@ def sweep_main(args: argparse.Namespace) -> int:
         raise CliError(f"--jobs must be at least 1, got {args.jobs}")
     try:
         base = load_scenario(args.scenario)
-        seeds = list(range(1, args.seeds + 1))
-        if not (base.noise_on or base.wind_on) and len(seeds) > 1:
-            if not args.quiet:
-                print(
-                    "sweep: no noise and no wind: every seed gives the same run; seed 1 only",
-                    file=sys.stderr,
-                )
-            seeds = [1]
-        scs = [sweep_scenario(base, d, s, args.duration) for d in delays for s in seeds]
+        plan = plan_sweep(base, delays, args.seeds, args.duration)
     except ScenarioError as exc:
         raise CliError(f"scenario {args.scenario}: {exc}") from None
+    if len(plan.seeds) < args.seeds and not args.quiet:
+        print(
+            "sweep: no noise and no wind: every seed gives the same run; seed 1 only",
+            file=sys.stderr,
+        )
     out = args.out or Path("runs") / f"sweep-{base.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out} exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
-    K = base.design.gain
-    preds = {d: predict(K, d) for d in delays}
-    jobs = [(sc, preds[sc.delay_s].transient_s) for sc in scs]
-    progress = _SweepProgress(len(jobs), not args.quiet)
-    rows: list[dict] = []
-    if args.jobs == 1 or len(jobs) == 1:
-        for job in jobs:
-            rows.append(_sweep_one(job))
-            progress(rows[-1])
-    else:
-        ctx = multiprocessing.get_context("fork")
-        with ctx.Pool(min(args.jobs, len(jobs))) as pool:
-            for row in pool.imap_unordered(_sweep_one, jobs):
-                rows.append(row)
-                progress(row)
-    rows.sort(key=lambda r: (r["delay_s"], r["seed"]))
-    for r in rows:
-        p = preds[r["delay_s"]]
-        r["predicted_real_part_per_s"] = p.rightmost_root.real
-        r["predicted_frequency_rad_s"] = p.rightmost_root.imag
-        r["predicted_stable"] = p.stable
-    margin = preds[delays[0]].delay_margin_s
-    limit = empirical_limit(rows)
-    fields = [
-        "delay_s",
-        "seed",
-        "observed_decay_rate_per_s",
-        "predicted_real_part_per_s",
-        "predicted_stable",
-        "observed_stable",
-        "observed_trend",
-        "final_xy_error_m",
-        "landed",
-        "rate_source",
-        "fit_decay_rate_per_s",
-        "fit_frequency_rad_s",
-        "fit_r_squared",
-        "envelope_rate_per_s",
-        "predicted_frequency_rad_s",
-        "max_xy_error_m",
-        "diverged",
-        "end_time_s",
-        "wall_s",
-    ]
-    csv_path = out / "sweep.csv"
-    with open(csv_path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: "" if r[k] is None else r[k] for k in fields})
-    lo, hi = min(delays), max(delays)
-    d_fine = np.linspace(lo, hi, 121) if hi > lo else np.array([lo])
-    A0, A1 = rfde_matrices(K)
-    s_fine = [rightmost_roots(A0, A1, float(d), count=1)[0].root.real for d in d_fine]
-    png = _sweep_plot(rows, (d_fine, s_fine), margin, limit, out / "sweep.png", base.name)
-    summary = {
-        "scenario": base.name,
-        "delays_s": delays,
-        "seeds": seeds,
-        "duration_s": scs[0].duration_s,
-        "landing": "disabled (timed trigger, descent at 1e9 s)",
-        "predicted_margin_s": margin,
-        "empirical_limit_s": limit[0],
-        "first_unstable_delay_s": limit[1],
-        "csv": str(csv_path),
-        "png": str(png),
-        "runs": rows,
-    }
+    progress = _SweepProgress(len(plan.scenarios), not args.quiet)
+    result = run_sweep(plan, out, workers=args.jobs, on_run=progress)
     if args.json:
-        print(json.dumps(summary, indent=2, default=lambda v: None))
+        print(json.dumps(result.to_dict(), indent=2, default=lambda v: None))
         return EXIT_OK
     print(f"{'delay (s)':>9} {'seed':>4} {'predicted σ':>12} {'observed σ':>12}  trend")
-    for r in rows:
+    for r in result.runs:
         print(
             f"{r['delay_s']:>9g} {r['seed']:>4} {r['predicted_real_part_per_s']:>12.5f} "
-            f"{_fmt(r['observed_decay_rate_per_s']):>12}  {r['observed_trend']}"
+            f"{fmt_value(r['observed_decay_rate_per_s']):>12}  {r['observed_trend']}"
         )
-    last, bad = limit
-    print(f"predicted margin  {_fmt(margin)} s")
+    last, bad = result.empirical_limit_s, result.first_unstable_delay_s
+    print(f"predicted margin  {fmt_value(result.predicted_margin_s)} s")
     if last is None:
         print(f"empirical limit   below {delays[0]:g} s (not every run converging/steady there)")
     elif bad is None:
@@ -645,5 +437,5 @@ def sweep_main(args: argparse.Namespace) -> int:
             f"empirical limit   {last:g} s (every seed converging/steady up to it; "
             f"not at {bad:g} s)"
         )
-    print(f"wrote             {csv_path}, {png}")
+    print(f"wrote             {result.csv_path}, {result.png_path}")
     return EXIT_OK

@@ -3,28 +3,26 @@
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from tandem.analysis.envelope import envelope_rate
-from tandem.analysis.logformat.schema import TOPICS
+from tandem.analysis.logformat.reader import column
+from tandem.analysis.trend import classify_trend
 
-__all__ = ["TREND_RATE_PER_S", "summarize"]
+if TYPE_CHECKING:
+    from tandem.sitl.sim.engine import RunRecord
 
-# |envelope rate| below this (1/s) is "steady": a noise floor or a sustained oscillation
-TREND_RATE_PER_S = 1e-3
-
-
-def _col(rows, topic: str, name: str) -> np.ndarray:
-    return rows[topic][:, TOPICS[topic].columns.index(name)]
+__all__ = ["summarize"]
 
 
-def summarize(rec, log_path: str | None) -> dict:
+def summarize(rec: RunRecord, log_path: str | None) -> dict:
     """Summary dict of a `RunRecord` (see the README for each key)."""
     sc = rec.scenario
     rows = rec.rows
-    t = _col(rows, "/relative", "t_s")
-    exy = _col(rows, "/relative", "exy_m")
+    t = column(rows, "/relative", "t_s")
+    exy = column(rows, "/relative", "exy_m")
     half = t >= 0.5 * t[-1]
     # trend of the error envelope before any touchdown, over the second half of that span
     t_free = rec.touchdown_time_s if rec.touchdown_time_s is not None else t[-1]
@@ -32,16 +30,10 @@ def summarize(rec, log_path: str | None) -> dict:
     window = max(20.0, 5.0 * sc.delay_s)
     fit = envelope_rate(t[free], exy[free], window, t_start_s=0.5 * t_free)
     rate = None if fit is None else fit.rate_per_s
-    if rec.diverged:
-        trend = "diverged"
-    elif rate is None:
+    # (`tandem.analysis.trend`); no rate: the run landed, or is too short to tell
+    trend = classify_trend(rate, diverged=rec.diverged)
+    if trend is None:
         trend = "landed" if rec.touchdown_time_s is not None else "too short to tell"
-    elif rate > TREND_RATE_PER_S:
-        trend = "diverging"
-    elif rate < -TREND_RATE_PER_S:
-        trend = "converging"
-    else:
-        trend = "steady"
     end = rec.end_time_s
     return {
         "scenario": sc.name,

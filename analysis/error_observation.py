@@ -1,0 +1,142 @@
+"""The relative position error of a run as observed: its decay, extremes, landing, trend.
+
+The error (`/relative`) is fitted with one damped sinusoid (`tandem.analysis.decay_fit`)
+over the *fit window*: from half of the free span (the span before touchdown, divergence
+or the log's end, and before the error falls under `FIT_FLOOR_M`) or the predicted
+transient, whichever is later, to the end of the free span. The rate the trend rests on
+is the fit's σ when the fit explains the error (`good_fit`), else the envelope rate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from tandem.analysis.decay_fit import DecayFit, fit_decay, good_fit
+from tandem.analysis.envelope import envelope_rate
+from tandem.analysis.errors import AnalysisError
+from tandem.analysis.logformat.reader import column
+from tandem.analysis.logformat.schema import EVENT_TOUCHDOWN
+from tandem.analysis.trend import Trend, classify_trend
+
+__all__ = ["DIVERGED_M", "FIT_FLOOR_M", "ErrorObservation", "observe_error", "observed_rate"]
+
+FIT_FLOOR_M = 1e-6  # the window ends where |e| stays below 1 µm (1000 × the log's 1 nm)
+DIVERGED_M = 1e3  # the engine stops a run whose error passes 1 km
+
+
+def observed_rate(fit: DecayFit | None, envelope_rate_per_s: float | None) -> float | None:
+    """The error's rate (1/s): the fit's σ when `good_fit`, else the envelope rate."""
+    return fit.decay_rate_per_s if good_fit(fit) else envelope_rate_per_s
+
+
+@dataclass(frozen=True)
+class ErrorObservation:
+    """The relative position error as observed: its fit, extremes and landing."""
+
+    fit: DecayFit | None
+    envelope_rate_per_s: float | None
+    final_xy_error_m: float
+    max_xy_error_m: float
+    landed: bool
+    touchdown_time_s: float | None
+    diverged: bool
+    free_end_s: float
+    stable: bool | None  # None: marginal, or too short to tell
+
+    @property
+    def rate_per_s(self) -> float | None:
+        """The rate the trend rests on (see `observed_rate`)."""
+        return observed_rate(self.fit, self.envelope_rate_per_s)
+
+    @property
+    def rate_source(self) -> str:
+        """Where the rate comes from: "fit" (the fit's σ) or "envelope"."""
+        return "fit" if good_fit(self.fit) else "envelope"
+
+    @property
+    def trend(self) -> Trend | None:
+        """`classify_trend` of the rate (None: no rate)."""
+        return classify_trend(self.rate_per_s, diverged=self.diverged)
+
+
+def _touchdown(rows: dict[str, np.ndarray]) -> float | None:
+    land = rows.get("/landing")
+    if land is not None and land.shape[0]:
+        hit = land[column(rows, "/landing", "event") == EVENT_TOUCHDOWN]
+        if hit.shape[0]:
+            return float(hit[0, 0])
+    qs = rows.get("/quad/state")
+    if qs is not None and qs.shape[0]:
+        on = np.nonzero(column(rows, "/quad/state", "landed") > 0.5)[0]
+        if on.size:
+            return float(qs[on[0], 0])
+    return None
+
+
+def _stable(trend: Trend | None, noisy: bool) -> bool | None:
+    if trend == "steady":
+        return True if noisy else None  # bounded by the noise floor / marginal
+    return None if trend is None else trend == "converging"
+
+
+def observe_error(
+    rows: dict[str, np.ndarray],
+    transient_s: float = 0.0,
+    *,
+    noisy: bool = False,
+    divergence_m: float = DIVERGED_M,
+) -> ErrorObservation:
+    """The observed error of a run's rows (/relative, and /landing or /quad/state).
+
+    The free span ends at touchdown, at divergence (|e| ≥ divergence_m or not finite) or
+    at the last row; the fit window (see the module docstring) starts at the later of
+    half the free span (cut where |e| stays below FIT_FLOOR_M) and transient_s.
+    Stability comes from the trend (`tandem.analysis.trend`) of the fit's σ when
+    `good_fit`, else of the envelope rate (`tandem.analysis.envelope`, windows of one
+    fitted period over the fit window, or over the whole free span when that holds fewer
+    than 3 windows): diverged or diverging → unstable, converging → stable.
+    noisy: the run has noise or wind, so an error that neither grows nor decays (a noise
+    floor) counts as stable; without them it is marginal (stable None).
+    """
+    rel = rows["/relative"]
+    if rel.shape[0] < 2:
+        raise AnalysisError("the log has fewer than two /relative rows")
+    t = rel[:, 0]
+    E = rel[:, 1:3]
+    exy = column(rows, "/relative", "exy_m")
+    touchdown = _touchdown(rows)
+    bad = np.nonzero(~(exy < divergence_m))[0]
+    diverged = bad.size > 0
+    free_end = float(t[-1])
+    if touchdown is not None:
+        free_end = min(free_end, touchdown)
+    if diverged:
+        free_end = min(free_end, float(t[bad[0]]))
+    free = t <= free_end
+    above = np.nonzero(free & (exy >= FIT_FLOOR_M))[0]
+    fit_end = float(t[above[-1]]) if above.size else float(t[0])
+    fit_start = max(0.5 * fit_end, transient_s)
+    if fit_start > fit_end - 0.25 * fit_end:  # the transient bound leaves too little: halve
+        fit_start = 0.5 * fit_end
+    fit = fit_decay(t, E, fit_start, fit_end) if fit_end > t[0] else None
+    window = fit.t_end_s - fit.t_start_s if fit is not None else 0.0
+    env_w = 2 * math.pi / fit.frequency_rad_s if fit and fit.frequency_rad_s > 0 else window / 3
+    env = envelope_rate(t[free], exy[free], env_w, fit_start) if env_w > 0 else None
+    if env is None and free_end > t[0]:  # too few periods in the window: the whole free span
+        env = envelope_rate(t[free], exy[free], min(env_w, free_end / 4) or free_end / 4)
+    env_rate = None if env is None else env.rate_per_s
+    trend = classify_trend(observed_rate(fit, env_rate), diverged=diverged)
+    return ErrorObservation(
+        fit=fit,
+        envelope_rate_per_s=env_rate,
+        final_xy_error_m=float(exy[-1]),
+        max_xy_error_m=float(np.nanmax(exy)),
+        landed=touchdown is not None,
+        touchdown_time_s=touchdown,
+        diverged=diverged,
+        free_end_s=free_end,
+        stable=_stable(trend, noisy),
+    )

@@ -1,0 +1,292 @@
+"""The verdict on a checked run: findings with their numbers, and the result record.
+
+Each part of a check (the radio, the error's stability and decay rate, the RFDE
+comparison) turns into `Findings`: reasons (a failed check, or one that leaves the run
+undetermined) and notes (said, not judged). The verdict is "inconsistent" when a reason
+fails, "undetermined" when reasons only leave it open, "consistent" without reasons.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from enum import Enum
+
+import numpy as np
+
+from tandem.analysis.decay_fit import FIT_MIN_PERIODS, FIT_MIN_R2, good_fit
+from tandem.analysis.error_observation import ErrorObservation
+from tandem.analysis.prediction import Predicted
+from tandem.analysis.radio_stats import DelayStats, RadioCheck
+from tandem.analysis.rfde_compare import RfdeComparison
+from tandem.analysis.trend import STEADY_RATE_PER_S
+
+__all__ = [
+    "RATE_ABS_TOL_PER_S",
+    "RATE_REL_TOL",
+    "CheckResult",
+    "Finding",
+    "Findings",
+    "Reason",
+    "error_findings",
+    "radio_findings",
+    "rate_tolerance",
+    "rfde_findings",
+    "verdict_of",
+]
+
+RATE_REL_TOL = 0.10  # observed σ within 10 % of the rightmost root's real part ...
+RATE_ABS_TOL_PER_S = 0.002  # ... or within 0.002 /s, whichever is larger (near zero)
+
+
+class Finding(Enum):
+    """Why a run is not consistent with the prediction (value: readable message)."""
+
+    DELAY = "realized radio delay differs from the nominal τ"
+    DROPPED = "control steps without a delivered radio sample"
+    STABILITY = "observed stability differs from the prediction"
+    DECAY_RATE = "observed decay rate differs from the rightmost root's real part"
+    FIT = "the error is not a damped oscillation"
+    RFDE = "the error deviates from the delay equation (11)"
+    TOO_SHORT = "the log is too short to decide"
+
+
+@dataclass(frozen=True)
+class Reason:
+    """One finding with its numbers; `fails` False means it leaves the verdict undetermined."""
+
+    finding: Finding
+    message: str
+    fails: bool = True
+
+
+@dataclass(frozen=True)
+class Findings:
+    """Reasons and notes of one part of a check, in the order they are reported."""
+
+    reasons: tuple[Reason, ...] = ()
+    notes: tuple[str, ...] = ()
+
+    def __add__(self, other: Findings) -> Findings:
+        return Findings(self.reasons + other.reasons, self.notes + other.notes)
+
+
+def rate_tolerance(predicted_rate_per_s: float) -> float:
+    """Allowed |σ_observed − σ_predicted| (1/s): 10 % of |σ_predicted|, at least 0.002 /s."""
+    return max(RATE_REL_TOL * abs(predicted_rate_per_s), RATE_ABS_TOL_PER_S)
+
+
+def verdict_of(reasons: tuple[Reason, ...]) -> str:
+    """The verdict: "inconsistent" if a reason fails, "undetermined" if any is left.
+
+    Without reasons: "consistent".
+    """
+    if any(r.fails for r in reasons):
+        return "inconsistent"
+    return "undetermined" if reasons else "consistent"
+
+
+def radio_findings(radio: RadioCheck) -> Findings:
+    """Late, early and dropped samples; a log that ends before τ."""
+    tau = radio.nominal_delay_s
+    reasons = []
+    for name, d in (("quadrotor→UGV", radio.q2u), ("UGV→quadrotor", radio.u2q)):
+        if d.late or d.early:
+            reasons.append(
+                Reason(
+                    Finding.DELAY,
+                    (
+                        f"radio delay {name}: mean {d.mean_s:.6g} s, max {d.max_s:.6g} s, min "
+                        f"{d.min_s:.6g} s against the nominal τ = {tau:g} s; {d.late} late "
+                        f"and {d.early} early of {d.count} samples (by more than "
+                        f"{radio.tolerance_s:g} s)"
+                    ),
+                )
+            )
+    if radio.dropped:
+        reasons.append(
+            Reason(
+                Finding.DROPPED,
+                (
+                    f"radio: {radio.dropped} of {radio.expected_steps} control steps after τ "
+                    f"= {tau:g} s had no delivered sample"
+                ),
+            )
+        )
+    if radio.expected_steps == 0:
+        reasons.append(Reason(Finding.TOO_SHORT, f"the log ends before τ = {tau:g} s", False))
+    return Findings(tuple(reasons))
+
+
+def error_findings(pred: Predicted, obs: ErrorObservation, *, ideal: bool) -> Findings:
+    """Observed stability and decay rate against the prediction.
+
+    ideal: no noise and no wind, so the error must be a damped oscillation (a poor fit
+    is a reason); with them a poor fit is only noted.
+    """
+    tau = pred.delay_s
+    reasons: list[Reason] = []
+    notes: list[str] = []
+    fit = obs.fit
+    sigma_pred = pred.rightmost_root.real
+    tol = rate_tolerance(sigma_pred)
+    if obs.stable is None:
+        if obs.diverged or fit is None:
+            reasons.append(
+                Reason(Finding.TOO_SHORT, "too little error signal to call stability", False)
+            )
+        else:
+            notes.append(f"observed error is marginal (rate within ±{STEADY_RATE_PER_S:g} /s)")
+    elif obs.stable != pred.stable:
+        reasons.append(
+            Reason(
+                Finding.STABILITY,
+                (
+                    f"predicted {'stable' if pred.stable else 'unstable'} (τ = {tau:g} s, margin "
+                    f"{pred.delay_margin_s:.6g} s) but the error is "
+                    f"{'decaying' if obs.stable else 'growing'}"
+                ),
+            )
+        )
+    if good_fit(fit):
+        diff = fit.decay_rate_per_s - sigma_pred
+        if abs(diff) > tol:
+            reasons.append(
+                Reason(
+                    Finding.DECAY_RATE,
+                    (
+                        f"fitted decay rate {fit.decay_rate_per_s:.6g} /s against the rightmost "
+                        f"root's real part {sigma_pred:.6g} /s (difference {diff:+.3g}, tolerance "
+                        f"±{tol:.3g})"
+                    ),
+                )
+            )
+    elif fit is None:
+        reasons.append(Reason(Finding.TOO_SHORT, "no fit window (too few samples)", False))
+    elif ideal:
+        reasons.append(
+            Reason(
+                Finding.FIT,
+                (
+                    f"a damped sinusoid explains R² = {fit.r_squared:.3f} of the error over "
+                    f"{fit.t_start_s:.1f}–{fit.t_end_s:.1f} s ({fit.periods:.2f} periods); "
+                    f"need R² ≥ {FIT_MIN_R2} over ≥ {FIT_MIN_PERIODS} period"
+                ),
+                fails=fit.periods >= FIT_MIN_PERIODS,
+            )
+        )
+    else:
+        notes.append(
+            f"decay rate not compared: noise/wind-driven error (fit R² = {fit.r_squared:.3f}, "
+            f"{fit.periods:.2f} periods)"
+        )
+    return Findings(tuple(reasons), tuple(notes))
+
+
+def rfde_findings(rfde: RfdeComparison) -> Findings:
+    """A deviation from the RFDE beyond its tolerance: a reason, or a note when drag is on."""
+    dev, tol = rfde.max_deviation_m, rfde.tolerance_m
+    if dev > tol:
+        if not rfde.judged:
+            return Findings(notes=(f"deviation from the RFDE {dev:.3g} m (drag on: not judged)",))
+        message = (
+            f"logged error deviates from the RFDE (11) by up to {dev:.4g} m over "
+            f"0–{rfde.t_end_s:.1f} s (tolerance {tol:.3g} m)"
+        )
+        return Findings((Reason(Finding.RFDE, message),))
+    return Findings()
+
+
+@dataclass(frozen=True)
+class CheckResult:
+    """The verdict on one log and everything it rests on."""
+
+    verdict: str  # "consistent", "inconsistent" or "undetermined"
+    reasons: tuple[Reason, ...]
+    notes: tuple[str, ...]
+    scenario: str
+    predicted: Predicted
+    radio: RadioCheck
+    observed: ErrorObservation
+    rfde: RfdeComparison | None
+    rate_tolerance_per_s: float
+    truncated: bool
+    last_time_s: float
+
+    def to_dict(self) -> dict:
+        """JSON-ready (complex numbers as [re, im], infinities as None)."""
+        p, o, r = self.predicted, self.observed, self.radio
+        fit = o.fit
+        return _clean(
+            {
+                "verdict": self.verdict,
+                "reasons": [x.message for x in self.reasons],
+                "reason_codes": [x.finding.name.lower() for x in self.reasons],
+                "notes": list(self.notes),
+                "scenario": self.scenario,
+                "truncated": self.truncated,
+                "last_time_s": self.last_time_s,
+                "predicted": {
+                    "delay_s": p.delay_s,
+                    "delay_margin_s": p.delay_margin_s,
+                    "crossing_frequency_rad_s": p.crossing_frequency_rad_s,
+                    "rightmost_root": p.rightmost_root,
+                    "roots": list(p.roots),
+                    "stable": p.stable,
+                    "transient_s": p.transient_s,
+                },
+                "observed": {
+                    "delay_s": {
+                        "nominal": r.nominal_delay_s,
+                        "tolerance": r.tolerance_s,
+                        # both directions together: the mean, the p99 and max of the worse one
+                        "mean": _mean2(r.q2u, r.u2q),
+                        "p99": _max2(r.q2u.p99_s, r.u2q.p99_s),
+                        "max": _max2(r.q2u.max_s, r.u2q.max_s),
+                        "q2u": asdict(r.q2u),
+                        "u2q": asdict(r.u2q),
+                        "expected_steps": r.expected_steps,
+                        "dropped": r.dropped,
+                    },
+                    "decay_rate_per_s": None if fit is None else fit.decay_rate_per_s,
+                    "frequency_rad_s": None if fit is None else fit.frequency_rad_s,
+                    "fit": None if fit is None else {**asdict(fit), "periods": fit.periods},
+                    "envelope_rate_per_s": o.envelope_rate_per_s,
+                    "final_xy_error_m": o.final_xy_error_m,
+                    "max_xy_error_m": o.max_xy_error_m,
+                    "stable": o.stable,
+                    "diverged": o.diverged,
+                    "landed": o.landed,
+                    "touchdown_time_s": o.touchdown_time_s,
+                    "free_end_s": o.free_end_s,
+                },
+                "rfde": None if self.rfde is None else asdict(self.rfde),
+                "rate_tolerance_per_s": self.rate_tolerance_per_s,
+            }
+        )
+
+
+def _clean(v):
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_clean(x) for x in v]
+    if isinstance(v, complex):
+        return [_clean(v.real), _clean(v.imag)]
+    if isinstance(v, np.floating | np.integer | np.bool_):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def _mean2(a: DelayStats, b: DelayStats) -> float | None:
+    n = a.count + b.count
+    if n == 0:
+        return None
+    return ((a.mean_s or 0.0) * a.count + (b.mean_s or 0.0) * b.count) / n
+
+
+def _max2(a: float | None, b: float | None) -> float | None:
+    vals = [v for v in (a, b) if v is not None]
+    return max(vals) if vals else None
