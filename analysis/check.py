@@ -52,6 +52,7 @@ from tandem.analysis.verdict import (
     Findings,
     Reason,
     error_findings,
+    observed_findings,
     radio_findings,
     rate_tolerance,
     rfde_findings,
@@ -81,13 +82,31 @@ __all__ = [
     "compare_rfde",
     "fit_decay",
     "good_fit",
+    "law_of",
     "observe_error",
     "predict",
     "rate_tolerance",
 ]
 
 # Topics `check_run` reads (pass to `read_log` to skip the others).
-CHECK_TOPICS = ("/relative", "/radio", "/quad/state", "/ugv/state", "/landing", "/quad/command")
+CHECK_TOPICS = (
+    "/relative", "/radio", "/quad/state", "/ugv/state", "/landing", "/contact", "/quad/command",
+)  # fmt: skip
+
+# The built-in controllers: the law (13), for which the analysis predicts a margin.
+PAPER_LAW = (
+    "tandem.vehicles.controllers:QuadController",
+    "tandem.vehicles.controllers:UgvController",
+)
+
+
+def law_of(scenario: dict) -> str:
+    """ "paper" when the log's controllers are the built-in law (13) (or the log predates
+    user controllers), "user" otherwise: then no margin applies."""
+    c = scenario.get("controller")
+    if not isinstance(c, dict):
+        return "paper"
+    return "paper" if (c.get("quad"), c.get("ugv")) == PAPER_LAW else "user"
 
 
 def _scenario_field(sc: dict, name: str, kind=float):
@@ -135,9 +154,14 @@ def check_run(log: RunLog) -> CheckResult:
     radio = check_radio(rows, tau, control_dt)
     obs = observe_error(rows, transient_s=pred.transient_s, noisy=noise or wind)
     ideal = not noise and not wind
-    found = _log_notes(log) + radio_findings(radio) + error_findings(pred, obs, ideal=ideal)
+    law = law_of(sc)
+    found = _log_notes(log) + radio_findings(radio)
+    if law == "user":
+        found += observed_findings(obs)
+    else:
+        found += error_findings(pred, obs, ideal=ideal)
     rfde = None
-    if ideal:
+    if ideal and law == "paper":
         dev, scale = compare_rfde(rows, K, tau, sc, obs.free_end_s)
         rfde = RfdeComparison(dev, scale, rfde_tolerance_m(scale), obs.free_end_s, not drag)
         found += rfde_findings(rfde)
@@ -153,4 +177,5 @@ def check_run(log: RunLog) -> CheckResult:
         rate_tolerance_per_s=rate_tolerance(pred.rightmost_root.real),
         truncated=log.truncated,
         last_time_s=log.last_time_s,
+        law=law,
     )

@@ -63,11 +63,13 @@ class ErrorObservation:
 
 
 def _touchdown(rows: dict[str, np.ndarray]) -> float | None:
-    land = rows.get("/landing")
-    if land is not None and land.shape[0]:
-        hit = land[column(rows, "/landing", "event") == EVENT_TOUCHDOWN]
-        if hit.shape[0]:
-            return float(hit[0, 0])
+    """The plant's touchdown (/contact; /landing in logs before it existed, /quad/state)."""
+    for topic in ("/contact", "/landing"):
+        land = rows.get(topic)
+        if land is not None and land.shape[0]:
+            hit = land[column(rows, topic, "event") == EVENT_TOUCHDOWN]
+            if hit.shape[0]:
+                return float(hit[0, 0])
     qs = rows.get("/quad/state")
     if qs is not None and qs.shape[0]:
         on = np.nonzero(column(rows, "/quad/state", "landed") > 0.5)[0]

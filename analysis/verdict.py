@@ -29,6 +29,7 @@ __all__ = [
     "Findings",
     "Reason",
     "error_findings",
+    "observed_findings",
     "radio_findings",
     "rate_tolerance",
     "rfde_findings",
@@ -183,6 +184,20 @@ def error_findings(pred: Predicted, obs: ErrorObservation, *, ideal: bool) -> Fi
     return Findings(tuple(reasons), tuple(notes))
 
 
+def observed_findings(obs: ErrorObservation) -> Findings:
+    """A law not of the form (13) has no predicted margin: judge what the run shows."""
+    notes = ["controllers are not the law (13): no delay margin predicted; judged on the "
+             "observed behaviour"]  # fmt: skip
+    reasons: list[Reason] = []
+    if obs.diverged or obs.stable is False:
+        reasons.append(Reason(Finding.STABILITY, "the observed error grows (user law)"))
+    elif obs.stable is None and not obs.landed:
+        reasons.append(
+            Reason(Finding.TOO_SHORT, "too little error signal to call stability", False)
+        )
+    return Findings(tuple(reasons), tuple(notes))
+
+
 def rfde_findings(rfde: RfdeComparison) -> Findings:
     """A deviation from the RFDE beyond its tolerance: a reason, or a note when drag is on."""
     dev, tol = rfde.max_deviation_m, rfde.tolerance_m
@@ -212,6 +227,7 @@ class CheckResult:
     rate_tolerance_per_s: float
     truncated: bool
     last_time_s: float
+    law: str = "paper"  # "user": controllers not of the form (13), no prediction applies
 
     def to_dict(self) -> dict:
         """JSON-ready (complex numbers as [re, im], infinities as None)."""
@@ -224,6 +240,7 @@ class CheckResult:
                 "reason_codes": [x.finding.name.lower() for x in self.reasons],
                 "notes": list(self.notes),
                 "scenario": self.scenario,
+                "law": self.law,
                 "truncated": self.truncated,
                 "last_time_s": self.last_time_s,
                 "predicted": {

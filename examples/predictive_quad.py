@@ -47,7 +47,7 @@ class PredictiveQuadController(QuadController):
         super().__init__(scenario, None)
         self.horizon_s = float(horizon) * self.tau_s
 
-    def joint_error(self, ugv: UgvSample, x_m: float, y_m: float) -> tuple[float, float]:
+    def joint_error(self, ugv: UgvSample, step: int, x_m: float, y_m: float) -> tuple[float, float]:
         """ê1: current position minus the UGV's predicted current position (m)."""
         h = self.horizon_s
         return x_m - (ugv.X_m + h * ugv.vbar_x_mps), y_m - (ugv.Y_m + h * ugv.vbar_y_mps)

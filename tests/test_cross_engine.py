@@ -62,3 +62,15 @@ def test_lockstep_sitl_writes_what_the_inprocess_engine_writes(name, tmp_path):
     compare_engines(log.rows, ref.rows)
     if name in DURATION_S:  # the landing is part of the comparison
         assert len(ref.rows["/landing"]) >= 2 and len(ref.rows["/contact"]) == 1
+
+
+def test_the_report_slices_are_the_schema_columns():
+    from tandem.sitl.sim import control_step as cs
+    from tandem.vehicles.controller_api import QuadCommand, QuadReport, UgvCommand, UgvReport
+
+    f = QuadReport._fields
+    cmd = TOPICS["/quad/command"].fields
+    assert len(cmd[:4]) == len(QuadCommand._fields) and cmd[4:] == f[cs._COMMAND_TERMS]
+    assert TOPICS["/joint"].fields == f[cs._JOINT_TERMS]
+    assert TOPICS["/landing"].fields == f[cs._LANDING_TERMS]
+    assert TOPICS["/ugv/command"].fields == UgvCommand._fields + UgvReport._fields

@@ -36,7 +36,7 @@ def test_example_controller_from_its_scenario_in_process(tmp_path):
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
     assert summary["landed"] and not summary["below_deck_outside_footprint"]
-    meta = read_log(tmp_path / "run.mcap").metadata["scenario"]["controller"]
+    meta = read_log(tmp_path / "run.mcap").scenario["controller"]
     assert meta["quad"].endswith("predictive_quad.py:PredictiveQuadController")
     assert meta["quad_params"] == {"horizon": 1.0}
     report = _check(tmp_path / "run.mcap")

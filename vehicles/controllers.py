@@ -109,26 +109,14 @@ def _no_params(name: str, params: dict[str, Any] | None) -> None:
         raise ValueError(f"the built-in {name} controller takes no params, got {sorted(params)}")
 
 
-class _OwnHistory:
-    """A vehicle's own (x, y) of the last `depth` control steps, looked up by step."""
+def _at(own: deque, back: int) -> tuple[float, float]:
+    """The entry `back` steps before the newest of `own` (the oldest if it is older)."""
+    return own[-1 - back] if back < len(own) else own[0]
 
-    def __init__(self, depth: int) -> None:
-        self._xy: deque = deque(maxlen=depth)
-        self._last = -1  # step of the newest entry
 
-    def append(self, step: int, x: float, y: float) -> None:
-        self._xy.append((x, y))
-        self._last = step
-
-    def __len__(self) -> int:
-        return len(self._xy)
-
-    def at(self, step: int) -> tuple[float, float]:
-        """(x, y) at `step`, or the oldest kept if `step` is older."""
-        back = self._last - step
-        if back >= len(self._xy):
-            return self._xy[0]
-        return self._xy[-1 - back]
+# Records are built with tuple.__new__ on the hot path (0.13 µs instead of 0.39 µs for the
+# generated __new__); the field order is each record's, as declared in controller_api.
+_new = tuple.__new__
 
 
 class QuadController:
@@ -163,43 +151,42 @@ class QuadController:
         self.ref = filter_rest_state(s0[4])
         self.ref_coeffs = filter_coefficients(sc.altitude.filter_pole_radps)
         self.supervisor = LandingSupervisor(sc.landing, sc.deck, dt_s)
-        self._own = _OwnHistory(2 * self.delay_steps + 1)
+        self._own: deque = deque(maxlen=2 * self.delay_steps + 1)  # own (x, y), oldest first
         self.landed = False
 
     def step(self, inp: QuadInput) -> QuadOutput:
         """One control step (see `tandem.vehicles.controller_api`)."""
-        m = inp.measured
         t_s = inp.t_s
-        x, vx, y, vy, z, vz = m.x_m, m.vx_mps, m.y_m, m.vy_mps, m.z_m, m.vz_mps
-        dphi, dth, dpsi = m.dphi_radps, m.dtheta_radps, m.dpsi_radps
+        x, vx, y, vy, z, vz, phim, dphi, thm, dth, psim, dpsi = inp.measured  # the state (2)
         event = NO_EVENT
         if inp.on_deck and not self.landed:
             self.landed = True
             self.supervisor.touchdown()
             event = EVENT_TOUCHDOWN
         if self.att is None:
-            self.att = (m.phi_rad, m.theta_rad, m.psi_rad)
+            self.att = (phim, thm, psim)
         phi, th, psi = self.att
         a_ = self.att_gain
+        dt = self.dt_s
         self.att = (
-            phi + self.dt_s * dphi + a_ * (m.phi_rad - phi),
-            th + self.dt_s * dth + a_ * (m.theta_rad - th),
-            psi + self.dt_s * dpsi + a_ * (m.psi_rad - psi),
+            phi + dt * dphi + a_ * (phim - phi),
+            th + dt * dth + a_ * (thm - th),
+            psi + dt * dpsi + a_ * (psim - psi),
         )
         g = self.params.gravity_mps2
         ax, jx, ay, jy, az, jz = output_derivatives(phi, dphi, th, dth, self.z1, self.z2, g)
-        self._own.append(inp.step, x, y)
-        sample = QuadSample(inp.step, t_s, x, vx, ax, jx, y, vy, ay, jy, z, self.landed)
+        self._own.append((x, y))
+        sample = _new(QuadSample, (inp.step, t_s, x, vx, ax, jx, y, vy, ay, jy, z, self.landed))
         sup = self.supervisor
         if self.landed:
-            report = QuadReport(0.0, 0.0, 0.0, 0.0, self.ref[0], PHASE_CODE[sup.phase],
-                                0.0, 0.0, ax, jx, ay, jy, event, self._est_error(),
-                                sup.aborts)  # fmt: skip
-            return QuadOutput(QuadCommand(0.0, 0.0, 0.0, 0.0), sample, report)
+            report = _new(QuadReport, (0.0, 0.0, 0.0, 0.0, self.ref[0], PHASE_CODE[sup.phase],
+                                       0.0, 0.0, ax, jx, ay, jy, event, self._est_error(),
+                                       sup.aborts))  # fmt: skip
+            return _new(QuadOutput, (_new(QuadCommand, (0.0, 0.0, 0.0, 0.0)), sample, report))
         k22, k23, k24 = self.k2d
         ugv = inp.peer_latest
         if ugv is not None and len(self._own) > self.delay_steps:
-            e1x, e1y = self.joint_error(ugv, x, y)
+            e1x, e1y = self.joint_error(ugv, inp.step, x, y)
             tau = self.tau_s
             rel_pos = (x - ugv.X_m - tau * ugv.vbar_x_mps, y - ugv.Y_m - tau * ugv.vbar_y_mps)
             rel_vel = (vx - ugv.vbar_x_mps, vy - ugv.vbar_y_mps)
@@ -225,20 +212,23 @@ class QuadController:
             (v1, v2, v3), phi, dphi, th, dth, self.z1, self.z2, self.params.arm_length_m
         )
         u4 = -self.yaw.k_psi1 * dpsi - self.yaw.k_psi2 * psi  # (5) with ψ_d = 0
-        command = QuadCommand(self.z1, u2, u3, u4)
+        command = _new(QuadCommand, (self.z1, u2, u3, u4))
         self.z1 += self.dt_s * self.z2
         self.z2 += self.dt_s * w1
-        report = QuadReport(v1, v2, v3, w1, r[0], PHASE_CODE[sup.phase], e1x, e1y,
-                            ax, jx, ay, jy, event, self._est_error(), sup.aborts)  # fmt: skip
-        return QuadOutput(command, sample, report)
+        est = sup.estimate_m
+        report = _new(QuadReport, (
+            v1, v2, v3, w1, r[0], PHASE_CODE[sup.phase], e1x, e1y, ax, jx, ay, jy, event,
+            math.nan if est is None else math.hypot(*est), sup.aborts,
+        ))  # fmt: skip
+        return _new(QuadOutput, (command, sample, report))
 
-    def joint_error(self, ugv: UgvSample, x_m: float, y_m: float) -> tuple[float, float]:
+    def joint_error(self, ugv: UgvSample, step: int, x_m: float, y_m: float) -> tuple[float, float]:
         """e1 of (13) per axis: own position at the sample's stamp minus the UGV's (m).
 
         The one place a variant of the law changes (see examples/predictive_quad.py);
-        x_m, y_m: the current measured position.
+        step: the current control step; x_m, y_m: the current measured position.
         """
-        xd, yd = self._own.at(ugv.seq)
+        xd, yd = _at(self._own, step - ugv.seq)
         return xd - ugv.X_m, yd - ugv.Y_m
 
     def _est_error(self) -> float:
@@ -266,29 +256,29 @@ class UgvController:
         self.k1 = tuple(float(v) for v in K[0])
         self.delay_steps = int(scenario.delay_steps)
         self.params = scenario.ugv
-        self._own = _OwnHistory(2 * self.delay_steps + 1)
+        self._own: deque = deque(maxlen=2 * self.delay_steps + 1)  # own (x, y), oldest first
         self.stopped = False
 
     def step(self, inp: UgvInput) -> UgvOutput:
         """One control step (see `tandem.vehicles.controller_api`)."""
         m = inp.measured
         X, Y, th = m.X_m, m.Y_m, m.heading_rad
-        self._own.append(inp.step, X, Y)
+        self._own.append((X, Y))
         quad = inp.peer_latest
         if quad is not None and quad.landed:
             self.stopped = True
         if self.stopped or quad is None or len(self._own) <= self.delay_steps:
             vbx = vby = 0.0
         else:
-            Xd, Yd = self._own.at(quad.seq)
+            Xd, Yd = _at(self._own, inp.step - quad.seq)
             k11, k12, k13, k14 = self.k1
             vbx = -(k11 * (quad.x_m - Xd) + k12 * quad.vx_mps + k13 * quad.ax_mps2
                     + k14 * quad.jx_mps3)  # fmt: skip
             vby = -(k11 * (quad.y_m - Yd) + k12 * quad.vy_mps + k13 * quad.ay_mps2
                     + k14 * quad.jy_mps3)  # fmt: skip
         v, w = ugv_linearizing_input((vbx, vby), th, self.params)
-        return UgvOutput(
-            UgvCommand(v, w),
-            UgvSample(inp.step, inp.t_s, X, Y, th, vbx, vby),
-            UgvReport(vbx, vby),
-        )
+        return _new(UgvOutput, (
+            _new(UgvCommand, (v, w)),
+            _new(UgvSample, (inp.step, inp.t_s, X, Y, th, vbx, vby)),
+            _new(UgvReport, (vbx, vby)),
+        ))  # fmt: skip

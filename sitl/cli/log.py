@@ -128,6 +128,14 @@ def _print_check(d: dict) -> None:
     dl = o["delay_s"]
     root = p["rightmost_root"]
     fit = o["fit"]
+    paper = d["law"] == "paper"
+
+    def pred(key, unit: str) -> str:  # the predicted value, for the law (13) only
+        if not paper:
+            return ""
+        v = p[key] if isinstance(key, str) else root[key]
+        return f"predicted {fmt_value(v)}{unit}, "
+
     rows = [
         ("scenario", d["scenario"]),
         ("verdict", d["verdict"]),
@@ -137,17 +145,19 @@ def _print_check(d: dict) -> None:
             f"p99 {fmt_value(dl['p99'])} s, max {fmt_value(dl['max'])} s; "
             f"{dl['dropped']} of {dl['expected_steps']} steps dropped",
         ),
-        ("delay margin", f"{fmt_value(p['delay_margin_s'])} s"),
-        ("stable", f"predicted {fmt_value(p['stable'])}, observed {fmt_value(o['stable'])}"),
+        (
+            "delay margin",
+            f"{fmt_value(p['delay_margin_s'])} s"
+            if d["law"] == "paper"
+            else "— (controllers not of the form (13): judged on the observed behaviour)",
+        ),
+        ("stable", f"{pred('stable', '')}observed {fmt_value(o['stable'])}"),
         (
             "decay rate",
-            f"predicted {fmt_value(root[0])} /s, fitted {fmt_value(o['decay_rate_per_s'])} /s "
-            f"(±{d['rate_tolerance_per_s']:.3g})",
+            f"{pred(0, ' /s')}fitted {fmt_value(o['decay_rate_per_s'])} /s"
+            + (f" (±{d['rate_tolerance_per_s']:.3g})" if paper else ""),
         ),
-        (
-            "frequency",
-            f"predicted {fmt_value(root[1])} rad/s, fitted {fmt_value(o['frequency_rad_s'])} rad/s",
-        ),
+        ("frequency", f"{pred(1, ' rad/s')}fitted {fmt_value(o['frequency_rad_s'])} rad/s"),
         (
             "fit",
             "—"

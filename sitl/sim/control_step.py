@@ -52,6 +52,14 @@ BUILTIN_CONTROLLERS = {
 }
 
 
+_new = tuple.__new__  # the records' constructor without its Python-level wrapper (hot path)
+# QuadReport's fields in the column order of /quad/command (after u1..u4), /joint and
+# /landing: sliced, not read one by one (checked against the schema by a test)
+_COMMAND_TERMS = slice(0, 6)
+_JOINT_TERMS = slice(6, 12)
+_LANDING_TERMS = slice(12, 15)
+
+
 class ControllerError(ValueError):
     """A controller reference that cannot be used, or a controller that broke its contract."""
 
@@ -79,7 +87,8 @@ class QuadStep:
         if peer:
             self.latest = peer[-1]
         try:
-            out = self.controller.step(QuadInput(step, t_s, measured, on_deck, peer, self.latest))
+            out = self.controller.step(_new(QuadInput, (step, t_s, measured, on_deck, peer,
+                                                         self.latest)))  # fmt: skip
         except Exception as exc:
             raise _failed(self.controller, t_s, exc) from exc
         if type(out) is not QuadOutput:
@@ -88,11 +97,10 @@ class QuadStep:
             )
         r = out.report
         self._measured((t_s, *measured))
-        self._command((t_s, *out.command, r.v1, r.v2, r.v3, r.w1, r.z_ref_m, r.phase))
-        self._joint((t_s, r.e1x_delayed_m, r.e1y_delayed_m, r.ax_mps2, r.jx_mps3, r.ay_mps2,
-                     r.jy_mps3))  # fmt: skip
+        self._command((t_s, *out.command, *r[_COMMAND_TERMS]))
+        self._joint((t_s, *r[_JOINT_TERMS]))
         if r.event:
-            self._landing((t_s, r.event, r.est_error_m, r.aborts))
+            self._landing((t_s, *r[_LANDING_TERMS]))
         return out
 
 
@@ -112,7 +120,7 @@ class UgvStep:
         if peer:
             self.latest = peer[-1]
         try:
-            out = self.controller.step(UgvInput(step, t_s, measured, peer, self.latest))
+            out = self.controller.step(_new(UgvInput, (step, t_s, measured, peer, self.latest)))
         except Exception as exc:
             raise _failed(self.controller, t_s, exc) from exc
         if type(out) is not UgvOutput:

@@ -15,6 +15,7 @@ with the SITL sim processes.
 
 from __future__ import annotations
 
+import gc
 import math
 import time
 from dataclasses import dataclass, field
@@ -94,7 +95,20 @@ def run_inprocess(
 
     sink: anything with `add_rows(topic, array)` (a log writer), fed every flush_steps.
     progress: called as progress(t_s, duration_s) about a hundred times.
+
+    The cyclic garbage collector is paused during the loop: the loop makes no reference
+    cycles, and its collections of the many short-lived records cost 0.35 s per 120 s run.
     """
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        return _run(scenario, sink, flush_steps, divergence_m, progress)
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _run(scenario, sink, flush_steps, divergence_m, progress) -> RunRecord:
     sc = scenario
     wall0 = time.perf_counter()
     dt = sc.dt_s
