@@ -34,8 +34,6 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-import scipy.linalg
-from scipy.optimize import brentq
 
 from tandem.analysis.errors import AnalysisError
 
@@ -204,6 +202,8 @@ def _balanced(A0: np.ndarray, A1: np.ndarray) -> tuple[np.ndarray, np.ndarray, f
 
     The characteristic roots of the returned pair are those of (A0, A1) divided by σ.
     """
+    import scipy.linalg  # lazily: 0.2 s, and every `tandem` command imports this module
+
     _, (scale, _) = scipy.linalg.matrix_balance(
         np.abs(A0) + np.abs(A1), permute=False, separate=True
     )
@@ -215,6 +215,8 @@ def _balanced(A0: np.ndarray, A1: np.ndarray) -> tuple[np.ndarray, np.ndarray, f
 
 def _pencil_unit_roots(B0: np.ndarray, B1: np.ndarray) -> np.ndarray:
     """Eigenvalues z (near |z| = 1) of z²(B1⊗I) + z(B0⊗I + I⊗B0) + I⊗B1, as an array."""
+    import scipy.linalg
+
     n = B0.shape[0]
     m = n * n
     eye = np.eye(n)
@@ -326,6 +328,8 @@ def _sweep_mu(A0: np.ndarray, A1: np.ndarray, omegas: np.ndarray) -> np.ndarray:
 def _sweep_crossings(
     A0: np.ndarray, A1: np.ndarray, points: int, decades: float
 ) -> tuple[list[Crossing], SweepGrid]:
+    from scipy.optimize import brentq
+
     omega_max = (np.linalg.norm(A0, 2) + np.linalg.norm(A1, 2)) * 1.01
     omega_min = omega_max * 10.0**-decades
     grid = SweepGrid(float(omega_min), float(omega_max), points, _SWEEP_RTOL)
