@@ -12,11 +12,20 @@ stamped exactly (j − N)·Δt and delivers it; streams the other side waits on 
 flushed at least every N/4 rows, so the two vehicle loops run in parallel with
 lookahead τ. Real time: it delivers every sample the radio has passed on whose stamp
 is ≤ t − τ (the radio holds each for τ of wall time, releasing it slightly early).
+
+Peer link (`--peer-link`, real time only; `tandem.comms.peerlink`): the same MAVLink
+frames go straight to the other controller over UDP (a few per datagram) instead of
+through the Zenoh radio, and this process enforces the delay itself: the peer's sample
+of step s is delivered to step s + N exactly (`PeerBuffer`). Log rows, radio_used rows
+and every handshake still go over Zenoh; the radio carries nothing for it.
 """
 
 from __future__ import annotations
 
+import json
+import logging
 import math
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -31,6 +40,7 @@ from tandem.comms.mavframe import (
     pack_states,
     parse_states,
 )
+from tandem.comms.peerlink import PeerBuffer, PeerLink, parse_peer_link
 from tandem.comms.simlink import ControllerLink, StateMsg, mavlink
 from tandem.sitl.procs.common import (
     LogStreams,
@@ -48,6 +58,7 @@ from tandem.sitl.procs.options import (
     UGV_SYSID,
     SitlOptions,
     batch_rows,
+    check_peer_link,
     counters_row,
     sim_address,
 )
@@ -61,8 +72,11 @@ from tandem.vehicles.controller_api import (
 
 __all__ = ["controller_main", "quad_ctrl_main", "ugv_ctrl_main"]
 
+log = logging.getLogger(__name__)
 _ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
 SETUP_TIMEOUT_S = 30.0
+PEER_LINK_BATCH = 10  # frames per peer-link datagram at most (10 TANDEM_QUAD_STATE: 970 B)
+_LATE_WARNINGS = 10  # late peer-link samples logged one by one, then every 1000th
 
 
 def _quad_measurement(st: StateMsg) -> QuadMeasurement:
@@ -240,6 +254,47 @@ class RadioIn:
         return tuple(self.decode(self.rows.pop(s)) for s in due)
 
 
+class PeerOut:
+    """This vehicle's samples on the peer link: `batch` frames per datagram."""
+
+    def __init__(self, link: PeerLink, me: str, batch: int) -> None:
+        self.link, self.encode, self.batch = link, _ENCODE[me], max(1, int(batch))
+        self._rows: list[tuple] = []
+
+    def add(self, sample) -> None:
+        self._rows.append(self.encode(sample))
+        if len(self._rows) >= self.batch:
+            self.flush()
+
+    def flush(self) -> None:
+        if self._rows:
+            self.link.send(self._rows)
+            self._rows = []
+
+
+class PeerIn:
+    """The peer's samples from the peer link, each delivered at exactly its stamp + τ."""
+
+    def __init__(self, link: PeerLink, name: str, sample, dtc: float, delay_steps: int) -> None:
+        self.link, self.name, self.sample, self.dtc = link, name, sample, dtc
+        self.buf = PeerBuffer(delay_steps)
+
+    def released(self, j: int) -> tuple:
+        """Everything arrived so far is sorted in; the samples for step j come out."""
+        add, sample, dtc = self.buf.add, self.sample, self.dtc
+        for seq, fields in self.link.poll():
+            if add(seq, sample(fields, dtc)) == "late":
+                late = self.buf.counts["late"]
+                if late <= _LATE_WARNINGS or late % 1000 == 0:
+                    log.warning("%s: peer sample of step %d arrived late, before step %d "
+                                "(due %d; %d late so far)", self.name, seq, j,
+                                seq + self.buf.delay_steps, late)  # fmt: skip
+        return self.buf.release(j)
+
+    def as_dict(self) -> dict:
+        return {**self.link.as_dict(), **self.buf.counts}
+
+
 def _delivered(sample):
     """RadioIn's decode: the RadioDecoder already made the sample."""
     return sample
@@ -253,6 +308,7 @@ def _wait_radio_ready(session, me: str, timeout_s: float) -> None:
 
 def controller_main(opts: SitlOptions, v: _Vehicle) -> int:
     """Run one vehicle's onboard computer until the run ends (or a signal)."""
+    check_peer_link(opts)
     stop = Stop()
     sc = opts.resolve()
     quad_ctrl, ugv_ctrl = build_controllers(sc)
@@ -263,8 +319,16 @@ def controller_main(opts: SitlOptions, v: _Vehicle) -> int:
     rx = BytesSubscriber(session, keys.radio_rx(v.me), rx_decode)
     logs = LogStreams(session, [*v.topics, "/mavlink"], b)
     used = RowPublisher(session, keys.radio_used(v.me), len(RADIO_USED_COLUMNS), b)
-    link = None
+    link = peer_link = peer_in = peer_out = None
     try:
+        N, dtc = sc.delay_steps, sc.control_dt_s
+        if opts.peer_link is not None:  # bound before the handshakes: both ends listen then
+            pb = min(PEER_LINK_BATCH, b)
+            peer_link = PeerLink(parse_peer_link(opts.peer_link), RADIO_MSGID[v.me],
+                                 RADIO_SYSID[v.me], RADIO_COMPID, RADIO_MSGID[v.peer],
+                                 RADIO_SYSID[v.peer], backlog=max(16, 2 * N // pb))  # fmt: skip
+            peer_out = PeerOut(peer_link, v.me, pb)
+            peer_in = PeerIn(peer_link, v.name, v.peer_sample, dtc, N)
         port = opts.quad_port if v.me == "quad" else opts.ugv_port
         link = ControllerLink(v.sysid, sim_address(opts, port), bind=(opts.host, 0),
                               peer_timeout_s=opts.peer_timeout_s)  # fmt: skip
@@ -274,7 +338,6 @@ def controller_main(opts: SitlOptions, v: _Vehicle) -> int:
         wait_recorder(session, SETUP_TIMEOUT_S)
         _wait_radio_ready(session, v.me, SETUP_TIMEOUT_S)
         say_ready(v.name)
-        N, dtc = sc.delay_steps, sc.control_dt_s
         steps = math.ceil(sc.n_steps / sc.physics_per_control)
         none = ()
         for j in range(steps):
@@ -283,7 +346,9 @@ def controller_main(opts: SitlOptions, v: _Vehicle) -> int:
             if st.time_ms != round(t * 1000):
                 raise OSError(f"{v.name}: sim sent step {st.time_ms} ms, expected "
                               f"{round(t * 1000)} ms")  # fmt: skip
-            if opts.realtime:
+            if peer_in is not None:
+                peer = peer_in.released(j)
+            elif opts.realtime:
                 peer = radio.released(t, sc.delay_s)
             else:
                 peer = radio.exact(j - N) if j >= N else none
@@ -293,7 +358,10 @@ def controller_main(opts: SitlOptions, v: _Vehicle) -> int:
             else:
                 out = step(j, t, meas, peer)
             link.send_controls(round(t * 1e6), out.command)
-            tx.add(out.sample)
+            if peer_out is not None:
+                peer_out.add(out.sample)
+            else:
+                tx.add(out.sample)
             latest = step.latest
             if latest is not None:
                 used.add((t, latest.t_s, t - latest.t_s))
@@ -302,11 +370,17 @@ def controller_main(opts: SitlOptions, v: _Vehicle) -> int:
             if stop.requested:
                 break
         tx.flush()
-        publish_done(session, v.name, {
+        info = {
             "counters": link.counters.as_dict(), "radio_duplicates": radio.duplicates,
             "radio_rx": {**rx_decode.as_dict(), "bad_messages": rx.bad},
             "radio_tx_frames": tx.sent_frames,
-        }, [logs, used])  # fmt: skip
+        }  # fmt: skip
+        if peer_in is not None:
+            peer_out.flush()
+            info["peer_link"] = peer_in.as_dict()
+            print(f"{v.name}: peer link {opts.peer_link}: {json.dumps(info['peer_link'])}",
+                  file=sys.stderr, flush=True)  # fmt: skip
+        publish_done(session, v.name, info, [logs, used])
         return 0
     except KeyboardInterrupt:
         return 0
@@ -315,6 +389,8 @@ def controller_main(opts: SitlOptions, v: _Vehicle) -> int:
             c.close()
         if link is not None:
             link.close()
+        if peer_link is not None:
+            peer_link.close()
         session.close()
 
 

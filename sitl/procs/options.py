@@ -23,6 +23,7 @@ __all__ = [
     "SitlOptions",
     "add_common_arguments",
     "batch_rows",
+    "check_peer_link",
     "counters_row",
     "options_from_args",
     "sim_address",
@@ -61,6 +62,10 @@ class SitlOptions:
     sim_host: str | None = None  # controllers: where their sim is (default: host)
     quad_controller: str | None = None  # "pkg.module:Class" instead of the scenario's
     ugv_controller: str | None = None
+    # controllers: exchange the samples over this MAVLink link (comms/peerlink.py:
+    # udp:BIND_HOST:PORT listens, udpout:HOST:PORT sends to) instead of the Zenoh radio;
+    # real time only
+    peer_link: str | None = None
 
     def resolve(self) -> Scenario:
         """The scenario with the overrides, validated (ScenarioError if bad)."""
@@ -96,6 +101,8 @@ class SitlOptions:
             out += ["--quad-controller", self.quad_controller]
         if self.ugv_controller is not None:
             out += ["--ugv-controller", self.ugv_controller]
+        if self.peer_link is not None:
+            out += ["--peer-link", self.peer_link]
         if self.realtime:
             out.append("--realtime")
         return out
@@ -140,12 +147,31 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
                    help="controllers: the host of their sim (default: --host)")  # fmt: skip
     p.add_argument("--peer-timeout", type=float, default=20.0, metavar="S",
                    help="wall seconds a lockstep peer may stay silent")  # fmt: skip
+    p.add_argument("--peer-link", default=None, metavar="ADDR",
+                   help="controllers: exchange samples with the other vehicle over MAVLink on "
+                   "udp:BIND_HOST:PORT (listen, answer the last sender) or udpout:HOST:PORT "
+                   "(send there) instead of the Zenoh radio; needs --realtime")  # fmt: skip
     add_controller_arguments(p)
 
 
+def check_peer_link(opts: SitlOptions) -> None:
+    """A --peer-link that parses and runs in real time (CommsError, one line, if not)."""
+    from tandem.comms.errors import CommsError
+    from tandem.comms.peerlink import parse_peer_link
+
+    if opts.peer_link is None:
+        return
+    parse_peer_link(opts.peer_link)
+    if not opts.realtime:
+        raise CommsError(
+            f"--peer-link {opts.peer_link} needs --realtime (a real telemetry link "
+            "cannot run in lockstep)"
+        )
+
+
 def options_from_args(a: argparse.Namespace) -> SitlOptions:
-    """SitlOptions from parsed arguments."""
-    return SitlOptions(
+    """SitlOptions from parsed arguments (CommsError for a --peer-link that cannot run)."""
+    opts = SitlOptions(
         scenario=a.scenario,
         delay_s=a.delay,
         duration_s=a.duration,
@@ -160,7 +186,10 @@ def options_from_args(a: argparse.Namespace) -> SitlOptions:
         sim_host=a.sim_host,
         quad_controller=a.quad_controller,
         ugv_controller=a.ugv_controller,
+        peer_link=a.peer_link,
     )
+    check_peer_link(opts)
+    return opts
 
 
 def batch_rows(sc: Scenario, cap: int = 100) -> int:
