@@ -1,68 +1,69 @@
-"""Benchmark: the 120 s seed-delay-1s in-process run, log included (target ≤ 4 s wall).
+"""Benchmark: `tandem run seed-delay-1s --inprocess` for 120 s, the whole command
+(start-up, simulation, every step of every topic into the MCAP log), target ≤ 2.5 s.
 
-Run by hand:  python tests/benchmarks/bench_inprocess.py [--repeat N]
-Prints the wall time of the simulation loop and of the MCAP writing, separately
-and together, for each repeat and their median. Not collected by pytest.
+Run by hand:  python tests/benchmarks/bench_inprocess.py [--repeat N] [--baseline REV]
+Prints each repeat's wall time and the median, for this checkout and, beside it, for
+the revision REV (default 641505e, the last commit before the controller interface)
+run from a temporary git worktree. Also the simulation loop alone (no log) in this
+process. Not collected by pytest.
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-from tandem.analysis.logformat.schema import METADATA_SCENARIO
-from tandem.analysis.logformat.writer import LogWriter
-from tandem.sitl.scenario import load_scenario
-from tandem.sitl.sim.engine import run_inprocess
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from baseline import Revision  # noqa: E402
+
+TARGET_S = 2.5
 
 
-class _Timed:
-    """A sink that writes to a LogWriter and adds up the time spent writing."""
-
-    def __init__(self, writer: LogWriter) -> None:
-        self.writer, self.spent_s = writer, 0.0
-
-    def add_rows(self, topic, rows) -> None:
-        t0 = time.perf_counter()
-        self.writer.add_rows(topic, rows)
-        self.spent_s += time.perf_counter() - t0
+def whole_command_s(rev: Revision, scenario: str, out: Path) -> float:
+    """Wall time of one `tandem run SCENARIO --inprocess` of that revision."""
+    cmd = rev.cmd("run", scenario, "--inprocess", "--out", str(out), "--force", "--quiet")
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=rev.cwd, env=rev.env, capture_output=True, text=True,
+                          check=False)  # fmt: skip
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"{rev.label}: run failed: {proc.stderr[-2000:]}")
+    return wall
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--scenario", default="seed-delay-1s")
-    ap.add_argument("--control-rate-hz", type=int, default=None)
+    ap.add_argument("--baseline", default="641505e", help="revision to compare ('' for none)")
     args = ap.parse_args()
-    sc = load_scenario(args.scenario)
-    if args.control_rate_hz:
-        import dataclasses
+    revs = [Revision(None)] + ([Revision(args.baseline)] if args.baseline else [])
+    medians = {}
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            for i in range(args.repeat):  # interleaved, so load changes hit both alike
+                for k, rev in enumerate(revs):
+                    wall = whole_command_s(rev, args.scenario, Path(tmp) / f"r{k}")
+                    medians.setdefault(rev.label, []).append(wall)
+                    print(f"run {i}: {rev.label}: {wall:.2f} s")
+    finally:
+        for rev in revs:
+            rev.close()
+    for label, walls in medians.items():
+        print(f"median {statistics.median(walls):.2f} s  {label}")
+    print(f"target <= {TARGET_S} s for this checkout")
+    from tandem.sitl.scenario import load_scenario
+    from tandem.sitl.sim.engine import run_inprocess
 
-        sc = dataclasses.replace(sc, control_rate_hz=args.control_rate_hz)
-    totals = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for i in range(args.repeat):
-            path = Path(tmp) / f"run{i}.mcap"
-            t0 = time.perf_counter()
-            w = LogWriter(path)
-            w.metadata(METADATA_SCENARIO, sc.to_dict())
-            sink = _Timed(w)
-            rec = run_inprocess(sc, sink=sink)
-            t1 = time.perf_counter()
-            w.close()
-            total = time.perf_counter() - t0
-            totals.append(total)
-            write = sink.spent_s + (time.perf_counter() - t1)
-            print(
-                f"run {i}: total {total:.2f} s = simulation {total - write:.2f} s + log {write:.2f}"
-                f" s; {rec.end_time_s:g} s simulated ({rec.end_time_s / total:.1f}x real time);"
-                f" log {path.stat().st_size / 1e6:.1f} MB"
-            )
-    med = statistics.median(totals)
-    print(f"median total {med:.2f} s ({sc.duration_s / med:.1f}x real time; target <= 4 s)")
+    sc = load_scenario(args.scenario)
+    t0 = time.perf_counter()
+    run_inprocess(sc)
+    print(f"simulation loop alone (no log, this checkout): {time.perf_counter() - t0:.2f} s")
 
 
 if __name__ == "__main__":
