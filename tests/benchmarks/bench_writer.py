@@ -137,7 +137,8 @@ def main() -> None:
         writers = [("this checkout: LogWriter", current.LogWriter)]
         if old is not None:
             short = _git("log", "-1", "--format=%h", rev).strip()
-            writers.append((f"{rev} ({short}): LogWriter", old.LogWriter))
+            name = short if rev.startswith(short) else f"{rev} ({short})"
+            writers.append((f"{name}: LogWriter", old.LogWriter))
         else:
             print(f"(no {WRITER} at {rev})")
         writers.append(("this checkout: BackgroundLogWriter", current.BackgroundLogWriter))
