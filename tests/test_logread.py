@@ -17,7 +17,7 @@ import pytest
 from mcap.writer import Writer
 
 from tandem.analysis.errors import AnalysisError
-from tandem.analysis.logformat.reader import parse_fixed_width, read_log
+from tandem.analysis.logformat.reader import EVENT_TOPICS, parse_fixed_width, read_log
 from tandem.analysis.logformat.schema import (
     METADATA_DESIGN,
     METADATA_ENGINE,
@@ -187,7 +187,7 @@ def test_truncated_log_is_read_up_to_the_break(run_of):
     for topic, rows in log.rows.items():
         n = rows.shape[0]
         np.testing.assert_allclose(rows, rec.rows[topic][:n], atol=5.1e-10, err_msg=topic)
-        if topic != "/landing" and rec.rows[topic].size:
+        if topic not in EVENT_TOPICS and rec.rows[topic].size:
             assert rows[-1, 0] >= log.last_time_s - 1e-9
 
 

@@ -125,7 +125,7 @@ def _out_dir(args: argparse.Namespace, name: str) -> Path:
 
 def run_main(args: argparse.Namespace) -> int:
     """Run a scenario with the chosen engine, write the log, summary and plots."""
-    from tandem.analysis.logformat.writer import LogWriter
+    from tandem.analysis.logformat.writer import BackgroundLogWriter
     from tandem.sitl.sim.engine import run_inprocess
     from tandem.sitl.sim.summary import summarize
 
@@ -141,7 +141,7 @@ def run_main(args: argparse.Namespace) -> int:
     out = _out_dir(args, sc.name)
     log_path = out / "run.mcap"
     progress = _Progress(not args.quiet)
-    writer = LogWriter(log_path)
+    writer = BackgroundLogWriter(log_path)  # writes in a child process while we simulate
     try:
         from tandem.analysis.logformat.schema import (
             METADATA_DESIGN,

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import queue
 import time
 from pathlib import Path
@@ -49,22 +48,29 @@ COMPLETE_TIMEOUT_S = 10.0  # wall seconds to wait for rows announced but not yet
 
 
 class _Joiner:
-    """Rows of two streams keyed by time; emits a row once both have a time."""
+    """Rows of two streams matched by time stamp, block by block (vectorized).
 
-    def __init__(self, scale: float) -> None:
+    `add` keeps the rows of one side and returns the pairs that now have both sides:
+    (rows of a, rows of b) with equal stamps, in stamp order; unmatched rows wait.
+    """
+
+    def __init__(self, scale: float, ncols_a: int, ncols_b: int) -> None:
         self.scale = scale
-        self.a: dict[int, list] = {}
-        self.b: dict[int, list] = {}
+        self.held = {"a": np.empty((0, ncols_a)), "b": np.empty((0, ncols_b))}
 
-    def add(self, side: str, rows: np.ndarray, emit) -> None:
-        mine, other = (self.a, self.b) if side == "a" else (self.b, self.a)
-        for row in rows.tolist():
-            key = round(row[0] * self.scale)
-            if key in other:
-                pair = (row, other.pop(key)) if side == "a" else (other.pop(key), row)
-                emit(pair)
-            else:
-                mine[key] = row
+    def add(self, side: str, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        self.held[side] = np.concatenate((self.held[side], rows))
+        a, b = self.held["a"], self.held["b"]
+        if not len(a) or not len(b):
+            return None
+        ka = np.rint(a[:, 0] * self.scale).astype(np.int64)
+        kb = np.rint(b[:, 0] * self.scale).astype(np.int64)
+        _, ia, ib = np.intersect1d(ka, kb, assume_unique=True, return_indices=True)
+        if not len(ia):
+            return None
+        pairs = a[ia], b[ib]
+        self.held["a"], self.held["b"] = np.delete(a, ia, axis=0), np.delete(b, ib, axis=0)
+        return pairs
 
 
 def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
@@ -123,18 +129,22 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
         pending[topic].append(arr)
         held[topic] += len(arr)
 
-    def relative(pair) -> None:
-        q, u = pair
-        ex, ey = q[1] - u[1], q[3] - u[2]
-        put("/relative", np.array([[q[0], ex, ey, math.hypot(ex, ey), q[5] - deck_top]]))
+    def relative(pairs) -> None:
+        if pairs is None:
+            return
+        q, u = pairs  # /quad/state and /ugv/state rows of the same physics steps
+        ex, ey = q[:, 1] - u[:, 1], q[:, 3] - u[:, 2]
+        put("/relative", np.column_stack((q[:, 0], ex, ey, np.hypot(ex, ey), q[:, 5] - deck_top)))
 
-    def radio(pair) -> None:
-        ugv_used, quad_used = pair  # ugv-ctrl used quadrotor samples (q2u), and vice versa
-        put("/radio", np.array([[ugv_used[0], ugv_used[1], ugv_used[2], quad_used[1],
-                                 quad_used[2]]]))  # fmt: skip
+    def radio(pairs) -> None:
+        if pairs is None:
+            return
+        ugv_used, quad_used = pairs  # ugv-ctrl used quadrotor samples (q2u), and vice versa
+        put("/radio", np.column_stack((ugv_used, quad_used[:, 1:3])))
 
-    rel = _Joiner(steps_per_s)
-    rad = _Joiner(sc.control_rate_hz)
+    quad_cols, ugv_cols = len(TOPICS["/quad/state"].columns), len(TOPICS["/ugv/state"].columns)
+    rel = _Joiner(steps_per_s, quad_cols, ugv_cols)
+    rad = _Joiner(sc.control_rate_hz, len(RADIO_USED_COLUMNS), len(RADIO_USED_COLUMNS))
 
     def flush(force_all: bool = False) -> None:
         for topic, blocks in pending.items():
@@ -177,14 +187,14 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
                 arr = np.frombuffer(data, dtype=np.float64).reshape(-1, n)
                 received[key] = received.get(key, 0) + len(arr)
                 if key in (used_ugv, used_quad):
-                    rad.add("a" if key == used_ugv else "b", arr, radio)
+                    radio(rad.add("a" if key == used_ugv else "b", arr))
                     continue
                 topic = key[len(keys.log("")) :]
                 put(topic, arr)
                 if topic == "/quad/state":
-                    rel.add("a", arr, relative)
+                    relative(rel.add("a", arr))
                 elif topic == "/ugv/state":
-                    rel.add("b", arr, relative)
+                    relative(rel.add("b", arr))
             now = time.monotonic()
             flush.due = now - last_flush >= FLUSH_S
             if flush.due or any(h >= FLUSH_ROWS for h in held.values()):
