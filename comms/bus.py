@@ -101,58 +101,6 @@ class RowPublisher:
         self._pub.undeclare()
 
 
-class RowSubscriber:
-    """Receives row batches on a key expression, in order, nothing dropped.
-
-    The Zenoh callback only hands the payload to a queue (keep callbacks short:
-    DESIGN.md); `recv` blocks on that queue with a timeout.
-    """
-
-    def __init__(self, session: zenoh.Session, key: str, ncols: int) -> None:
-        self.key = key
-        self.ncols = ncols
-        self._q: queue.SimpleQueue = queue.SimpleQueue()
-        put = self._q.put
-        self._sub = session.declare_subscriber(
-            key, lambda sample: put((str(sample.key_expr), sample.payload.to_bytes()))
-        )
-        self.bad = 0
-
-    def _decode(self, item) -> tuple[str, np.ndarray] | None:
-        key, data = item
-        if not data or len(data) % (8 * self.ncols):
-            self.bad += 1
-            return None
-        return key, np.frombuffer(data, dtype=np.float64).reshape(-1, self.ncols)
-
-    def recv(self, timeout_s: float | None = None) -> tuple[str, np.ndarray] | None:
-        """The next batch (key, rows (n, ncols)); None on timeout."""
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        while True:
-            left = None if deadline is None else max(0.0, deadline - time.monotonic())
-            try:
-                item = self._q.get(timeout=left)
-            except queue.Empty:
-                return None
-            out = self._decode(item)
-            if out is not None:
-                return out
-
-    def try_recv(self) -> tuple[str, np.ndarray] | None:
-        """A batch if one is waiting, else None."""
-        while True:
-            try:
-                item = self._q.get_nowait()
-            except queue.Empty:
-                return None
-            out = self._decode(item)
-            if out is not None:
-                return out
-
-    def close(self) -> None:
-        self._sub.undeclare()
-
-
 class BytesPublisher:
     """Publishes opaque payloads on one key, reliably (congestion control BLOCK)."""
 
@@ -223,3 +171,19 @@ class BytesSubscriber:
 
     def close(self) -> None:
         self._sub.undeclare()
+
+
+class RowSubscriber(BytesSubscriber):
+    """Receives float64 row batches (n, ncols) on a key expression, in order.
+
+    A payload that is not whole rows of `ncols` float64 is counted in `bad`.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, ncols: int) -> None:
+        self.ncols = ncols
+        super().__init__(session, key, self._rows)
+
+    def _rows(self, data: bytes) -> np.ndarray | None:
+        if not data or len(data) % (8 * self.ncols):
+            return None
+        return np.frombuffer(data, dtype=np.float64).reshape(-1, self.ncols)

@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import os
+import signal
 import socket
+import subprocess
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -51,3 +57,27 @@ def free_tcp_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def popen_group(cmd: list[str], log_path: Path, stdout=subprocess.DEVNULL) -> subprocess.Popen:
+    """Start cmd in its own process group, stderr to log_path (reap it with `reap`)."""
+    with open(log_path, "w") as err:
+        return subprocess.Popen(cmd, stdout=stdout, stderr=err, text=True,
+                                start_new_session=True,
+                                env=dict(os.environ, PYTHONUNBUFFERED="1"))  # fmt: skip
+
+
+def reap(procs: dict[str, subprocess.Popen], grace_s: float = 5.0) -> None:
+    """SIGINT every group still running, then SIGKILL what outlives grace_s; wait for all."""
+    for p in procs.values():
+        if p.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGINT)
+    deadline = time.monotonic() + grace_s
+    for p in procs.values():
+        try:
+            p.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait()

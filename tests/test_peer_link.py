@@ -21,7 +21,6 @@ Topology (root needed; namespaces removed whatever happens):
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import random
@@ -40,6 +39,7 @@ import pytest
 from tandem.comms.errors import CommsError
 from tandem.comms.mavframe import MSG_TANDEM_QUAD_STATE, MSG_TANDEM_UGV_STATE, pack_states
 from tandem.comms.peerlink import PeerBuffer, PeerLink, parse_peer_link
+from tests.conftest import popen_group, reap
 
 # --- the receive-side buffer ----------------------------------------------------------------
 
@@ -302,25 +302,7 @@ print(json.dumps({"datagrams": n, "reordered": reordered, "hold_min_s": min(lat 
 
 
 def _popen(ns: str, cmd: list[str], log_path: Path, stdout=subprocess.DEVNULL):
-    with open(log_path, "w") as err:
-        return subprocess.Popen(["ip", "netns", "exec", ns, *cmd], stdout=stdout, stderr=err,
-                                text=True, start_new_session=True,
-                                env=dict(os.environ, PYTHONUNBUFFERED="1"))  # fmt: skip
-
-
-def _reap(procs: dict[str, subprocess.Popen]) -> None:
-    for p in procs.values():
-        if p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGINT)
-    deadline = time.monotonic() + 5.0
-    for p in procs.values():
-        try:
-            p.wait(timeout=max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
+    return popen_group(["ip", "netns", "exec", ns, *cmd], log_path, stdout)
 
 
 def _peer_report(log_path: Path, name: str) -> dict:
@@ -387,7 +369,7 @@ def test_real_time_run_over_a_udp_peer_link_between_namespaces_uses_every_sample
                 m = re.search(r"qdisc netem 20:.*?Sent \d+ bytes (\d+) pkt", stats, re.S)
                 assert m and int(m.group(1)) > 0, stats
         finally:
-            _reap(procs)
+            reap(procs)
     wall = time.monotonic() - t0
 
     q = _peer_report(out / "quad-ctrl.log", "quad-ctrl")

@@ -13,11 +13,9 @@ law with the same operations) and with the in-process engine (float32 rounding).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import importlib.util
 import json
 import math
-import os
 import queue
 import socket
 import subprocess
@@ -261,31 +259,9 @@ def _free_ports() -> tuple[int, int, int, int]:
     return (tcp, *ports)
 
 
-def _popen(cmd: list[str], log_path: Path, stdout=subprocess.DEVNULL) -> subprocess.Popen:
-    with open(log_path, "w") as err:
-        return subprocess.Popen(cmd, stdout=stdout, stderr=err, text=True,
-                                start_new_session=True,
-                                env=dict(os.environ, PYTHONUNBUFFERED="1"))  # fmt: skip
-
-
-def _reap(procs: dict[str, subprocess.Popen]) -> None:
-    import signal
-
-    for p in procs.values():
-        if p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGINT)
-    deadline = time.monotonic() + 5.0
-    for p in procs.values():
-        try:
-            p.wait(timeout=max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
-
-
 def _tandem_run(out: Path, inprocess: bool = False) -> dict:
+    from tests.conftest import reap  # (the client half of this file imports nothing of ours)
+
     tcp, q, u, g = _free_ports()
     cmd = [sys.executable, "-m", "tandem.sitl.cli", "run", SCENARIO, "--duration",
            str(DURATION_S), "--out", str(out), "--quiet", "--json", "--force"]  # fmt: skip
@@ -299,12 +275,14 @@ def _tandem_run(out: Path, inprocess: bool = False) -> dict:
     try:
         stdout, stderr = proc.communicate(timeout=240)
     finally:
-        _reap({"run": proc})
+        reap({"run": proc})
     assert proc.returncode == 0, stderr[-3000:]
     return json.loads(stdout)
 
 
 def test_a_client_from_the_protocol_document_takes_ugv_ctrl_s_place(tmp_path):
+    from tests.conftest import popen_group, reap
+
     pytest.importorskip("pymavlink")
     from tandem.analysis.logformat.reader import read_log
     from tandem.sitl.deploy.process_table import process_table
@@ -330,12 +308,12 @@ def test_a_client_from_the_protocol_document_takes_ugv_ctrl_s_place(tmp_path):
     try:
         for spec in table:
             if spec.name != "ugv-ctrl":
-                procs[spec.name] = _popen(spec.command(), out / f"{spec.name}.log")
+                procs[spec.name] = popen_group(spec.command(), out / f"{spec.name}.log")
         client_cmd = [sys.executable, str(Path(__file__).resolve()), "--zenoh", endpoint,
                       "--sim", f"127.0.0.1:{u}", "--duration", str(DURATION_S), "--rate",
                       str(sc.control_rate_hz), "--delay", repr(sc.delay_s), "--k",
                       json.dumps(k), "--x0", repr(sc.ugv.x0_m)]  # fmt: skip
-        client = procs["client"] = _popen(client_cmd, out / "client.log", subprocess.PIPE)
+        client = procs["client"] = popen_group(client_cmd, out / "client.log", subprocess.PIPE)
         stdout, _ = client.communicate(timeout=180)
         assert client.returncode == 0, (out / "client.log").read_text()[-3000:]
         report = json.loads(stdout.strip().splitlines()[-1])
@@ -346,7 +324,7 @@ def test_a_client_from_the_protocol_document_takes_ugv_ctrl_s_place(tmp_path):
             p.wait(timeout=30)
             assert p.returncode == 0, (name, (out / f"{name}.log").read_text()[-3000:])
     finally:
-        _reap(procs)
+        reap(procs)
 
     steps = round(DURATION_S * sc.control_rate_hz)
     got = read_log(out / "run.mcap").rows

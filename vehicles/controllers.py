@@ -188,9 +188,9 @@ class QuadController:
         if ugv is not None and len(self._own) > self.delay_steps:
             e1x, e1y = self.joint_error(ugv, inp.step, x, y)
             tau = self.tau_s
-            rel_pos = (x - ugv.X_m - tau * ugv.vbar_x_mps, y - ugv.Y_m - tau * ugv.vbar_y_mps)
-            rel_vel = (vx - ugv.vbar_x_mps, vy - ugv.vbar_y_mps)
-            heading = ugv.heading_rad
+            _, _, X, Y, heading, vbx, vby = ugv  # the sample's fields (UgvSample)
+            rel_pos = (x - X - tau * vbx, y - Y - tau * vby)
+            rel_vel = (vx - vbx, vy - vby)
         else:
             e1x = e1y = 0.0
             rel_pos = rel_vel = None
@@ -261,8 +261,7 @@ class UgvController:
 
     def step(self, inp: UgvInput) -> UgvOutput:
         """One control step (see `tandem.vehicles.controller_api`)."""
-        m = inp.measured
-        X, Y, th = m.X_m, m.Y_m, m.heading_rad
+        X, Y, th = inp.measured
         self._own.append((X, Y))
         quad = inp.peer_latest
         if quad is not None and quad.landed:
@@ -270,12 +269,11 @@ class UgvController:
         if self.stopped or quad is None or len(self._own) <= self.delay_steps:
             vbx = vby = 0.0
         else:
-            Xd, Yd = _at(self._own, inp.step - quad.seq)
+            seq, _, x, vx, ax, jx, y, vy, ay, jy, _, _ = quad  # the sample's fields (QuadSample)
+            Xd, Yd = _at(self._own, inp.step - seq)
             k11, k12, k13, k14 = self.k1
-            vbx = -(k11 * (quad.x_m - Xd) + k12 * quad.vx_mps + k13 * quad.ax_mps2
-                    + k14 * quad.jx_mps3)  # fmt: skip
-            vby = -(k11 * (quad.y_m - Yd) + k12 * quad.vy_mps + k13 * quad.ay_mps2
-                    + k14 * quad.jy_mps3)  # fmt: skip
+            vbx = -(k11 * (x - Xd) + k12 * vx + k13 * ax + k14 * jx)
+            vby = -(k11 * (y - Yd) + k12 * vy + k13 * ay + k14 * jy)
         v, w = ugv_linearizing_input((vbx, vby), th, self.params)
         return _new(UgvOutput, (
             _new(UgvCommand, (v, w)),

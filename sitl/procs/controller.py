@@ -123,7 +123,30 @@ def _ugv_fields(s: UgvSample) -> tuple:
 _ENCODE = {"quad": _quad_fields, "ugv": _ugv_fields}
 
 
-class RadioOut:
+class _Batched:
+    """Samples queued as dialect field tuples and sent `batch` at a time by `_send`."""
+
+    def __init__(self, me: str, batch: int) -> None:
+        self.encode = _ENCODE[me]
+        self.batch = max(1, int(batch))
+        self._rows: list[tuple] = []
+
+    def add(self, sample) -> None:
+        """Queue one sample; sends when the batch is full."""
+        self._rows.append(self.encode(sample))
+        if len(self._rows) >= self.batch:
+            self.flush()
+
+    def flush(self) -> None:
+        if self._rows:
+            self._send(self._rows)
+            self._rows = []
+
+    def _send(self, rows: list[tuple]) -> None:
+        raise NotImplementedError
+
+
+class RadioOut(_Batched):
     """The tx publisher: this vehicle's samples as MAVLink 2 frames, `batch` per message.
 
     Frames carry the vehicle's system id, component 191 and a running packet sequence
@@ -131,27 +154,16 @@ class RadioOut:
     """
 
     def __init__(self, session, me: str, batch: int) -> None:
+        super().__init__(me, batch)
         self.pub = BytesPublisher(session, keys.radio_tx(me))
         self.msgid, self.sysid = RADIO_MSGID[me], RADIO_SYSID[me]
-        self.encode = _ENCODE[me]
-        self.batch = max(1, int(batch))
         self.mav_seq = 0
         self.sent_frames = 0
-        self._rows: list[tuple] = []
 
-    def add(self, sample) -> None:
-        """Queue one sample; publishes when the batch is full."""
-        self._rows.append(self.encode(sample))
-        if len(self._rows) >= self.batch:
-            self.flush()
-
-    def flush(self) -> None:
-        rows = self._rows
-        if rows:
-            self.pub.put(pack_states(self.msgid, rows, self.sysid, RADIO_COMPID, self.mav_seq))
-            self.mav_seq = (self.mav_seq + len(rows)) & 0xFF
-            self.sent_frames += len(rows)
-            rows.clear()
+    def _send(self, rows: list[tuple]) -> None:
+        self.pub.put(pack_states(self.msgid, rows, self.sysid, RADIO_COMPID, self.mav_seq))
+        self.mav_seq = (self.mav_seq + len(rows)) & 0xFF
+        self.sent_frames += len(rows)
 
     def close(self) -> None:
         self.flush()
@@ -254,22 +266,15 @@ class RadioIn:
         return tuple(self.decode(self.rows.pop(s)) for s in due)
 
 
-class PeerOut:
+class PeerOut(_Batched):
     """This vehicle's samples on the peer link: `batch` frames per datagram."""
 
     def __init__(self, link: PeerLink, me: str, batch: int) -> None:
-        self.link, self.encode, self.batch = link, _ENCODE[me], max(1, int(batch))
-        self._rows: list[tuple] = []
+        super().__init__(me, batch)
+        self.link = link
 
-    def add(self, sample) -> None:
-        self._rows.append(self.encode(sample))
-        if len(self._rows) >= self.batch:
-            self.flush()
-
-    def flush(self) -> None:
-        if self._rows:
-            self.link.send(self._rows)
-            self._rows = []
+    def _send(self, rows: list[tuple]) -> None:
+        self.link.send(rows)
 
 
 class PeerIn:

@@ -69,6 +69,7 @@ class QuadStep:
 
     def __init__(self, controller: Any, emit: Emit) -> None:
         self.controller = controller
+        self._step = controller.step
         self._measured = emit["/quad/measured"]
         self._command = emit["/quad/command"]
         self._joint = emit["/joint"]
@@ -84,11 +85,9 @@ class QuadStep:
         peer: tuple[UgvSample, ...],
     ) -> QuadOutput:
         """Step j at t_s with the UGV samples delivered now (oldest first)."""
-        if peer:
-            self.latest = peer[-1]
+        latest = self.latest = peer[-1] if peer else self.latest
         try:
-            out = self.controller.step(_new(QuadInput, (step, t_s, measured, on_deck, peer,
-                                                         self.latest)))  # fmt: skip
+            out = self._step(_new(QuadInput, (step, t_s, measured, on_deck, peer, latest)))
         except Exception as exc:
             raise _failed(self.controller, t_s, exc) from exc
         if type(out) is not QuadOutput:
@@ -109,6 +108,7 @@ class UgvStep:
 
     def __init__(self, controller: Any, emit: Emit) -> None:
         self.controller = controller
+        self._step = controller.step
         self._measured = emit["/ugv/measured"]
         self._command = emit["/ugv/command"]
         self.latest: QuadSample | None = None
@@ -117,10 +117,9 @@ class UgvStep:
         self, step: int, t_s: float, measured: UgvMeasurement, peer: tuple[QuadSample, ...]
     ) -> UgvOutput:
         """Step j at t_s with the quadrotor samples delivered now (oldest first)."""
-        if peer:
-            self.latest = peer[-1]
+        latest = self.latest = peer[-1] if peer else self.latest
         try:
-            out = self.controller.step(_new(UgvInput, (step, t_s, measured, peer, self.latest)))
+            out = self._step(_new(UgvInput, (step, t_s, measured, peer, latest)))
         except Exception as exc:
             raise _failed(self.controller, t_s, exc) from exc
         if type(out) is not UgvOutput:
