@@ -27,9 +27,9 @@ and the UGV's latest (τ-old) sample advanced by the UGV's commanded velocity ov
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from enum import Enum
+from math import cos, hypot, sin
 
 __all__ = [
     "EVENT_ABORT",
@@ -96,6 +96,7 @@ class LandingPhase(Enum):
 # here and re-exported by the log schema.
 PHASE_CODE = {LandingPhase.APPROACH: 0, LandingPhase.DESCENT: 1, LandingPhase.LANDED: 2}
 EVENT_DESCENT, EVENT_ABORT, EVENT_TOUCHDOWN, EVENT_BELOW_DECK = 1, 2, 3, 4
+_APPROACH, _LANDED = LandingPhase.APPROACH, LandingPhase.LANDED  # bound once for `update`
 
 
 def inside_footprint(
@@ -105,7 +106,7 @@ def inside_footprint(
 
     margin_m shrinks the deck on every side (a point closer than it to an edge is out).
     """
-    c, s = math.cos(heading_rad), math.sin(heading_rad)
+    c, s = cos(heading_rad), sin(heading_rad)
     bx = c * dx_m + s * dy_m
     by = -s * dx_m + c * dy_m
     return abs(bx) <= 0.5 * deck.length_m - margin_m and abs(by) <= 0.5 * deck.width_m - margin_m
@@ -153,44 +154,42 @@ class LandingSupervisor:
         """Advance one control step; rel_* are None before the first UGV sample."""
         p = self.params
         self.just_aborted = False
-        if self.phase is LandingPhase.LANDED:
+        if self.phase is _LANDED:
             return self.command_m
         if p.trigger == "timed":
-            if self.phase is LandingPhase.APPROACH and t_s >= p.descent_time_s:
+            if self.phase is _APPROACH and t_s >= p.descent_time_s:
                 self._start_descent(t_s)
             return self.command_m
         if rel_pos_m is None or rel_vel_mps is None:
             return self.command_m
-        a = min(1.0, self.dt_s / p.filter_s)
+        a = self.dt_s / p.filter_s
+        if not a < 1.0:  # a = min(1.0, dt / filter_s)
+            a = 1.0
         if self._err is None:  # both estimates start at the first sample
-            self._err = rel_pos_m
-            self._vel = rel_vel_mps
+            self._err = err = rel_pos_m
+            self._vel = vel = rel_vel_mps
         else:
-            self._err = (
-                self._err[0] + a * (rel_pos_m[0] - self._err[0]),
-                self._err[1] + a * (rel_pos_m[1] - self._err[1]),
-            )
-            self._vel = (
-                self._vel[0] + a * (rel_vel_mps[0] - self._vel[0]),
-                self._vel[1] + a * (rel_vel_mps[1] - self._vel[1]),
-            )
-        err = math.hypot(*self._err)
-        speed = math.hypot(*self._vel)
-        if self.phase is LandingPhase.APPROACH:
-            if err < p.descend_error_m and speed < p.descend_speed_mps:
+            ex, ey = self._err
+            vx, vy = self._vel
+            self._err = err = (ex + a * (rel_pos_m[0] - ex), ey + a * (rel_pos_m[1] - ey))
+            self._vel = vel = (vx + a * (rel_vel_mps[0] - vx), vy + a * (rel_vel_mps[1] - vy))
+        ex, ey = err
+        if self.phase is _APPROACH:
+            if hypot(ex, ey) < p.descend_error_m and hypot(*vel) < p.descend_speed_mps:
                 self._settled_s += self.dt_s
                 if self._settled_s >= p.settle_s:
                     self._start_descent(t_s)
             else:
                 self._settled_s = 0.0
-        elif not inside_footprint(
-            self._err[0], self._err[1], ugv_heading_rad, self.deck, p.abort_margin_m
-        ):
-            self.phase = LandingPhase.APPROACH
+            # the phase may have changed: the descent's command (as `command_m`)
+            return p.approach_altitude_m if self.phase is _APPROACH else self.deck.top_m - p.press_m
+        if not inside_footprint(ex, ey, ugv_heading_rad, self.deck, p.abort_margin_m):
+            self.phase = _APPROACH
             self.aborts += 1
             self._settled_s = 0.0
             self.just_aborted = True
-        return self.command_m
+            return p.approach_altitude_m
+        return self.deck.top_m - p.press_m
 
     def _start_descent(self, t_s: float) -> None:
         self.phase = LandingPhase.DESCENT

@@ -34,17 +34,21 @@ model's output map), as the paper's unfiltered controller would.
 
 from __future__ import annotations
 
-import math
+from math import cos, sin
 
 __all__ = ["decoupling", "linearizing_input", "output_derivatives"]
+
+# The functions below run once per control step: `sin`/`cos` are bound at module level
+# and `linearizing_input` repeats `decoupling`'s arithmetic inline (the same operations
+# in the same order, so the same bits) instead of building and unpacking its tuples.
 
 
 def output_derivatives(
     phi: float, dphi: float, theta: float, dtheta: float, z1: float, z2: float, g: float
 ) -> tuple[float, float, float, float, float, float]:
     """(ẍ, x⁽³⁾, ÿ, y⁽³⁾, z̈, z⁽³⁾) of model (1) without disturbance (m/s², m/s³)."""
-    sphi, cphi = math.sin(phi), math.cos(phi)
-    sth, cth = math.sin(theta), math.cos(theta)
+    sphi, cphi = sin(phi), cos(phi)
+    sth, cth = sin(theta), cos(theta)
     return (
         z1 * sth,
         z2 * sth + z1 * cth * dtheta,
@@ -58,9 +62,12 @@ def output_derivatives(
 def decoupling(
     phi: float, dphi: float, theta: float, dtheta: float, z1: float, z2: float, arm_m: float
 ) -> tuple[tuple[tuple[float, float, float], ...], tuple[float, float, float]]:
-    """A(x) (3×3, as nested tuples) and B(x) (3,) of (3); see the module docstring."""
-    sphi, cphi = math.sin(phi), math.cos(phi)
-    sth, cth = math.sin(theta), math.cos(theta)
+    """A(x) (3×3, as nested tuples) and B(x) (3,) of (3); see the module docstring.
+
+    `linearizing_input` repeats these expressions inline: change both together.
+    """
+    sphi, cphi = sin(phi), cos(phi)
+    sth, cth = sin(theta), cos(theta)
     a = z1 * arm_m
     A = (
         (sth, 0.0, a * cth),
@@ -86,11 +93,23 @@ def linearizing_input(
     With A = [[a11, 0, a13], [a21, a22, 0], [a31, a32, a33]]:
     det A = a11 a22 a33 + a13 (a21 a32 − a22 a31).
     Raises ValueError when A is singular (no thrust, or the vehicle on its side).
+    A and B are `decoupling`'s, computed inline (same operations, same order).
     """
-    ((a11, _, a13), (a21, a22, _), (a31, a32, a33)), (b1, b2, b3) = decoupling(
-        phi, dphi, theta, dtheta, z1, z2, arm_m
+    sphi, cphi = sin(phi), cos(phi)
+    sth, cth = sin(theta), cos(theta)
+    a = z1 * arm_m
+    # A(x), the non-zero entries
+    a11, a13 = sth, a * cth
+    a21, a22 = -sphi, -a * cphi
+    a31, a32, a33 = cphi * cth, -a * sphi * cth, -a * cphi * sth
+    # r = v − B(x)
+    mix = sphi * cth * dphi + cphi * sth * dtheta
+    r1 = v[0] - (2.0 * z2 * dtheta * cth - z1 * dtheta * dtheta * sth)
+    r2 = v[1] - (-2.0 * z2 * dphi * cphi + z1 * dphi * dphi * sphi)
+    r3 = v[2] - (
+        -2.0 * z2 * mix
+        - z1 * (cphi * cth * (dphi * dphi + dtheta * dtheta) - 2.0 * sphi * sth * dphi * dtheta)
     )
-    r1, r2, r3 = v[0] - b1, v[1] - b2, v[2] - b3
     m = a21 * a32 - a22 * a31
     det = a11 * a22 * a33 + a13 * m
     if abs(det) < 1e-12:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from math import cos, sin
 
 import numpy as np
 
@@ -110,16 +111,15 @@ def quad_euler_step(
     """
     x, vx, y, vy, z, vz, phi, dphi, theta, dtheta, psi, dpsi = s
     u1, u2, u3, u4 = u
+    ax, ay, az = accel_mps2
     l = params.arm_length_m  # noqa: E741
-    sphi, cphi = math.sin(phi), math.cos(phi)
-    stheta, ctheta = math.sin(theta), math.cos(theta)
     return [
         x + dt_s * vx,
-        vx + dt_s * (u1 * stheta + accel_mps2[0]),
+        vx + dt_s * (u1 * sin(theta) + ax),
         y + dt_s * vy,
-        vy + dt_s * (-u1 * sphi + accel_mps2[1]),
+        vy + dt_s * (-u1 * sin(phi) + ay),
         z + dt_s * vz,
-        vz + dt_s * (u1 * cphi * ctheta - params.gravity_mps2 + accel_mps2[2]),
+        vz + dt_s * (u1 * cos(phi) * cos(theta) - params.gravity_mps2 + az),
         phi + dt_s * dphi,
         dphi + dt_s * u2 * l,
         theta + dt_s * dtheta,

@@ -32,5 +32,4 @@ def filter_euler_step(
     c0, c1, c2, c3, c4 = coeffs
     r0, r1, r2, r3, r4 = r
     r5 = c0 * (command - r0) - c1 * r1 - c2 * r2 - c3 * r3 - c4 * r4
-    return [r[0] + dt_s * r[1], r[1] + dt_s * r[2], r[2] + dt_s * r[3], r[3] + dt_s * r[4],
-            r[4] + dt_s * r5]  # fmt: skip
+    return [r0 + dt_s * r1, r1 + dt_s * r2, r2 + dt_s * r3, r3 + dt_s * r4, r4 + dt_s * r5]

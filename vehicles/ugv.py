@@ -17,8 +17,8 @@ gives [Ẋ, Ẏ] = [v̄x, v̄y] exactly (and exactly per Euler step too).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+from math import cos, sin
 
 __all__ = ["UGV_STATE_NAMES", "UgvParams", "ugv_euler_step", "ugv_linearizing_input"]
 
@@ -43,17 +43,15 @@ def ugv_euler_step(
     """One explicit Euler step of model (6): q [X, Y, θ], vc [v_x, ω] → new q."""
     X, Y, th = q
     vx, om = vc
-    s, c = math.sin(th), math.cos(th)
-    return [
-        X + dt_s * (c * vx + params.x_icr_m * s * om),
-        Y + dt_s * (s * vx - params.x_icr_m * c * om),
-        th + dt_s * om,
-    ]
+    s, c = sin(th), cos(th)
+    xi = params.x_icr_m
+    return [X + dt_s * (c * vx + xi * s * om), Y + dt_s * (s * vx - xi * c * om), th + dt_s * om]
 
 
 def ugv_linearizing_input(
     vbar: tuple[float, float], heading_rad: float, params: UgvParams
 ) -> tuple[float, float]:
     """Law (8): [v_x, ω] from the desired inertial velocity v̄ = [v̄x, v̄y] (m/s)."""
-    s, c = math.sin(heading_rad), math.cos(heading_rad)
-    return c * vbar[0] + s * vbar[1], (s * vbar[0] - c * vbar[1]) / params.x0_m
+    s, c = sin(heading_rad), cos(heading_rad)
+    vbx, vby = vbar
+    return c * vbx + s * vby, (s * vbx - c * vby) / params.x0_m

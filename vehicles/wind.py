@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from math import sqrt
 
 __all__ = [
     "DrydenParams",
@@ -101,24 +102,23 @@ def dryden_euler_step(
     noise: three N(0, 1) samples; coeffs: `dryden_coefficients(p, dt_s)`.
     """
     ku, kv, cv, kw, cw, au, av, bv, aw, bw, rdt, dt = coeffs
-    gu = ku * st.u
-    gv = kv * (st.v1 + cv * st.v2)
-    gw = kw * (st.w1 + cw * st.w2)
-    st.u += au * (noise[0] * rdt - st.u)
-    v2 = st.v2 + av * (noise[1] * rdt - st.v1 - bv * st.v2)
-    st.v1 += dt * st.v2
-    st.v2 = v2
-    w2 = st.w2 + aw * (noise[2] * rdt - st.w1 - bw * st.w2)
-    st.w1 += dt * st.w2
-    st.w2 = w2
+    n0, n1, n2 = noise
+    u, v1, v2, w1, w2 = st.u, st.v1, st.v2, st.w1, st.w2
     m = p.mean_wind_mps
-    return gu + m[0], gv + m[1], gw + m[2]
+    st.u = u + au * (n0 * rdt - u)
+    st.v1 = v1 + dt * v2
+    st.v2 = v2 + av * (n1 * rdt - v1 - bv * v2)
+    st.w1 = w1 + dt * w2
+    st.w2 = w2 + aw * (n2 * rdt - w1 - bw * w2)
+    return ku * u + m[0], kv * (v1 + cv * v2) + m[1], kw * (w1 + cw * w2) + m[2]
 
 
 def drag_accel(
     v_mps: tuple[float, float, float], wind_mps: tuple[float, float, float], k_1pm: float
 ) -> tuple[float, float, float]:
     """Drag acceleration −k |v_air| v_air (m/s²), v_air = v − wind; k = ½ρCdA/m (1/m)."""
-    ax, ay, az = v_mps[0] - wind_mps[0], v_mps[1] - wind_mps[1], v_mps[2] - wind_mps[2]
-    n = math.sqrt(ax * ax + ay * ay + az * az)
+    vx, vy, vz = v_mps
+    wx, wy, wz = wind_mps
+    ax, ay, az = vx - wx, vy - wy, vz - wz
+    n = sqrt(ax * ax + ay * ay + az * az)
     return -k_1pm * n * ax, -k_1pm * n * ay, -k_1pm * n * az

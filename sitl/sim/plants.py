@@ -15,7 +15,7 @@ change the numbers either.
 from __future__ import annotations
 
 import math
-from operator import add
+from itertools import chain, repeat
 
 import numpy as np
 
@@ -30,6 +30,10 @@ from tandem.vehicles.wind import DrydenState, drag_accel, dryden_coefficients, d
 __all__ = ["Normals", "QuadPlant", "UgvPlant", "contact_row", "random_streams"]
 
 _BLOCK = 4096
+_NO_DRAG = (0.0, 0.0, 0.0)
+# The measurements are built with tuple.__new__, as the controllers build their records
+# (no namedtuple._make or __new__ Python frame; the tuples have the field count).
+_new = tuple.__new__
 
 
 def random_streams(seed: int) -> tuple[np.random.Generator, ...]:
@@ -42,22 +46,27 @@ class Normals:
 
     The stream of standard normals does not depend on the block size. With no
     generator (the effect is off) every row is zeros.
+
+    `next()` returns the next row (a list, or the zero tuple). It is the bound
+    `__next__` of a C iterator over the blocks' rows (one call per physics step, no
+    Python frame); a block is drawn when the previous one runs out.
     """
 
     def __init__(self, rng: np.random.Generator | None, width: int, scale=1.0) -> None:
         self.rng, self.width = rng, width
         self.scale = np.asarray(scale, dtype=float)
-        self._it = iter(())
         self._zero = (0.0,) * width
+        if rng is None:
+            rows = repeat(self._zero)
+        else:
+            rows = chain.from_iterable(_blocks(rng, width, self.scale))
+        self.next = rows.__next__
 
-    def next(self) -> tuple:
-        if self.rng is None:
-            return self._zero
-        row = next(self._it, None)
-        if row is None:
-            self._it = iter((self.rng.standard_normal((_BLOCK, self.width)) * self.scale).tolist())
-            row = next(self._it)
-        return row
+
+def _blocks(rng: np.random.Generator, width: int, scale: np.ndarray):
+    """Blocks of normals, each a list of `_BLOCK` rows of `width`, drawn one at a time."""
+    while True:
+        yield (rng.standard_normal((_BLOCK, width)) * scale).tolist()
 
 
 class QuadPlant:
@@ -80,6 +89,10 @@ class QuadPlant:
         self.landed = False
         self.attach = None  # (body offset x, y, ψ offset) once on the deck
         self.below_deck_outside = False
+        # bound once for `step`, which runs every physics step (the scenario is frozen)
+        self._gusts = self.gust_noise.rng is not None
+        self._quad, self._deck, self._dt = sc.quad, sc.deck, sc.dt_s
+        self._near_deck_m = sc.deck.top_m + 0.05
 
     @property
     def initial_thrust(self) -> float:
@@ -89,11 +102,16 @@ class QuadPlant:
 
     def measure(self) -> QuadMeasurement:
         """The noisy measurement of the current state (draws one noise row)."""
-        return QuadMeasurement._make(map(add, self.state, self.noise.next()))
+        # the state (2) plus the row, entry by entry (written out: twice as fast as map(add))
+        s0, s1, s2, s3, s4, s5, s6, s7, s8, s9, s10, s11 = self.state
+        n0, n1, n2, n3, n4, n5, n6, n7, n8, n9, n10, n11 = self.noise.next()
+        m = (s0 + n0, s1 + n1, s2 + n2, s3 + n3, s4 + n4, s5 + n5,
+             s6 + n6, s7 + n7, s8 + n8, s9 + n9, s10 + n10, s11 + n11)  # fmt: skip
+        return _new(QuadMeasurement, m)
 
     def needs_ugv(self) -> bool:
         """Whether the next `step` needs the UGV's pose (contact possible or riding)."""
-        return self.attach is not None or self.state[4] <= self.sc.deck.top_m + 0.05
+        return self.attach is not None or self.state[4] <= self._near_deck_m
 
     def step(self, u, ugv_now, ugv_next) -> str | None:
         """Advance one physics step with input u (4,); return "touchdown"/"below_deck"/None.
@@ -102,24 +120,24 @@ class QuadPlant:
         needed only when `needs_ugv()` (else may be None).
         """
         qs = self.state
-        if self.gust_noise.rng is not None:
+        if self._gusts:
             self.gust = dryden_euler_step(
                 self.wind_state, self.wind, self.gust_noise.next(), self.wind_coeffs
             )
         k = self.kdrag
-        self.drag = drag_accel((qs[1], qs[3], qs[5]), self.gust, k) if k else (0.0, 0.0, 0.0)
-        dt = self.sc.dt_s
+        self.drag = drag = drag_accel((qs[1], qs[3], qs[5]), self.gust, k) if k else _NO_DRAG
+        dt = self._dt
+        deck = self._deck
         if self.attach is not None:
-            self.state = _ride(ugv_next, self.attach, dt, ugv_now, self.sc.deck.top_m)
+            self.state = _ride(ugv_next, self.attach, dt, ugv_now, deck.top_m)
             return None
-        self.state = quad_euler_step(qs, u, self.sc.quad, self.drag, dt)
-        deck = self.sc.deck
-        if self.state[4] > deck.top_m:
+        self.state = s = quad_euler_step(qs, u, self._quad, drag, dt)
+        if s[4] > deck.top_m:
             return None
-        dx, dy = self.state[0] - ugv_next[0], self.state[2] - ugv_next[1]
+        dx, dy = s[0] - ugv_next[0], s[2] - ugv_next[1]
         if inside_footprint(dx, dy, ugv_next[2], deck):
-            c, s = math.cos(ugv_next[2]), math.sin(ugv_next[2])
-            self.attach = (c * dx + s * dy, -s * dx + c * dy, self.state[10] - ugv_next[2])
+            c, sn = math.cos(ugv_next[2]), math.sin(ugv_next[2])
+            self.attach = (c * dx + sn * dy, -sn * dx + c * dy, s[10] - ugv_next[2])
             self.landed = True
             self.touchdown_offset_m = (dx, dy)
             self.state = _ride(ugv_next, self.attach, dt, ugv_next, deck.top_m)
@@ -139,14 +157,17 @@ class UgvPlant:
         self.sc = sc
         self.state = sc.ugv_initial_state()
         self.noise = Normals(ru if sc.noise_on else None, 3, ugv_sigmas(sc.noise))
+        self._ugv, self._dt = sc.ugv, sc.dt_s  # bound once for `step`
 
     def measure(self) -> UgvMeasurement:
         """The noisy measurement [X, Y, θ] (draws one noise row)."""
-        return UgvMeasurement._make(map(add, self.state, self.noise.next()))
+        X, Y, th = self.state
+        nX, nY, nth = self.noise.next()
+        return _new(UgvMeasurement, (X + nX, Y + nY, th + nth))
 
     def step(self, vc) -> None:
         """Advance one physics step with [v_x, ω]."""
-        self.state = ugv_euler_step(self.state, vc, self.sc.ugv, self.sc.dt_s)
+        self.state = ugv_euler_step(self.state, vc, self._ugv, self._dt)
 
 
 def contact_row(event: str, t_s: float, plant: QuadPlant) -> tuple:
