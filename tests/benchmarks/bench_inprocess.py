@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from baseline import Revision  # noqa: E402
+from baseline import Revision
 
 TARGET_S = 2.5
 
