@@ -252,9 +252,11 @@ class RadioIn:
                     f"(holding steps {have}; {self.sub.bad} malformed batches)"
                 )
             self._take(item[1])
-        row = self.rows.pop(seq)
-        for old in [s for s in self.rows if s < seq]:
-            del self.rows[old]
+        rows = self.rows
+        row = rows.pop(seq)
+        # samples arrive in step order, so anything older sits at the front of the dict
+        while rows and next(iter(rows)) < seq:
+            del rows[next(iter(rows))]
         return (self.decode(row),)
 
     def released(self, t_s: float, tau_s: float) -> tuple:
