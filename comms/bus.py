@@ -34,6 +34,7 @@ __all__ = [
     "BytesSubscriber",
     "RowPublisher",
     "RowSubscriber",
+    "decode_rows",
     "open_session",
 ]
 
@@ -184,6 +185,11 @@ class RowSubscriber(BytesSubscriber):
         super().__init__(session, key, self._rows)
 
     def _rows(self, data: bytes) -> np.ndarray | None:
-        if not data or len(data) % (8 * self.ncols):
-            return None
-        return np.frombuffer(data, dtype=np.float64).reshape(-1, self.ncols)
+        return decode_rows(data, self.ncols)
+
+
+def decode_rows(data: bytes, ncols: int) -> np.ndarray | None:
+    """A payload of float64 rows (n, ncols), C order; None unless it is whole rows."""
+    if not data or len(data) % (8 * ncols):
+        return None
+    return np.frombuffer(data, dtype=np.float64).reshape(-1, ncols)

@@ -32,6 +32,7 @@ from tandem.analysis.logformat.schema import (
 )
 from tandem.analysis.logformat.writer import LogWriter
 from tandem.comms import keys
+from tandem.comms.bus import decode_rows
 from tandem.sitl.procs.common import Stop, open_bus, say_ready
 from tandem.sitl.procs.options import RADIO_USED_COLUMNS, SitlOptions
 from tandem.sitl.sim.engine import RunRecord, landing_counts
@@ -181,10 +182,9 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
                 for k, n in info.get("rows", {}).items():
                     expected[k] = expected.get(k, 0) + n
             elif key is not None and key in ncols:
-                n = ncols[key]
-                if not data or len(data) % (8 * n):
+                arr = decode_rows(data, ncols[key])
+                if arr is None:
                     continue
-                arr = np.frombuffer(data, dtype=np.float64).reshape(-1, n)
                 received[key] = received.get(key, 0) + len(arr)
                 if key in (used_ugv, used_quad):
                     radio(rad.add("a" if key == used_ugv else "b", arr))
