@@ -61,6 +61,10 @@ class BusConfig:
             conf.insert_json5("mode", '"client"')
             conf.insert_json5("connect/endpoints", json.dumps([self.endpoint]))
             conf.insert_json5("connect/timeout_ms", "-1")  # keep trying while the router starts
+            # ... every 20 ms at first (Zenoh's default waits 1 s before its first retry, and
+            # every process of a run starts at once with the router)
+            conf.insert_json5("connect/retry", '{"period_init_ms": 20, "period_max_ms": 500, '
+                                               '"period_increase_factor": 1.5}')  # fmt: skip
         return conf
 
 
