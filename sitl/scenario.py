@@ -440,10 +440,13 @@ def with_overrides(
         )
         spec.check()
         changes["controller"] = spec
-    if delay_s is not None:
-        changes["delay_s"] = float(delay_s)
-    if duration_s is not None:
-        changes["duration_s"] = float(duration_s)
+    for key, given in (("delay_s", delay_s), ("duration_s", duration_s)):
+        if given is None:
+            continue
+        value = float(given)
+        if not math.isfinite(value):
+            raise ScenarioError(f"--{key[:-2]}: must be a finite number of seconds, got {value}")
+        changes[key] = value
     if seed is not None:
         if isinstance(seed, bool) or not isinstance(seed, int):
             raise ScenarioError(f"seed: expected an integer, got {seed!r}")

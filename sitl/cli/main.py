@@ -84,7 +84,9 @@ def main(argv: list[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
     )
     try:
-        return int(args.func(args) or 0)
+        status = int(args.func(args) or 0)
+        sys.stdout.flush()  # inside the try: a reader that left is a BrokenPipeError here
+        return status
     except EXPECTED_ERRORS as exc:
         msg = str(exc) or exc.__class__.__name__
         if isinstance(exc, OSError) and exc.filename is not None:
@@ -94,3 +96,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"tandem {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `tandem log info … | head`: the reader left, nothing to say
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141

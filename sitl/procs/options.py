@@ -126,7 +126,9 @@ def sim_address(opts: SitlOptions, port: int) -> tuple[str, int]:
     try:
         return socket.gethostbyname(host), port
     except OSError as exc:
-        raise ValueError(f"--sim-host {host}: cannot resolve it ({exc})") from None
+        from tandem.comms.errors import CommsError
+
+        raise CommsError(f"--sim-host {host}: cannot resolve it ({exc})") from None
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:

@@ -32,6 +32,7 @@ import numpy as np
 import zenoh
 
 from tandem.comms import keys
+from tandem.comms.errors import CommsError
 from tandem.comms.mavframe import (
     MSG_TANDEM_QUAD_STATE,
     MSG_TANDEM_UGV_STATE,
@@ -64,7 +65,7 @@ def radio_main(opts: SitlOptions, listen: str | None, impairments: Impairments) 
     """Run the radio until the recorder is done (or a signal)."""
     sc = opts.resolve()
     if (impairments.loss or impairments.jitter_s) and not opts.realtime:
-        raise ValueError("radio impairments need --realtime (lockstep waits for every sample)")
+        raise CommsError("radio impairments need --realtime (lockstep waits for every sample)")
     stop = Stop()
     session = open_bus(listen or opts.endpoint, router=listen is not None)
     inbox: queue.SimpleQueue = queue.SimpleQueue()

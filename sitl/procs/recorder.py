@@ -33,6 +33,7 @@ from tandem.analysis.logformat.schema import (
 from tandem.analysis.logformat.writer import LogWriter
 from tandem.comms import keys
 from tandem.comms.bus import decode_rows
+from tandem.comms.errors import CommsError
 from tandem.sitl.procs.common import Stop, open_bus, say_ready
 from tandem.sitl.procs.options import RADIO_USED_COLUMNS, SitlOptions
 from tandem.sitl.sim.engine import RunRecord, landing_counts
@@ -82,7 +83,7 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "run.mcap"
     if path.exists() and not force:
-        raise ValueError(f"{path} already exists (use --force to overwrite it)")
+        raise CommsError(f"{path} already exists (use --force to overwrite it)")
     engine = "sitl-realtime" if opts.realtime else "sitl-lockstep"
     wall0 = time.perf_counter()
     writer = LogWriter(path)
