@@ -824,3 +824,20 @@ def test_delay_line_shifts_by_exactly_n(n, seq):
 def test_delay_line_rejects_nonpositive(n):
     with pytest.raises(ValueError, match="at least one step"):
         DelayLine(n)
+
+
+def test_care_solver_is_at_least_as_accurate_as_scipys():
+    from tandem.vehicles.design import solve_care
+
+    Q, R = np.eye(4), 1000.0 * np.eye(2)
+    ours = solve_care(JOINT_A, JOINT_B, Q, R)
+    ref = scipy.linalg.solve_continuous_are(JOINT_A, JOINT_B, Q, R)
+
+    def residual(P):
+        return np.max(np.abs(JOINT_A.T @ P + P @ JOINT_A
+                             - P @ JOINT_B @ np.linalg.solve(R, JOINT_B.T @ P) + Q))  # fmt: skip
+
+    assert residual(ours) <= residual(ref)
+    np.testing.assert_allclose(ours, ref, rtol=1e-11)
+    with pytest.raises(ValueError):
+        solve_care(JOINT_A, JOINT_B, np.zeros((4, 4)), R)  # nothing to stabilize towards
