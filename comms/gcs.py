@@ -20,6 +20,15 @@ Wire: MAVLink 2 framing from ``pymavlink.dialects.v20.common`` on a plain
 non-blocking UDP socket (no mavutil), standard ``common.xml`` messages only,
 component id MAV_COMP_ID_AUTOPILOT1. Every datagram is parsed on its own
 (a truncated frame never joins the next datagram).
+
+Strangers: anyone may be a ground station, but what cannot be one is counted and
+dropped, never raising: datagrams that do not start with a MAVLink start marker (as
+every MAVLink UDP sender writes them) or are longer than any GCS datagram
+(`MAX_DATAGRAM_BYTES`), bad or truncated frames (``rx_bad``); messages for another
+system or component, or claiming our own system id (``rx_foreign``, within
+``rx_ignored``). A flood cannot slow the sim loop: `poll` reads at most
+`MAX_DATAGRAMS_PER_POLL` datagrams and parses at most about `MAX_BYTES_PER_POLL` bytes;
+the rest waits in the socket for the next poll (or is dropped by the kernel).
 """
 
 from __future__ import annotations
@@ -59,7 +68,12 @@ DEFAULT_HOME: tuple[float, float, float] = (43.4723, -80.5449, 330.0)  # deg, de
 
 COMPONENT_ID = mavlink2.MAV_COMP_ID_AUTOPILOT1
 PARAM_ID_MAX_CHARS = 16  # PARAM_VALUE.param_id is char[16]
-MAX_DATAGRAMS_PER_POLL = 1000  # a flood cannot starve the sim loop; the rest waits for next poll
+# A flood cannot starve the sim loop: bounded work per poll (~0.5 ms at worst), the rest
+# waits for the next poll. pymavlink's parser costs ~0.1 µs a byte of junk, ~10 µs a frame.
+MAX_DATAGRAMS_PER_POLL = 32
+MAX_BYTES_PER_POLL = 4096  # parsed per poll (the datagram that crosses it is still parsed)
+MAX_DATAGRAM_BYTES = 2048  # larger ones are dropped unparsed (a MAVLink 2 frame is <= 280)
+_STX_BYTES = (0xFD, 0xFE)  # MAVLink 2, MAVLink 1
 _SCHEDULE_EPS_S = 1e-9  # s, so that t = k·period computed in floats is on time, not one step late
 _UDP_MAX_BYTES = 65535
 
@@ -224,8 +238,9 @@ class GcsEndpoint:
         self.heartbeat_period_s = float(heartbeat_period_s)
         self.telemetry_period_s = float(telemetry_period_s)
         self.counters: Counter[str] = Counter(
-            rx_datagrams=0, rx_messages=0, rx_bad=0, rx_ignored=0, tx_messages=0, tx_errors=0
-        )
+            rx_datagrams=0, rx_messages=0, rx_bad=0, rx_ignored=0, rx_foreign=0, tx_messages=0,
+            tx_errors=0,
+        )  # fmt: skip
         self.gcs_address: tuple[str, int] | None = None  # last GCS that sent a valid message
         self._closed = False
 
@@ -291,10 +306,16 @@ class GcsEndpoint:
         self._send_due(t_s, tel)
 
     def poll(self) -> None:
-        """Read and answer every pending datagram (non-blocking, never raises on bad input)."""
+        """Read and answer pending datagrams (non-blocking, never raises on bad input).
+
+        Bounded work: at most `MAX_DATAGRAMS_PER_POLL` datagrams and about
+        `MAX_BYTES_PER_POLL` parsed bytes; what is left is read by the next poll.
+        """
         if self._closed:
             raise CommsError(f"GCS endpoint sysid {self.sysid} is closed")
         recvfrom = self._sock.recvfrom
+        counters = self.counters
+        budget = MAX_BYTES_PER_POLL
         for _ in range(MAX_DATAGRAMS_PER_POLL):
             try:
                 data, addr = recvfrom(_UDP_MAX_BYTES)
@@ -302,9 +323,15 @@ class GcsEndpoint:
                 return
             except (ConnectionRefusedError, ConnectionResetError):
                 continue  # ICMP port unreachable from an earlier send (Windows, or connected)
-            self.counters["rx_datagrams"] += 1
+            counters["rx_datagrams"] += 1
+            if not data or data[0] not in _STX_BYTES or len(data) > MAX_DATAGRAM_BYTES:
+                counters["rx_bad"] += 1  # not a MAVLink datagram: not worth parsing
+                continue
             for msg in self._parse_datagram(data):
                 self._handle(msg, addr)
+            budget -= len(data)
+            if budget <= 0:
+                return
 
     def close(self) -> None:
         """Close the socket (idempotent)."""
@@ -476,8 +503,13 @@ class GcsEndpoint:
         name = msg.get_type()
         target_system = getattr(msg, "target_system", 0)
         target_component = getattr(msg, "target_component", 0)
-        if target_system not in (0, self.sysid) or target_component not in (0, COMPONENT_ID):
+        if (
+            target_system not in (0, self.sysid)
+            or target_component not in (0, COMPONENT_ID)
+            or msg.get_srcSystem() == self.sysid  # not a ground station: us, or a spoof of us
+        ):
             self.counters["rx_ignored"] += 1
+            self.counters["rx_foreign"] += 1
             return
         self.counters["rx_messages"] += 1
         self.counters["rx." + name] += 1

@@ -11,10 +11,24 @@ The PX4 SITL pattern over UDP on loopback, with standard `common.xml` messages:
   time, µs; controls[0:4] the plant inputs), the message PX4 uses to drive its
   simulator's actuators; the sim steps only once that answer is in (lockstep).
 
-Datagrams that do not parse, answers for another step, and messages from another
-system are counted and dropped. Frames are built and checked by `tandem.comms.mavframe`
-(standard MAVLink 2 bytes, several times faster than pymavlink's generic parser).
-Frames are converted elsewhere (`tandem.comms.frames`); this module moves NED numbers.
+Each end accepts only its peer (DESIGN, Lifetime): the sim learns the controller's
+address from its HEARTBEAT, the controller takes the sim's first state from the sim's
+address; system and component ids are fixed by the protocol (the vehicle's sysid;
+component 1 for the sim, 191 for the controller). Everything else (datagrams from
+another address, frames of another system or component, frames that do not parse,
+answers for an older step, repeated states) is counted in `Counters` and dropped;
+nothing a stranger sends raises.
+
+Loss: steps are numbered by their sim time, so re-sending is idempotent. A sim whose
+answer has not come within `resend_s` (30 ms wall) re-sends the state of the step it
+waits for; a controller that receives again the state of the step it already answered
+re-sends its last answer (the control step is not run again). `peer_timeout_s` still
+ends a run whose peer is really gone: it counts from the start of the wait, and traffic
+from strangers does not extend it.
+
+Frames are built and checked by `tandem.comms.mavframe` (standard MAVLink 2 bytes,
+several times faster than pymavlink's generic parser). Frames are converted elsewhere
+(`tandem.comms.frames`); this module moves NED numbers.
 """
 
 from __future__ import annotations
@@ -37,10 +51,16 @@ from tandem.comms.mavframe import (
     Framer,
 )
 
-__all__ = ["CommsError", "ControllerLink", "SimLink", "StateMsg", "mavlink"]
+__all__ = ["CommsError", "ControllerLink", "Counters", "SimLink", "StateMsg", "mavlink"]
 
 _HELLO_PERIOD_S = 0.05
+RESEND_S = 0.03  # wall seconds without an answer before the sim re-sends its state
+LINGER_S = 0.1  # a closing controller still answers repeats of its last step this long
 _ONBOARD = mavlink.MAV_TYPE_ONBOARD_CONTROLLER
+SIM_COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1: the sim speaks as the vehicle's autopilot
+CTRL_COMPID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+_RX_BYTES = 2048  # a state datagram is 3 frames, < 150 bytes; longer ones are cut (bad)
+_NOT_READY = (TimeoutError, BlockingIOError, InterruptedError, ConnectionError)
 
 
 def bind_udp(addr: tuple[str, int]) -> socket.socket:
@@ -56,13 +76,23 @@ def bind_udp(addr: tuple[str, int]) -> socket.socket:
 
 @dataclass
 class Counters:
-    """Traffic counters of one link end."""
+    """Traffic counters of one link end (frames unless said otherwise).
 
-    tx: int = 0
-    rx: int = 0
-    rx_bad: int = 0
-    rx_stale: int = 0
-    rx_foreign: int = 0
+    The /mavlink log rows carry tx, rx, rx_bad, rx_stale and rx_foreign; `as_dict`
+    (the process summaries) has every reason.
+    """
+
+    tx: int = 0  # frames sent, re-sends included
+    rx: int = 0  # frames accepted (3 per state, 1 per answer)
+    rx_bad: int = 0  # frames or datagrams that do not parse, incomplete states
+    rx_stale: int = 0  # from the peer, for a step older than the one awaited
+    rx_foreign: int = 0  # rx_foreign_addr + rx_foreign_id
+    rx_foreign_addr: int = 0  # datagrams from another address than the peer's
+    rx_foreign_id: int = 0  # frames of another system/component (or before the handshake)
+    rx_dup: int = 0  # controller: states of the step already answered (answered again)
+    rx_future: int = 0  # sim: answers for a step it has not sent yet
+    rx_other: int = 0  # the peer's frames of a message this direction does not carry
+    tx_resend: int = 0  # datagrams sent again (sim: states; controller: answers)
     by_type: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
@@ -72,6 +102,12 @@ class Counters:
             "rx_bad": self.rx_bad,
             "rx_stale": self.rx_stale,
             "rx_foreign": self.rx_foreign,
+            "rx_foreign_addr": self.rx_foreign_addr,
+            "rx_foreign_id": self.rx_foreign_id,
+            "rx_dup": self.rx_dup,
+            "rx_future": self.rx_future,
+            "rx_other": self.rx_other,
+            "tx_resend": self.tx_resend,
         }
 
 
@@ -95,16 +131,38 @@ class StateMsg:
     landed_state: int
 
 
+def _decode(framer: Framer, c: Counters, data: bytes) -> list:
+    """framer.decode(data), never raising; malformed frames counted in c.rx_bad."""
+    stats = framer.stats
+    bad = stats.bad + stats.unknown
+    try:
+        out = framer.decode(data)
+    except Exception:  # pragma: no cover - the decoder checks lengths; belt and braces
+        c.rx_bad += 1
+        return []
+    c.rx_bad += stats.bad + stats.unknown - bad
+    return out
+
+
 class SimLink:
     """The sim's end: waits for its controller, sends states, waits for answers."""
 
-    def __init__(self, sysid: int, bind: tuple[str, int], peer_timeout_s: float = 10.0) -> None:
+    def __init__(
+        self, sysid: int, bind: tuple[str, int], peer_timeout_s: float = 10.0,
+        resend_s: float = RESEND_S,
+    ) -> None:  # fmt: skip
         self.sysid = sysid
         self.sock = bind_udp(bind)
         self.peer_timeout_s = peer_timeout_s
-        self.framer = Framer(sysid, 1)
-        self.peer: tuple[str, int] | None = None
+        self.resend_s = resend_s
+        self.sock.settimeout(resend_s)
+        self.framer = Framer(sysid, SIM_COMPID)
+        self.peer: tuple[str, int] | None = None  # the controller's address (its HEARTBEAT)
         self.counters = Counters()
+        self._last = b""  # the last state datagram, re-sent until it is answered
+        # Until the first answer, every address that sent a valid HEARTBEAT is a candidate
+        # (a stranger's hello must not capture the link); the first to answer is the peer.
+        self._candidates: list[tuple[str, int]] = []
 
     @property
     def address(self) -> tuple[str, int]:
@@ -112,27 +170,36 @@ class SimLink:
         return self.sock.getsockname()
 
     def wait_for_controller(self, timeout_s: float) -> None:
-        """Block until the controller's HEARTBEAT arrives (wall-clock timeout)."""
+        """Block until our controller's HEARTBEAT arrives (wall-clock timeout); learn its address.
+
+        Only a HEARTBEAT of our system id, component 191, type ONBOARD_CONTROLLER counts;
+        anything else before it is counted and dropped.
+        """
+        c = self.counters
         deadline = time.monotonic() + timeout_s
-        while self.peer is None:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                host, port = self.address
-                raise CommsError(f"no onboard controller on UDP {host}:{port} in {timeout_s} s")
-            self.sock.settimeout(left)
-            try:
-                data, addr = self.sock.recvfrom(2048)
-            except TimeoutError:
-                continue
-            for msgid, sysid, _, v in self._parse(data):
-                # only our own onboard controller: HEARTBEAT of type ONBOARD_CONTROLLER
-                if msgid == MSG_HEARTBEAT and sysid == self.sysid and v[1] == _ONBOARD:
-                    self.peer = addr
-                elif msgid == MSG_HEARTBEAT:
-                    self.counters.rx_foreign += 1
+        try:
+            while self.peer is None:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    host, port = self.address
+                    raise CommsError(f"no onboard controller on UDP {host}:{port} in {timeout_s} s")
+                self.sock.settimeout(min(left, self.resend_s))
+                try:
+                    data, addr = self.sock.recvfrom(_RX_BYTES)
+                except _NOT_READY:
+                    continue
+                for msgid, sysid, compid, v in _decode(self.framer, c, data):
+                    if self._is_hello(msgid, sysid, compid, v):
+                        self.peer = addr
+                        self._candidates = [addr]
+                        break
+                    c.rx_foreign_id += 1
+                    c.rx_foreign += 1
+        finally:
+            self.sock.settimeout(self.resend_s)
 
     def send_state(self, st: StateMsg) -> None:
-        """Send one step's state datagram to the controller."""
+        """Send one step's state datagram to the controller (kept for re-sends)."""
         enc = self.framer.encode
         t = st.time_ms
         buf = (
@@ -141,38 +208,108 @@ class SimLink:
             + enc(MSG_LOCAL_POSITION_NED, t, st.north, st.east, st.down, st.vn, st.ve, st.vd)
             + enc(MSG_EXTENDED_SYS_STATE, 0, st.landed_state)
         )  # fmt: skip
-        self.sock.sendto(buf, self.peer)
+        self._last = buf
+        if self._candidates:
+            self._send_candidates()
+        else:
+            self.sock.sendto(buf, self.peer)
         self.counters.tx += 3
 
+    def _is_hello(self, msgid: int, sysid: int, compid: int, v: tuple) -> bool:
+        return (msgid == MSG_HEARTBEAT and sysid == self.sysid and compid == CTRL_COMPID
+                and v[1] == _ONBOARD)  # fmt: skip
+
+    def _send_candidates(self) -> None:
+        for addr in self._candidates:
+            self.sock.sendto(self._last, addr)
+
+    def _unconfirmed(self, data: bytes, addr: tuple[str, int], time_usec: int):
+        """Before the first answer: a datagram from another address than the first hello's.
+
+        A valid HEARTBEAT makes its sender a candidate (up to 64, sent the state too); a
+        candidate's answer for the awaited step makes it the peer (its controls returned).
+        """
+        c, cands = self.counters, self._candidates
+        known = addr in cands
+        hello = False
+        for msgid, sid, compid, v in _decode(self.framer, c, data):
+            if self._is_hello(msgid, sid, compid, v):
+                hello = True
+                if addr not in cands and len(cands) < 64:
+                    cands.append(addr)
+                    self.sock.sendto(self._last, addr)
+            elif (
+                known
+                and msgid == MSG_HIL_ACTUATOR_CONTROLS
+                and sid == self.sysid
+                and (compid == CTRL_COMPID and v[0] == time_usec)
+            ):
+                self.peer = addr
+                self._candidates = []
+                c.rx += 1
+                return v[2:18]
+            elif known:
+                c.rx_foreign_id += 1
+                c.rx_foreign += 1
+        if not known and not hello:
+            c.rx_foreign_addr += 1
+            c.rx_foreign += 1
+        return None
+
     def recv_controls(self, time_usec: int) -> tuple[float, ...]:
-        """Block until HIL_ACTUATOR_CONTROLS for time_usec arrives; return its 16 controls."""
-        sock = self.sock
-        sock.settimeout(self.peer_timeout_s)
+        """Block until the controller's HIL_ACTUATOR_CONTROLS for time_usec; its 16 controls.
+
+        Re-sends the last state every `resend_s` of wall time without the answer; a
+        CommsError after `peer_timeout_s` without it.
+        """
+        recvfrom, peer, c, framer = self.sock.recvfrom, self.peer, self.counters, self.framer
+        sysid = self.sysid
+        now = time.monotonic()
+        resend_at = now + self.resend_s
+        deadline = now + self.peer_timeout_s
         while True:
             try:
-                data, _ = sock.recvfrom(2048)
-            except TimeoutError:
-                raise CommsError(
-                    f"onboard controller silent for {self.peer_timeout_s} s "
-                    f"(waiting for step {time_usec} us)"
-                ) from None
-            for msgid, sysid, _, v in self._parse(data):
-                if msgid != MSG_HIL_ACTUATOR_CONTROLS:
-                    continue
-                if sysid != self.sysid:
-                    self.counters.rx_foreign += 1
-                elif v[0] == time_usec:
-                    self.counters.rx += 1
-                    return v[2:18]
+                data, addr = recvfrom(_RX_BYTES)
+            except _NOT_READY:
+                pass
+            else:
+                if addr == peer:
+                    for msgid, sid, compid, v in _decode(framer, c, data):
+                        if sid != sysid or compid != CTRL_COMPID:
+                            c.rx_foreign_id += 1
+                            c.rx_foreign += 1
+                        elif msgid != MSG_HIL_ACTUATOR_CONTROLS:
+                            c.rx_other += 1
+                        elif v[0] == time_usec:
+                            c.rx += 1
+                            if self._candidates:
+                                self._candidates = []  # confirmed
+                            return v[2:18]
+                        elif v[0] < time_usec:
+                            c.rx_stale += 1
+                        else:
+                            c.rx_future += 1
+                elif self._candidates:
+                    u = self._unconfirmed(data, addr, time_usec)
+                    if u is not None:
+                        return u
                 else:
-                    self.counters.rx_stale += 1
-
-    def _parse(self, data: bytes) -> list:
-        stats = self.framer.stats
-        bad = stats.bad + stats.unknown
-        out = self.framer.decode(data)
-        self.counters.rx_bad += stats.bad + stats.unknown - bad
-        return out
+                    c.rx_foreign_addr += 1
+                    c.rx_foreign += 1
+            now = time.monotonic()
+            if now >= resend_at:
+                if now >= deadline:
+                    raise CommsError(
+                        f"onboard controller silent for {self.peer_timeout_s} s "
+                        f"(waiting for step {time_usec} us)"
+                    )
+                if self._candidates:
+                    self._send_candidates()
+                else:
+                    self.sock.sendto(self._last, peer)
+                c.tx += 3
+                c.tx_resend += 1
+                resend_at = now + self.resend_s
 
     def close(self) -> None:
         """Close the socket."""
@@ -189,9 +326,19 @@ class ControllerLink:
         self.sysid = sysid  # the vehicle's system id (ours is sysid, component 191)
         self.sim = sim
         self.sock = bind_udp(bind)
+        self.sock.settimeout(_HELLO_PERIOD_S)
         self.peer_timeout_s = peer_timeout_s
-        self.framer = Framer(sysid, 191)  # MAV_COMP_ID_ONBOARD_COMPUTER
+        self.framer = Framer(sysid, CTRL_COMPID)
         self.counters = Counters()
+        self.peer: tuple[str, int] | None = None  # the sim's address (its first state)
+        self._returned_ms = -1  # the step of the last state returned (not yet answered)
+        self._answered_ms = -1  # the step of the last answer sent, and that answer
+        self._answer = b""
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """The bound (host, port)."""
+        return self.sock.getsockname()
 
     def _hello(self) -> None:
         self.sock.sendto(
@@ -201,54 +348,122 @@ class ControllerLink:
         )  # fmt: skip
         self.counters.tx += 1
 
+    def _is_sim(self, addr: tuple[str, int]) -> bool:
+        """Before the handshake: may addr be our sim (the address we send to)?"""
+        host, port = self.sim
+        return addr == self.sim or (host == "0.0.0.0" and addr[1] == port)
+
     def recv_state(self, first: bool = False) -> StateMsg:
-        """Block until the next complete state datagram; the first call says hello."""
-        sock = self.sock
-        deadline = time.monotonic() + self.peer_timeout_s
-        if first:
+        """Block until the state of a step after the one last answered; the first call says hello.
+
+        The HEARTBEAT is repeated every 50 ms until the sim's first state arrives. A
+        repeated state of the step already answered gets that answer again; older states
+        are stale. CommsError after `peer_timeout_s` without a new state.
+        """
+        recvfrom, c, framer, sysid = self.sock.recvfrom, self.counters, self.framer, self.sysid
+        now = time.monotonic()
+        deadline = now + self.peer_timeout_s
+        hello_at = now
+        if first or self.peer is None:
             self._hello()
-        sock.settimeout(_HELLO_PERIOD_S if first else self.peer_timeout_s)
-        stats = self.framer.stats
+            hello_at = now + _HELLO_PERIOD_S
         while True:
             try:
-                data, _ = sock.recvfrom(2048)
-            except TimeoutError:
-                if time.monotonic() > deadline:
-                    raise CommsError(
-                        f"vehicle sim on UDP {self.sim[0]}:{self.sim[1]} silent for "
-                        f"{self.peer_timeout_s} s"
-                    ) from None
-                if first:
-                    self._hello()
-                continue
-            att = pos = ext = None
-            bad = stats.bad + stats.unknown
-            for msgid, sysid, _, v in self.framer.decode(data):
-                if sysid != self.sysid:
-                    self.counters.rx_foreign += 1
-                elif msgid == MSG_ATTITUDE:
-                    att = v
-                elif msgid == MSG_LOCAL_POSITION_NED:
-                    pos = v
-                elif msgid == MSG_EXTENDED_SYS_STATE:
-                    ext = v
-            self.counters.rx_bad += stats.bad + stats.unknown - bad
-            if att is None or pos is None or att[0] != pos[0]:
-                self.counters.rx_bad += 1
-                continue
-            self.counters.rx += 3
-            return StateMsg(att[0], att[1], att[2], att[3], att[4], att[5], att[6],
-                            pos[1], pos[2], pos[3], pos[4], pos[5], pos[6],
-                            ext[1] if ext is not None else 0)  # fmt: skip
+                data, addr = recvfrom(_RX_BYTES)
+            except _NOT_READY:
+                pass
+            else:
+                peer = self.peer
+                if addr == peer or (peer is None and self._is_sim(addr)):
+                    att = pos = ext = None
+                    for msgid, sid, compid, v in _decode(framer, c, data):
+                        if sid != sysid or compid != SIM_COMPID:
+                            c.rx_foreign_id += 1
+                            c.rx_foreign += 1
+                        elif msgid == MSG_ATTITUDE:
+                            att = v
+                        elif msgid == MSG_LOCAL_POSITION_NED:
+                            pos = v
+                        elif msgid == MSG_EXTENDED_SYS_STATE:
+                            ext = v
+                        else:
+                            c.rx_other += 1
+                    if att is not None and pos is not None and att[0] == pos[0]:
+                        t = att[0]
+                        if t > self._answered_ms:
+                            if peer is None:
+                                self.peer = addr
+                            c.rx += 3
+                            self._returned_ms = t
+                            return StateMsg(t, att[1], att[2], att[3], att[4], att[5], att[6],
+                                            pos[1], pos[2], pos[3], pos[4], pos[5], pos[6],
+                                            ext[1] if ext is not None else 0)  # fmt: skip
+                        if t == self._answered_ms:
+                            c.rx_dup += 3
+                            self.sock.sendto(self._answer, addr)
+                            c.tx += 1
+                            c.tx_resend += 1
+                        else:
+                            c.rx_stale += 3
+                    elif att is not None or pos is not None:
+                        c.rx_bad += 1  # half a state, or two steps' halves
+                else:
+                    c.rx_foreign_addr += 1
+                    c.rx_foreign += 1
+            now = time.monotonic()
+            if now >= deadline:
+                raise CommsError(
+                    f"vehicle sim on UDP {self.sim[0]}:{self.sim[1]} silent for "
+                    f"{self.peer_timeout_s} s"
+                )
+            if self.peer is None and now >= hello_at:
+                self._hello()
+                hello_at = now + _HELLO_PERIOD_S
 
     def send_controls(self, time_usec: int, controls: tuple[float, ...]) -> None:
-        """Answer a state with HIL_ACTUATOR_CONTROLS for the same sim time."""
+        """Answer the state last returned with HIL_ACTUATOR_CONTROLS for the same sim time.
+
+        The answer is kept: a repeated state of this step gets it again.
+        """
         padded = list(controls) + [0.0] * (16 - len(controls))
-        self.sock.sendto(
-            self.framer.encode(MSG_HIL_ACTUATOR_CONTROLS, time_usec, 0, *padded, 0), self.sim
-        )
+        buf = self.framer.encode(MSG_HIL_ACTUATOR_CONTROLS, time_usec, 0, *padded, 0)
+        self._answer = buf
+        self._answered_ms = self._returned_ms if self._returned_ms >= 0 else time_usec // 1000
+        self.sock.sendto(buf, self.peer or self.sim)
         self.counters.tx += 1
 
-    def close(self) -> None:
-        """Close the socket."""
-        self.sock.close()
+    def close(self, linger_s: float = LINGER_S) -> None:
+        """Answer repeats of the last step for linger_s (its answer may be lost), then close.
+
+        Idempotent. Without it a lost last answer would leave the sim waiting for
+        `peer_timeout_s` at the very end of a run.
+        """
+        sock = self.sock
+        if sock.fileno() < 0:
+            return
+        if self.peer is not None and self._answer and linger_s > 0:
+            end = time.monotonic() + linger_s
+            c, last = self.counters, self._answered_ms
+            while (left := end - time.monotonic()) > 0:
+                sock.settimeout(left)
+                try:
+                    data, addr = sock.recvfrom(_RX_BYTES)
+                except _NOT_READY:
+                    continue
+                except OSError:
+                    break
+                if addr != self.peer:
+                    c.rx_foreign_addr += 1
+                    c.rx_foreign += 1
+                    continue
+                for msgid, sid, compid, v in _decode(self.framer, c, data):
+                    if (
+                        msgid == MSG_ATTITUDE
+                        and (sid, compid) == (self.sysid, SIM_COMPID)
+                        and (v[0] == last)
+                    ):
+                        c.rx_dup += 3
+                        sock.sendto(self._answer, addr)
+                        c.tx += 1
+                        c.tx_resend += 1
+        sock.close()
