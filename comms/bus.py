@@ -16,11 +16,14 @@ whole wire protocol is docs/wire-protocol.md.
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
+import math
+import os
 import queue
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
@@ -43,14 +46,36 @@ log = logging.getLogger(__name__)
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
+CONNECT_TIMEOUT_S = 30.0  # how long a client waits for the router by default
+CONNECT_TIMEOUT_ENV = "TANDEM_ZENOH_CONNECT_TIMEOUT_S"  # overrides that default
+CONNECT_ATTEMPT_S = 0.25  # one zenoh.open attempt: signals wait at most this long
+
+
+def _default_connect_timeout() -> float:
+    raw = os.environ.get(CONNECT_TIMEOUT_ENV, "")
+    try:
+        value = float(raw)
+    except ValueError:
+        return CONNECT_TIMEOUT_S
+    return value if math.isfinite(value) and value > 0 else CONNECT_TIMEOUT_S
+
+
 @dataclass(frozen=True)
 class BusConfig:
-    """How a process joins the Zenoh network."""
+    """How a process joins the Zenoh network.
+
+    A client waits at most `connect_timeout_s` (wall) for the router (default 30 s, or
+    $TANDEM_ZENOH_CONNECT_TIMEOUT_S), in attempts of 0.25 s: `zenoh.open` holds off
+    Python's signal handlers while it runs, so a process waiting for a router that never
+    comes still ends on SIGTERM within an attempt (never `connect/timeout_ms = -1`).
+    """
 
     endpoint: str = DEFAULT_ENDPOINT  # the router's endpoint
     router: bool = False  # True: this process hosts the endpoint (listens)
+    connect_timeout_s: float = field(default_factory=_default_connect_timeout)
 
-    def zenoh_config(self) -> zenoh.Config:
+    def zenoh_config(self, attempt_s: float = CONNECT_ATTEMPT_S) -> zenoh.Config:
+        """The session's configuration; a client's connection attempt lasts attempt_s."""
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("scouting/gossip/enabled", "false")
@@ -60,21 +85,38 @@ class BusConfig:
         else:
             conf.insert_json5("mode", '"client"')
             conf.insert_json5("connect/endpoints", json.dumps([self.endpoint]))
-            conf.insert_json5("connect/timeout_ms", "-1")  # keep trying while the router starts
-            # ... every 20 ms at first (Zenoh's default waits 1 s before its first retry, and
-            # every process of a run starts at once with the router)
+            # bounded: open_session retries attempt after attempt until its deadline
+            conf.insert_json5("connect/timeout_ms", str(max(1, round(attempt_s * 1000))))
+            # ... every 20 ms at first within an attempt (Zenoh's default waits 1 s before
+            # its first retry, and every process of a run starts at once with the router)
             conf.insert_json5("connect/retry", '{"period_init_ms": 20, "period_max_ms": 500, '
                                                '"period_increase_factor": 1.5}')  # fmt: skip
         return conf
 
 
 def open_session(cfg: BusConfig) -> zenoh.Session:
-    """Open a Zenoh session; a failure (endpoint in use, bad endpoint) is a CommsError."""
-    try:
-        return zenoh.open(cfg.zenoh_config())
-    except zenoh.ZError as exc:
-        role = "listen on" if cfg.router else "connect to"
-        raise CommsError(f"cannot {role} Zenoh endpoint {cfg.endpoint}: {exc}") from None
+    """Open a Zenoh session; a failure (endpoint in use, bad endpoint) is a CommsError.
+
+    A client keeps trying, CONNECT_ATTEMPT_S at a time, for cfg.connect_timeout_s, then
+    fails with "cannot reach the Zenoh router at ENDPOINT within S s". Between attempts
+    Python runs its signal handlers, so SIGINT/SIGTERM (`tandem.sitl.procs.common.Stop`
+    raises KeyboardInterrupt) end the wait within an attempt.
+    """
+    role = "listen on" if cfg.router else "connect to"
+    deadline = time.monotonic() + cfg.connect_timeout_s
+    for attempt in itertools.count():
+        left = deadline - time.monotonic()
+        try:
+            return zenoh.open(cfg.zenoh_config(min(CONNECT_ATTEMPT_S, max(0.001, left))))
+        except zenoh.ZError as exc:
+            if cfg.router or "Timeout" not in str(exc):  # not worth retrying
+                raise CommsError(f"cannot {role} Zenoh endpoint {cfg.endpoint}: {exc}") from None
+        if attempt == 0:
+            log.debug("no Zenoh router at %s yet; trying for %g s", cfg.endpoint,
+                      cfg.connect_timeout_s)  # fmt: skip
+        if time.monotonic() >= deadline:
+            raise CommsError(f"cannot reach the Zenoh router at {cfg.endpoint} within "
+                             f"{cfg.connect_timeout_s:g} s") from None  # fmt: skip
 
 
 class RowPublisher:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import sys
@@ -178,7 +179,7 @@ def run_main(args: argparse.Namespace) -> int:
 
 def _run_sitl(args: argparse.Namespace, sc) -> int:
     """The multi-process SITL on loopback (lockstep, or --realtime)."""
-    from tandem.sitl.deploy.launcher import LaunchError, launch
+    from tandem.sitl.deploy.launcher import LaunchError, LaunchStopped, launch
     from tandem.sitl.procs.options import SitlOptions
 
     out = _out_dir(args, sc.name)
@@ -208,6 +209,12 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
         status.done()
         print(f"tandem run: {exc}", file=sys.stderr)
         return 1
+    except LaunchStopped as exc:  # SIGINT, SIGTERM, SIGHUP: every process stopped and reaped
+        with contextlib.suppress(OSError):  # after SIGHUP the terminal may be gone
+            status.done()
+            print(f"tandem run: stopped by {exc}; what was recorded is in {out / 'run.mcap'}",
+                  file=sys.stderr)  # fmt: skip
+        return 128 + exc.signum
     status.done()
     summary_path = out / "summary.json"
     if not summary_path.exists():

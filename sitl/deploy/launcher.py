@@ -3,9 +3,22 @@
 Each process runs in its own process group with its stdout read by a thread
 (READY and PROGRESS lines) and its stderr kept in DIR/logs/NAME.log. All are
 started at once; each waits for what it depends on by itself. A progress callback
-gets the quad-sim's sim time. At the end, or on Ctrl-C, every process is
-stopped (SIGINT, then SIGKILL after a grace period) and reaped; a process that
-died is named with its exit status and the last lines of its log.
+gets the quad-sim's sim time. A process that dies is named with its exit status or
+the signal that killed it, and the last lines of its log (or that its log is empty).
+
+Lifetime: no process outlives its run.
+- At the end, on a failure, or on SIGINT, SIGTERM or SIGHUP to the launcher, every
+  process gets SIGINT (each flushes and closes what it writes, so run.mcap keeps its
+  footer), is waited for up to GRACE_S, then SIGKILLed, and reaped. A signal is
+  `LaunchStopped` (a KeyboardInterrupt) to the caller; a second signal during the stop
+  cuts the grace period short.
+- If the launcher dies without stopping them (SIGKILL, a crash), each process ends by
+  itself within 2 s (`tandem.sitl.procs.common.bind_to_launcher`): on Linux the kernel
+  sends it SIGTERM (PR_SET_PDEATHSIG, set by the process itself at its start from
+  $TANDEM_LAUNCHER_PID, rather than in a `preexec_fn`, which is unsafe with the
+  launcher's reader threads running), and everywhere it watches the read end of a
+  "lifeline" pipe ($TANDEM_LIFELINE_FD) whose write end only the launcher holds: the
+  launcher's death closes it, the process reads EOF and stops, with a 1.5 s deadline.
 """
 
 from __future__ import annotations
@@ -21,16 +34,44 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from tandem.sitl.deploy.process_table import ProcessSpec, process_table
+from tandem.sitl.procs.common import LAUNCHER_PID_ENV, LIFELINE_FD_ENV
 from tandem.sitl.procs.options import SitlOptions
 
-__all__ = ["LaunchError", "launch"]
+__all__ = ["LaunchError", "LaunchStopped", "launch"]
 
 READY_TIMEOUT_S = 60.0
 GRACE_S = 5.0
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
 class LaunchError(RuntimeError):
     """A SITL process failed; the message names it, its status and its last lines."""
+
+
+class LaunchStopped(KeyboardInterrupt):
+    """The launcher got SIGINT, SIGTERM or SIGHUP; every process was stopped and reaped."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal_name(signum))
+        self.signum = signum
+
+
+def signal_name(signum: int) -> str:
+    """SIGTERM for 15, and so on."""
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"
+
+
+def exit_status(code: int) -> str:
+    """How a process ended, from its Popen returncode: "exited with status 1",
+    "was killed by SIGKILL"."""
+    if code < 0:
+        return f"was killed by {signal_name(-code)}"
+    return f"exited with status {code}"
 
 
 @dataclass
@@ -50,20 +91,28 @@ class _Child:
                     self.sim_time_s = float(line.split()[1])
 
     def last_lines(self, n: int = 8) -> str:
+        """The end of the process's log, introduced; or that the log is empty."""
         try:
             lines = self.log_path.read_text(errors="replace").splitlines()
-        except OSError:
-            return ""
-        return "\n".join("    " + ln for ln in lines[-n:])
+        except OSError as exc:
+            return f"its log {self.log_path} cannot be read ({exc.strerror})"
+        while lines and not lines[-1].strip():
+            lines.pop()
+        if not lines:
+            return f"its log {self.log_path} is empty"
+        tail = "\n".join("    " + ln for ln in lines[-n:])
+        return f"last lines of {self.log_path}:\n{tail}"
 
 
-def _start(spec: ProcessSpec, log_dir: Path) -> _Child:
+def _start(spec: ProcessSpec, log_dir: Path, lifeline: int) -> _Child:
     log_path = log_dir / f"{spec.name}.log"
     err = open(log_path, "w")  # noqa: SIM115 (the child owns it; closed at reap)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env[LAUNCHER_PID_ENV] = str(os.getpid())
+    env[LIFELINE_FD_ENV] = str(lifeline)
     proc = subprocess.Popen(
         spec.command(), stdout=subprocess.PIPE, stderr=err, text=True, env=env,
-        start_new_session=True,
+        start_new_session=True, pass_fds=(lifeline,),
     )  # fmt: skip
     err.close()
     _pin(spec.name, proc.pid)
@@ -91,29 +140,60 @@ def _pin(name: str, pid: int) -> None:
 
 def _died(child: _Child) -> LaunchError:
     return LaunchError(
-        f"{child.spec.name} exited with status {child.proc.returncode}; last lines of "
-        f"{child.log_path}:\n{child.last_lines()}"
+        f"{child.spec.name} {exit_status(child.proc.returncode)}; {child.last_lines()}"
     )
 
 
-def _stop_all(children: list[_Child]) -> None:
+class _Signals:
+    """SIGINT, SIGTERM and SIGHUP while the run goes: the first raises LaunchStopped (the
+    `finally` then stops the run); one during the stop sets `hurry` (no grace left)."""
+
+    def __init__(self) -> None:
+        self.hurry = threading.Event()
+        self.stopping = False
+        self.saved: dict[int, object] = {}
+
+    def __enter__(self) -> _Signals:
+        if threading.current_thread() is threading.main_thread():
+            for sig in STOP_SIGNALS:
+                self.saved[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self.saved.items():
+            signal.signal(sig, handler)
+
+    def _handler(self, signum, frame) -> None:
+        if self.stopping:
+            self.hurry.set()
+            return
+        self.stopping = True
+        raise LaunchStopped(signum)
+
+
+def _stop_all(children: list[_Child], signals: _Signals) -> None:
+    """SIGINT to every process still running, SIGKILL to those left after GRACE_S (or at
+    once on a second signal), then reap them all."""
+    signals.stopping = True
     for c in children:
         if c.proc.poll() is None:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(c.proc.pid, signal.SIGINT)
     deadline = time.monotonic() + GRACE_S
+    while any(c.proc.poll() is None for c in children):
+        if signals.hurry.is_set() or time.monotonic() > deadline:
+            break
+        time.sleep(0.02)
     for c in children:
-        left = max(0.0, deadline - time.monotonic())
-        try:
-            c.proc.wait(timeout=left)
-        except subprocess.TimeoutExpired:
+        if c.proc.poll() is None:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(c.proc.pid, signal.SIGKILL)
-            c.proc.wait()
+        c.proc.wait()
 
 
 def launch(opts: SitlOptions, out_dir: Path, force: bool = False, progress=None) -> float:
-    """Run the SITL; return the wall time (s). Raises LaunchError if a process fails.
+    """Run the SITL; return the wall time (s). Raises LaunchError if a process fails,
+    LaunchStopped on SIGINT, SIGTERM or SIGHUP (after stopping every process).
 
     progress: called as progress(sim_time_s) while the run goes (e.g. a status line).
     """
@@ -123,40 +203,47 @@ def launch(opts: SitlOptions, out_dir: Path, force: bool = False, progress=None)
     table = process_table(opts, out_dir, embedded_router=True, force=force)
     children: dict[str, _Child] = {}
     t0 = time.perf_counter()
-    try:
-        # All at once: each process waits for what it needs itself (the Zenoh client
-        # retries until the router listens, the readiness queries, the controllers'
-        # re-sent HEARTBEAT), so imports overlap and start-up takes one process's time.
-        for spec in table:
-            children[spec.name] = _start(spec, log_dir)
-        for c in children.values():
-            _wait_ready(c, children)
-        marks = {"ready": time.perf_counter() - t0}
-        vehicle = [children[n] for n in ("quad-sim", "ugv-sim", "quad-ctrl", "ugv-ctrl")]
-        while True:
+    # The lifeline: each process holds the read end, only we hold the write end (os.pipe
+    # gives non-inheritable descriptors; pass_fds hands over the read end alone).
+    lifeline_r, lifeline_w = os.pipe()
+    with _Signals() as signals:
+        try:
+            # All at once: each process waits for what it needs itself (the Zenoh client
+            # retries until the router listens, the readiness queries, the controllers'
+            # re-sent HEARTBEAT), so imports overlap and start-up takes one process's time.
+            for spec in table:
+                children[spec.name] = _start(spec, log_dir, lifeline_r)
+            os.close(lifeline_r)
+            lifeline_r = -1
             for c in children.values():
-                code = c.proc.poll()
-                if code not in (None, 0):
-                    raise _died(c)
-            if "vehicles_done" not in marks and all(c.proc.poll() is not None for c in vehicle):
-                marks["vehicles_done"] = time.perf_counter() - t0
-            if all(c.proc.poll() is not None for c in [*vehicle, children["recorder"]]):
-                marks["recorder_done"] = time.perf_counter() - t0
-                break
-            if progress is not None:
-                progress(children["quad-sim"].sim_time_s)
-            time.sleep(0.05)
-        radio = children["radio"]
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            radio.proc.wait(timeout=GRACE_S)
-        marks["radio_done"] = time.perf_counter() - t0
-        if os.environ.get("TANDEM_LAUNCH_TIMES"):
-            print(f"launch times (s): {marks}", file=sys.stderr)
-        return time.perf_counter() - t0
-    except KeyboardInterrupt:
-        raise
-    finally:
-        _stop_all(list(children.values()))
+                _wait_ready(c, children)
+            marks = {"ready": time.perf_counter() - t0}
+            vehicle = [children[n] for n in ("quad-sim", "ugv-sim", "quad-ctrl", "ugv-ctrl")]
+            while True:
+                for c in children.values():
+                    code = c.proc.poll()
+                    if code not in (None, 0):
+                        raise _died(c)
+                if "vehicles_done" not in marks and all(c.proc.poll() is not None for c in vehicle):
+                    marks["vehicles_done"] = time.perf_counter() - t0
+                if all(c.proc.poll() is not None for c in [*vehicle, children["recorder"]]):
+                    marks["recorder_done"] = time.perf_counter() - t0
+                    break
+                if progress is not None:
+                    progress(children["quad-sim"].sim_time_s)
+                time.sleep(0.05)
+            radio = children["radio"]
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                radio.proc.wait(timeout=GRACE_S)
+            marks["radio_done"] = time.perf_counter() - t0
+            if os.environ.get("TANDEM_LAUNCH_TIMES"):
+                print(f"launch times (s): {marks}", file=sys.stderr)
+            return time.perf_counter() - t0
+        finally:
+            _stop_all(list(children.values()), signals)
+            for fd in (lifeline_r, lifeline_w):
+                if fd >= 0:
+                    os.close(fd)
 
 
 def _wait_ready(child: _Child, children: dict[str, _Child]) -> None:
@@ -166,5 +253,5 @@ def _wait_ready(child: _Child, children: dict[str, _Child]) -> None:
             if c.proc.poll() is not None and not (c.ready.is_set() and c.proc.returncode == 0):
                 raise _died(c)
         if time.monotonic() > deadline:
-            raise LaunchError(f"{child.spec.name} not ready after {READY_TIMEOUT_S:g} s; last "
-                              f"lines of {child.log_path}:\n{child.last_lines()}")  # fmt: skip
+            raise LaunchError(f"{child.spec.name} not ready after {READY_TIMEOUT_S:g} s; "
+                              f"{child.last_lines()}")  # fmt: skip

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
+import sys
+import threading
 import time
 
 import zenoh
@@ -17,6 +20,7 @@ __all__ = [
     "LogStreams",
     "Stop",
     "ask_yes",
+    "bind_to_launcher",
     "say_ready",
     "wait_for",
     "wait_recorder",
@@ -25,17 +29,101 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 
+# Set by the launcher (tandem.sitl.deploy.launcher) for each process it starts.
+LAUNCHER_PID_ENV = "TANDEM_LAUNCHER_PID"
+LIFELINE_FD_ENV = "TANDEM_LIFELINE_FD"  # read end of a pipe only the launcher writes to
+STOP_DEADLINE_S = 10.0  # after a stop signal, SIGALRM ends a process that still runs
+ORPHAN_DEADLINE_S = 1.5  # ... this soon when the launcher is gone
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+_bound: dict[str, int] = {}  # "launcher": the pid of the launcher this process belongs to
+
+
 class Stop:
-    """SIGINT/SIGTERM set a flag; loops check it and end cleanly."""
+    """SIGINT, SIGTERM and SIGHUP end the process cleanly, at any stage.
+
+    The first signal sets `requested`, arms a deadline and raises KeyboardInterrupt in
+    the main thread (so a wait in a queue, a socket or time.sleep ends at once, and the
+    process's `finally` closes its streams and session). Python runs the handler between
+    bytecodes only, so every blocking call is bounded (Zenoh connects in 0.25 s attempts,
+    `tandem.comms.bus.open_session`). Later signals are ignored: the cleanup is not cut
+    short. The deadline is a kernel timer (SIGALRM, whose default action ends the
+    process; nothing else here uses it): if the cleanup hangs (a Zenoh session can hang
+    at exit), the process still ends, STOP_DEADLINE_S after the signal, or
+    ORPHAN_DEADLINE_S after it when the launcher has died.
+
+    Started by `tandem run`, the process is bound to its launcher (`bind_to_launcher`).
+    """
 
     def __init__(self) -> None:
         self.requested = False
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        bind_to_launcher()
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             signal.signal(sig, self._handler)
+        if _orphaned():
+            self._handler(signal.SIGTERM, None)  # the launcher died before we got here
 
     def _handler(self, signum, frame) -> None:
+        if self.requested:
+            return
         self.requested = True
+        _arm_deadline(ORPHAN_DEADLINE_S if _orphaned() else STOP_DEADLINE_S)
         raise KeyboardInterrupt
+
+
+def _orphaned() -> bool:
+    """Whether the launcher that started this process is gone (we have another parent)."""
+    pid = _bound.get("launcher")
+    return pid is not None and os.getppid() != pid
+
+
+def _arm_deadline(seconds: float) -> None:
+    """SIGALRM (default action: end the process) in `seconds`, unless due sooner already."""
+    left = signal.getitimer(signal.ITIMER_REAL)[0]
+    if left == 0.0 or left > seconds:
+        signal.setitimer(signal.ITIMER_REAL, seconds)
+
+
+def bind_to_launcher() -> None:
+    """End this process when the `tandem run` that started it dies, even by SIGKILL.
+
+    Two mechanisms, from the environment the launcher sets (then removed, so that no
+    grandchild inherits them):
+    - Linux: prctl(PR_SET_PDEATHSIG, SIGTERM): the kernel sends SIGTERM when the
+      launcher (the thread that started us) ends;
+    - everywhere: a thread blocks reading the launcher's lifeline pipe, whose write end
+      only the launcher holds; at EOF (the launcher's death closed it) it arms the
+      ORPHAN_DEADLINE_S timer and sends this process SIGTERM.
+    A `Stop` handler that sees the launcher gone (our parent changed) gives the cleanup
+    ORPHAN_DEADLINE_S. Nothing happens without the launcher's environment (docker
+    compose, a process started by hand). Idempotent.
+    """
+    pid = os.environ.pop(LAUNCHER_PID_ENV, None)
+    fd = os.environ.pop(LIFELINE_FD_ENV, None)
+    if pid is None or not pid.isdigit():
+        return
+    _bound["launcher"] = int(pid)
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        except (OSError, AttributeError) as exc:
+            log.debug("PR_SET_PDEATHSIG unavailable: %s", exc)
+    if fd is not None and fd.isdigit():
+        threading.Thread(target=_watch_lifeline, args=(int(fd),), name="lifeline",
+                         daemon=True).start()  # fmt: skip
+
+
+def _watch_lifeline(fd: int) -> None:
+    try:
+        while os.read(fd, 64):
+            pass
+    except OSError:
+        pass
+    _arm_deadline(ORPHAN_DEADLINE_S)  # even if the SIGTERM is never handled
+    os.kill(os.getpid(), signal.SIGTERM)
 
 
 class LogStreams:
@@ -86,8 +174,6 @@ def wait_recorder(session: zenoh.Session, timeout_s: float) -> None:
 def say_ready(name: str) -> None:
     """Tell the launcher this process is ready: one line on stdout, and the file named by
     TANDEM_READY_FILE if set (docker compose health checks test for it)."""
-    import os
-
     print(f"READY {name}", flush=True)
     ready_file = os.environ.get("TANDEM_READY_FILE")
     if ready_file:
