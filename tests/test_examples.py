@@ -77,3 +77,24 @@ def test_bad_controller_references_exit_2_with_one_line(tmp_path):
             lines = proc.stderr.strip().splitlines()
             assert len(lines) == 1 and message in lines[0], (ref, proc.stderr)
             assert not (tmp_path / "x" / "run.mcap").exists()  # before anything ran
+
+
+@pytest.mark.slow
+def test_example_controller_from_its_scenario_in_the_sitl_and_from_the_flags_in_process(tmp_path):
+    q, u = free_udp_ports(2)
+    sitl = _tandem("run", str(SCENARIO), "--duration", "5", "--quiet", "--out",
+                   str(tmp_path / "sitl"), "--ports", f"{q},{u}",
+                   "--zenoh", f"tcp/127.0.0.1:{free_tcp_port()}")  # fmt: skip
+    assert sitl.returncode == 0, sitl.stderr[-3000:]
+    ref = _tandem("run", "seed-delay-1s", "--duration", "5", "--quiet", "--inprocess",
+                  "--quad-controller", FLAG, "--out", str(tmp_path / "ref"))  # fmt: skip
+    assert ref.returncode == 0, ref.stderr
+    for run in ("sitl", "ref"):
+        meta = read_log(tmp_path / run / "run.mcap").scenario["controller"]
+        assert meta["quad"].endswith("predictive_quad.py:PredictiveQuadController")
+    # the scenario is seed-delay-1s with the example controller: the same run
+    from tests.test_cross_engine import compare_engines
+
+    a = read_log(tmp_path / "sitl" / "run.mcap").rows
+    b = read_log(tmp_path / "ref" / "run.mcap").rows
+    compare_engines(a, b)
