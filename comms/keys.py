@@ -14,9 +14,18 @@ version 1 carried raw float64 rows. Keys:
     tandem/ctl/recorder_ready               query: "yes" once the recorder subscribed
     tandem/ctl/recorder_complete            query: "yes" once every announced row arrived
     tandem/ctl/done/<process>               a process's end, JSON with its row counts
+
+Per-run prefix: with a run id (`--run-id ID` of every SITL process; `tandem run` picks
+a short random hex id) every key starts `tandem/<ID>/` instead of `tandem/`, so runs
+sharing a Zenoh network never see each other. Without one (docker compose, the
+protocol document's default) the keys are as above. `set_run_id` is called once at a
+process's start, before any key is asked for; read the constants as `keys.NAME` (not
+`from ... import NAME`), they change with it.
 """
 
 from __future__ import annotations
+
+import re
 
 __all__ = [
     "DONE",
@@ -26,16 +35,23 @@ __all__ = [
     "PROTOCOL_VERSION",
     "RECORDER_COMPLETE",
     "RECORDER_READY",
+    "check_run_id",
     "done",
     "log",
     "radio_ready",
     "radio_rx",
     "radio_tx",
     "radio_used",
+    "run_id",
+    "set_run_id",
 ]
 
 PROTOCOL_VERSION = 2  # 2: MAVLink 2 radio payload (1: float64 rows)
 
+_RUN_ID_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
+_run_id: str | None = None
+_PREFIX = "tandem"
+# without a run id; set_run_id rewrites them
 DONE = "tandem/ctl/done"
 EPOCH = "tandem/ctl/epoch"
 RECORDER_READY = "tandem/ctl/recorder_ready"
@@ -45,14 +61,45 @@ LOG_INTERNAL_ALL = "tandem/log_internal/**"
 _RADIO_USED = "tandem/log_internal/radio_used"
 
 
+def check_run_id(run_id: str) -> str:
+    """run_id if it is 1–64 letters, digits, `_` or `-` (one key chunk); else ValueError."""
+    if not _RUN_ID_RE.fullmatch(run_id):
+        raise ValueError(f"a run id is 1-64 letters, digits, '_' or '-', got {run_id!r}")
+    return run_id
+
+
+def set_run_id(run_id: str | None) -> None:
+    """Prefix every key with `tandem/<run_id>/` (None: plain `tandem/`); ValueError for an
+    id that is not 1–64 letters, digits, `_` or `-`."""
+    if run_id is not None:
+        check_run_id(run_id)
+    p = "tandem" if run_id is None else f"tandem/{run_id}"
+    globals().update(
+        _run_id=run_id,
+        _PREFIX=p,
+        DONE=f"{p}/ctl/done",
+        EPOCH=f"{p}/ctl/epoch",
+        RECORDER_READY=f"{p}/ctl/recorder_ready",
+        RECORDER_COMPLETE=f"{p}/ctl/recorder_complete",
+        LOG_ALL=f"{p}/log/**",
+        LOG_INTERNAL_ALL=f"{p}/log_internal/**",
+        _RADIO_USED=f"{p}/log_internal/radio_used",
+    )
+
+
+def run_id() -> str | None:
+    """The run id the keys are prefixed with (None: none)."""
+    return _run_id
+
+
 def radio_tx(vehicle: str) -> str:
     """Where `vehicle` ("quad" or "ugv") publishes the samples it sends."""
-    return f"tandem/radio/tx/{vehicle}"
+    return f"{_PREFIX}/radio/tx/{vehicle}"
 
 
 def radio_rx(vehicle: str) -> str:
     """Where the radio delivers the peer's samples to `vehicle`."""
-    return f"tandem/radio/rx/{vehicle}"
+    return f"{_PREFIX}/radio/rx/{vehicle}"
 
 
 def radio_used(vehicle: str) -> str:
@@ -62,7 +109,7 @@ def radio_used(vehicle: str) -> str:
 
 def radio_ready(vehicle: str) -> str:
     """The radio's readiness query for `vehicle`'s controller ("*" for the queryable)."""
-    return f"tandem/ctl/radio_ready/{vehicle}"
+    return f"{_PREFIX}/ctl/radio_ready/{vehicle}"
 
 
 def done(process: str) -> str:
@@ -72,4 +119,4 @@ def done(process: str) -> str:
 
 def log(topic: str) -> str:
     """The key of a log topic: /quad/state → tandem/log/quad/state."""
-    return "tandem/log" + topic
+    return f"{_PREFIX}/log" + topic

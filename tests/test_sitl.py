@@ -135,9 +135,10 @@ def test_a_port_in_use_is_named(tmp_path):
         )  # fmt: skip
     finally:
         busy.close()
-    assert proc.returncode == 1
+    assert proc.returncode == 2  # checked up front, before anything starts
     assert "quad-sim" in proc.stderr and str(port) in proc.stderr
-    assert "Traceback" not in proc.stderr.splitlines()[0]
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert not (tmp_path / "logs").exists()
 
 
 @pytest.mark.timeout(300)

@@ -6,6 +6,8 @@ import argparse
 import contextlib
 import dataclasses
 import json
+import secrets
+import socket
 import sys
 import time
 from pathlib import Path
@@ -49,13 +51,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--zenoh",
         default=None,
         metavar="ENDPOINT",
-        help="SITL: the Zenoh endpoint the radio hosts (tcp/127.0.0.1:7447)",
+        help="SITL: the Zenoh endpoint the radio hosts (default: a free loopback TCP port)",
     )
     p.add_argument(
         "--ports",
         default=None,
         metavar="QUAD,UGV",
-        help="SITL: UDP ports of the sims' controller links (14580,14581)",
+        help="SITL: UDP ports of the sims' controller links (default: two free loopback ports)",
+    )
+    p.add_argument(
+        "--run-id",
+        default=None,
+        metavar="ID",
+        help="SITL: the run's Zenoh key prefix tandem/ID/ (default: a random hex id)",
     )
     p.set_defaults(func=run_main)
 
@@ -177,25 +185,88 @@ def run_main(args: argparse.Namespace) -> int:
     return 0
 
 
+_LOOPBACK = "127.0.0.1"
+
+
+def _free_port(kind: int) -> int:
+    """A loopback port free right now (bound, read, released; the kernel picks it)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind((_LOOPBACK, 0))
+        return s.getsockname()[1]
+
+
+def _check_free(what: str, kind: int, host: str, port: int) -> None:
+    """CliError (one line) unless host:port can be bound now: a taken explicit port fails
+    before anything starts, and the run already holding it is never disturbed."""
+    if not 0 < port < 65536:
+        raise CliError(f"{what}: port {port} is out of range")
+    try:
+        infos = socket.getaddrinfo(host, port, type=kind)
+    except OSError as exc:
+        raise CliError(f"{what}: cannot resolve {host} ({exc})") from None
+    family, _, _, _, addr = infos[0]
+    with socket.socket(family, kind) as s:
+        if kind == socket.SOCK_STREAM:  # as a server binds: TIME_WAIT leftovers do not count
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(addr)
+        except OSError as exc:
+            raise CliError(f"{what}: {host}:{port} is taken ({exc.strerror})") from None
+
+
+def _check_endpoint(endpoint: str) -> None:
+    """A tcp/HOST:PORT or udp/HOST:PORT endpoint the radio can listen on (others: as is)."""
+    proto, _, addr = endpoint.partition("/")
+    kinds = {"tcp": socket.SOCK_STREAM, "udp": socket.SOCK_DGRAM}
+    host, _, port = addr.partition("#")[0].rpartition(":")
+    if proto not in kinds or not host:
+        return
+    if not port.isdigit():
+        raise CliError(f"--zenoh {endpoint}: expected {proto}/HOST:PORT")
+    _check_free(f"--zenoh {endpoint}", kinds[proto], host.strip("[]"), int(port))
+
+
 def _run_sitl(args: argparse.Namespace, sc) -> int:
-    """The multi-process SITL on loopback (lockstep, or --realtime)."""
+    """The multi-process SITL on loopback (lockstep, or --realtime).
+
+    Runs side by side: unless given, the Zenoh endpoint and the sims' ports are free
+    loopback ports picked now, and the run id (the Zenoh key prefix) is random; explicit
+    ones are checked by binding them before anything starts.
+    """
+    from tandem.comms.keys import check_run_id
     from tandem.sitl.deploy.launcher import LaunchError, LaunchStopped, launch
     from tandem.sitl.procs.options import SitlOptions
 
-    out = _out_dir(args, sc.name)
-    extra = {}
+    extra: dict = {}
     if args.gcs:
         host, _, port = args.gcs.rpartition(":")
         if not host or not port.isdigit():
             raise CliError(f"--gcs must be HOST:PORT, got {args.gcs!r}")
         extra["gcs"] = args.gcs
     if args.zenoh:
+        _check_endpoint(args.zenoh)
         extra["endpoint"] = args.zenoh
+    else:
+        extra["endpoint"] = f"tcp/{_LOOPBACK}:{_free_port(socket.SOCK_STREAM)}"
     if args.ports:
         try:
             extra["quad_port"], extra["ugv_port"] = (int(p) for p in args.ports.split(","))
         except ValueError:
             raise CliError(f"--ports must be QUAD,UGV port numbers, got {args.ports!r}") from None
+        if extra["quad_port"] == extra["ugv_port"]:
+            raise CliError(f"--ports {args.ports}: the two ports must differ")
+        for sim, port in (("quad-sim", extra["quad_port"]), ("ugv-sim", extra["ugv_port"])):
+            _check_free(f"--ports {args.ports} ({sim})", socket.SOCK_DGRAM, _LOOPBACK, port)
+    else:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as held:  # held: distinct
+            held.bind((_LOOPBACK, 0))
+            ugv_port = _free_port(socket.SOCK_DGRAM)
+            extra["quad_port"], extra["ugv_port"] = held.getsockname()[1], ugv_port
+    try:
+        extra["run_id"] = check_run_id(args.run_id) if args.run_id else secrets.token_hex(4)
+    except ValueError as exc:
+        raise CliError(f"--run-id: {exc}") from None
+    out = _out_dir(args, sc.name)
     opts = SitlOptions(
         scenario=args.scenario, delay_s=args.delay, duration_s=args.duration, seed=args.seed,
         realtime=args.realtime, quad_controller=args.quad_controller,

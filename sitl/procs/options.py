@@ -66,6 +66,8 @@ class SitlOptions:
     # udp:BIND_HOST:PORT listens, udpout:HOST:PORT sends to) instead of the Zenoh radio;
     # real time only
     peer_link: str | None = None
+    # prefix every Zenoh key with tandem/<run_id>/ (comms/keys.py); None: plain tandem/
+    run_id: str | None = None
 
     def resolve(self) -> Scenario:
         """The scenario with the overrides, validated (ScenarioError if bad)."""
@@ -103,6 +105,8 @@ class SitlOptions:
             out += ["--ugv-controller", self.ugv_controller]
         if self.peer_link is not None:
             out += ["--peer-link", self.peer_link]
+        if self.run_id is not None:
+            out += ["--run-id", self.run_id]
         if self.realtime:
             out.append("--realtime")
         return out
@@ -153,6 +157,9 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
                    help="controllers: exchange samples with the other vehicle over MAVLink on "
                    "udp:BIND_HOST:PORT (listen, answer the last sender) or udpout:HOST:PORT "
                    "(send there) instead of the Zenoh radio; needs --realtime")  # fmt: skip
+    p.add_argument("--run-id", default=None, metavar="ID",
+                   help="prefix every Zenoh key with tandem/ID/ (letters, digits, _ or -; "
+                   "default: none, plain tandem/)")  # fmt: skip
     add_controller_arguments(p)
 
 
@@ -172,7 +179,11 @@ def check_peer_link(opts: SitlOptions) -> None:
 
 
 def options_from_args(a: argparse.Namespace) -> SitlOptions:
-    """SitlOptions from parsed arguments (CommsError for a --peer-link that cannot run)."""
+    """SitlOptions from parsed arguments, with the Zenoh keys prefixed by its run id
+    (CommsError for a --peer-link that cannot run or a bad --run-id)."""
+    from tandem.comms import keys
+    from tandem.comms.errors import CommsError
+
     opts = SitlOptions(
         scenario=a.scenario,
         delay_s=a.delay,
@@ -189,8 +200,13 @@ def options_from_args(a: argparse.Namespace) -> SitlOptions:
         quad_controller=a.quad_controller,
         ugv_controller=a.ugv_controller,
         peer_link=a.peer_link,
+        run_id=a.run_id,
     )
     check_peer_link(opts)
+    try:  # once, at the process's start, before any key is spelled
+        keys.set_run_id(opts.run_id)
+    except ValueError as exc:
+        raise CommsError(f"--run-id: {exc}") from None
     return opts
 
 
