@@ -114,7 +114,7 @@ def run_client(endpoint: str, sim: tuple[str, int], duration_s: float, rate_hz: 
     radio_mav = mav.MAVLink(None, srcSystem=UGV_SYSID, srcComponent=COMPID)  # radio frames
     udp_in = mav.MAVLink(None)
     radio_in = mav.MAVLink(None)
-    counts = {"foreign": 0, "bad": 0, "frames_in": 0}
+    counts = {"foreign": 0, "bad": 0, "frames_in": 0, "repeats": 0}
 
     def frame(m, msg) -> bytes:
         b = msg.pack(m)
@@ -137,6 +137,7 @@ def run_client(endpoint: str, sim: tuple[str, int], duration_s: float, rate_hz: 
         latest = None
         stopped = False
         tx_frames: list[bytes] = []
+        last_answer = b""
         k1, k2, k3, k4 = k
         for j in range(steps):
             t = j * dtc
@@ -160,6 +161,10 @@ def run_client(endpoint: str, sim: tuple[str, int], duration_s: float, rate_hz: 
                         att = msg
                     elif msg.get_type() == "LOCAL_POSITION_NED":
                         pos = msg
+                if att is not None and pos is not None and att.time_boot_ms < round(t * 1000):
+                    sock.sendto(last_answer, sim)  # a repeat of the state already answered
+                    counts["repeats"] += 1
+                    att = pos = None
             assert att.time_boot_ms == round(t * 1000), (att.time_boot_ms, j)
             X, Y, th = pos.x, -pos.y, _wrap_pi(-att.yaw)
             own[j] = (X, Y)
@@ -189,8 +194,9 @@ def run_client(endpoint: str, sim: tuple[str, int], duration_s: float, rate_hz: 
             s, c = math.sin(th), math.cos(th)
             v, w = c * vbx + s * vby, (s * vbx - c * vby) / x0
             controls = [v, w] + [0.0] * 14
-            sock.sendto(frame(out_mav, out_mav.hil_actuator_controls_encode(
-                round(t * 1e6), controls, 0, 0)), sim)  # fmt: skip
+            last_answer = frame(out_mav, out_mav.hil_actuator_controls_encode(
+                round(t * 1e6), controls, 0, 0))  # fmt: skip
+            sock.sendto(last_answer, sim)
             # 4. the own sample of step j over the radio; the log rows
             tx_frames.append(frame(radio_mav, radio_mav.tandem_ugv_state_encode(
                 round(t * 1e6), j, X, Y, th, vbx, vby)))  # fmt: skip
