@@ -58,6 +58,7 @@ from tandem.analysis.verdict import (
     rfde_findings,
     verdict_of,
 )
+from tandem.vehicles.controllers import BUILTIN_CONTROLLERS
 
 __all__ = [
     "CHECK_TOPICS",
@@ -94,10 +95,7 @@ CHECK_TOPICS = (
 )  # fmt: skip
 
 # The built-in controllers: the law (13), for which the analysis predicts a margin.
-PAPER_LAW = (
-    "tandem.vehicles.controllers:QuadController",
-    "tandem.vehicles.controllers:UgvController",
-)
+PAPER_LAW = (BUILTIN_CONTROLLERS["quad"], BUILTIN_CONTROLLERS["ugv"])
 
 
 def law_of(scenario: dict) -> str:

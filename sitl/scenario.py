@@ -34,8 +34,13 @@ from dataclasses import dataclass, field, fields
 from importlib import resources
 from pathlib import Path
 
-from tandem.sitl.sim.control_step import BUILTIN_CONTROLLERS, ControllerError, controller_class
-from tandem.vehicles.controllers import AltitudeGains, EstimatorParams, YawGains
+from tandem.sitl.sim.control_step import ControllerError, controller_class
+from tandem.vehicles.controllers import (
+    BUILTIN_CONTROLLERS,
+    AltitudeGains,
+    EstimatorParams,
+    YawGains,
+)
 from tandem.vehicles.design import DesignError, GainDesign, from_gains, lqr_design, place_design
 from tandem.vehicles.landing import DeckParams, LandingParams
 from tandem.vehicles.quadrotor import QuadParams
@@ -66,11 +71,6 @@ class ControllerSpec:
     quad_params: dict = field(default_factory=dict)
     ugv_params: dict = field(default_factory=dict)
     search_path: tuple[Path, ...] = field(default=(), compare=False)  # import folders
-
-    @property
-    def builtin(self) -> bool:
-        """Whether both are the paper's law (13), for which a margin is predicted."""
-        return self.quad == BUILTIN_CONTROLLERS["quad"] and self.ugv == BUILTIN_CONTROLLERS["ugv"]
 
     def to_dict(self) -> dict:
         return {"quad": self.quad, "ugv": self.ugv, "quad_params": dict(self.quad_params),

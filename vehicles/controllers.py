@@ -66,12 +66,21 @@ from tandem.vehicles.reference_filter import (
 from tandem.vehicles.ugv import ugv_linearizing_input
 
 __all__ = [
+    "BUILTIN_CONTROLLERS",
     "AltitudeGains",
     "EstimatorParams",
     "QuadController",
     "UgvController",
     "YawGains",
 ]
+
+
+# The import references of the built-in controllers: the paper's law (13), the one law
+# for which the analysis predicts a delay margin (scenario default; `tandem check`).
+BUILTIN_CONTROLLERS = {
+    "quad": "tandem.vehicles.controllers:QuadController",
+    "ugv": "tandem.vehicles.controllers:UgvController",
+}
 
 
 @dataclass(frozen=True)
@@ -215,10 +224,9 @@ class QuadController:
         command = _new(QuadCommand, (self.z1, u2, u3, u4))
         self.z1 += self.dt_s * self.z2
         self.z2 += self.dt_s * w1
-        est = sup.estimate_m
         report = _new(QuadReport, (
             v1, v2, v3, w1, r[0], PHASE_CODE[sup.phase], e1x, e1y, ax, jx, ay, jy, event,
-            math.nan if est is None else math.hypot(*est), sup.aborts,
+            self._est_error(), sup.aborts,
         ))  # fmt: skip
         return _new(QuadOutput, (command, sample, report))
 

@@ -35,7 +35,6 @@ from tandem.vehicles.controller_api import (
 )
 
 __all__ = [
-    "BUILTIN_CONTROLLERS",
     "ControllerError",
     "QuadStep",
     "UgvStep",
@@ -45,12 +44,6 @@ __all__ = [
 ]
 
 Emit = dict[str, Callable[[tuple], Any]]
-
-BUILTIN_CONTROLLERS = {
-    "quad": "tandem.vehicles.controllers:QuadController",
-    "ugv": "tandem.vehicles.controllers:UgvController",
-}
-
 
 _new = tuple.__new__  # the records' constructor without its Python-level wrapper (hot path)
 # QuadReport's fields in the column order of /quad/command (after u1..u4), /joint and
