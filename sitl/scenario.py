@@ -49,6 +49,7 @@ from tandem.vehicles.ugv import UgvParams
 from tandem.vehicles.wind import DrydenParams
 
 __all__ = [
+    "MAX_DURATION_S",
     "ControllerSpec",
     "Scenario",
     "ScenarioError",
@@ -83,6 +84,10 @@ class ControllerSpec:
             controller_class(self.ugv, "ugv", self.search_path)
         except ControllerError as exc:
             raise ScenarioError(str(exc)) from None
+
+
+# The longest run accepted (s): a day of sim time (86.4 M physics steps at 1 kHz).
+MAX_DURATION_S = 86_400.0
 
 
 @dataclass(frozen=True)
@@ -375,6 +380,11 @@ def validate(s: Scenario) -> None:
         )
     if not s.duration_s > 0.0:
         raise ScenarioError(f"run.duration_s: must be positive, got {s.duration_s}")
+    if s.duration_s > MAX_DURATION_S:
+        raise ScenarioError(
+            f"run.duration_s: {s.duration_s:g} s is longer than the longest run, "
+            f"{MAX_DURATION_S:g} s"
+        )
     if abs(s.duration_s * s.physics_rate_hz - round(s.duration_s * s.physics_rate_hz)) > 1e-6:
         raise ScenarioError(f"run.duration_s: {s.duration_s} s is not a whole number of steps")
     if s.delay_s < 0.0:

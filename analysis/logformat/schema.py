@@ -139,13 +139,23 @@ TOPICS: dict[str, Topic] = {
             ("direction", "due_s", "forward_wall_s", "status"),
             "SITL radio: every sample it carried, t_s = the sample's stamp; direction 0 "
             "quadrotor→UGV, 1 UGV→quadrotor; due_s = stamp + τ; forward_wall_s = wall time "
-            "since the run's start when it was passed on; status 0 delivered, 1 late, 2 dropped",
+            "since the run's start when it was passed on (NaN in lockstep impairments of the "
+            "in-process engine, which has no wall clock); status 0 delivered, 1 late "
+            "(delivered after stamp + τ), 2 dropped (random loss), 3 lost in an outage",
         ),
         Topic(
             "/mavlink",
             ("process", "tx", "rx", "rx_bad", "rx_stale", "rx_foreign"),
             "SITL MAVLink traffic counters, every sim second; process 1 quad-sim, 2 ugv-sim, "
             "3 quad-ctrl, 4 ugv-ctrl",
+        ),
+        Topic(
+            "/failsafe",
+            ("vehicle", "state", "peer_age_s"),
+            "The controllers' radio-loss failsafe, at each control step its state changes: "
+            "vehicle 1 quadrotor, 2 UGV; state 1 hold (the newest peer sample is older than "
+            "τ + the grace time), 2 resuming (samples back, blending into the joint law), "
+            "0 joint law; peer_age_s = the age of the newest peer sample (NaN if none)",
         ),
         Topic(
             "/landing",

@@ -55,6 +55,9 @@ class RunRecord:
     diverged_time_s: float | None = None
     wall_s: float = 0.0
     end_time_s: float = 0.0
+    # how the run ended when it did not run its course (e.g. "interrupted",
+    # "process_died:quad-ctrl"); None: the engine ran to its duration or to divergence
+    ended_by: str | None = None
 
 
 class _Rows:
