@@ -43,7 +43,7 @@ from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Literal
+from typing import Literal, NamedTuple
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -55,6 +55,7 @@ __all__ = [
     "DEFAULT_REMOTE",
     "CommsError",
     "GcsEndpoint",
+    "GcsLinkCounters",
     "Telemetry",
     "VehicleKind",
 ]
@@ -171,6 +172,19 @@ def _resolve(addr: tuple[str, int], what: str) -> tuple[str, int]:
     except OSError as exc:
         raise CommsError(f"cannot resolve {what} address udp:{host}:{port}: {exc}") from exc
     return info[0][4][0], info[0][4][1]
+
+
+class GcsLinkCounters(NamedTuple):
+    """A GCS port's counters as a vehicle link's: tx messages sent, rx messages accepted,
+    rx_bad datagrams or frames that are not MAVLink or do not parse, rx_stale always 0 (a
+    ground station has no steps), rx_foreign messages ignored (for another system or
+    component, claiming our own system id, or of a message id we do not know)."""
+
+    tx: int
+    rx: int
+    rx_bad: int
+    rx_stale: int
+    rx_foreign: int
 
 
 class GcsEndpoint:
@@ -293,6 +307,13 @@ class GcsEndpoint:
         costs ~25 idle `update` calls): ``if t_s >= ep.next_due_s: ep.update(t_s, tel())``.
         """
         return self._next_due_s
+
+    @property
+    def link_counters(self) -> GcsLinkCounters:
+        """The counters in the shape of a vehicle link's (the /mavlink row's columns)."""
+        c = self.counters
+        return GcsLinkCounters(c["tx_messages"], c["rx_messages"], c["rx_bad"], 0,
+                               c["rx_ignored"])  # fmt: skip
 
     def update(self, t_s: float, tel: Telemetry) -> None:
         """Send whatever is due at sim time `t_s` (s, non-decreasing).

@@ -14,6 +14,10 @@ version 1 carried raw float64 rows. Keys:
     tandem/ctl/recorder_ready               query: "yes" once the recorder subscribed
     tandem/ctl/recorder_complete            query: "yes" once every announced row arrived
     tandem/ctl/done/<process>               a process's end, JSON with its row counts
+    tandem/ctl/alive/<process>              liveliness token of a process, declared when it
+                                            is ready; its disappearance before the process's
+                                            done message means the process died (the recorder
+                                            records how the run ended from it)
 
 Per-run prefix: with a run id (`--run-id ID` of every SITL process; `tandem run` picks
 a short random hex id) every key starts `tandem/<ID>/` instead of `tandem/`, so runs
@@ -28,6 +32,7 @@ from __future__ import annotations
 import re
 
 __all__ = [
+    "ALIVE",
     "DONE",
     "EPOCH",
     "LOG_ALL",
@@ -35,6 +40,7 @@ __all__ = [
     "PROTOCOL_VERSION",
     "RECORDER_COMPLETE",
     "RECORDER_READY",
+    "alive",
     "check_run_id",
     "done",
     "log",
@@ -53,6 +59,7 @@ _run_id: str | None = None
 _PREFIX = "tandem"
 # without a run id; set_run_id rewrites them
 DONE = "tandem/ctl/done"
+ALIVE = "tandem/ctl/alive"
 EPOCH = "tandem/ctl/epoch"
 RECORDER_READY = "tandem/ctl/recorder_ready"
 RECORDER_COMPLETE = "tandem/ctl/recorder_complete"
@@ -78,6 +85,7 @@ def set_run_id(run_id: str | None) -> None:
         _run_id=run_id,
         _PREFIX=p,
         DONE=f"{p}/ctl/done",
+        ALIVE=f"{p}/ctl/alive",
         EPOCH=f"{p}/ctl/epoch",
         RECORDER_READY=f"{p}/ctl/recorder_ready",
         RECORDER_COMPLETE=f"{p}/ctl/recorder_complete",
@@ -115,6 +123,11 @@ def radio_ready(vehicle: str) -> str:
 def done(process: str) -> str:
     """A process's done message ("*" for a subscriber to all)."""
     return f"{DONE}/{process}"
+
+
+def alive(process: str) -> str:
+    """A process's liveliness token ("*" for a liveliness subscriber to all)."""
+    return f"{ALIVE}/{process}"
 
 
 def log(topic: str) -> str:

@@ -43,6 +43,7 @@ from tandem.analysis.errors import AnalysisError
 from tandem.analysis.logformat.schema import (
     METADATA_DESIGN,
     METADATA_ENGINE,
+    METADATA_OUTCOME,
     METADATA_SCENARIO,
     NUMBER_WIDTH,
     TOPICS,
@@ -100,6 +101,8 @@ class RunLog:
     up to which every periodic topic is intact (the minimum over them of their last
     message), max_time_s the latest message read.
     skipped_chunks: chunks that could not be decompressed or failed their CRC.
+    outcome: the `outcome` metadata record ({"completed", "ended_by", "end_time_s",
+    "detail"}; see `tandem.analysis.logformat.schema`), {} if the log has none.
     """
 
     path: str
@@ -113,6 +116,7 @@ class RunLog:
     max_time_s: float
     skipped_chunks: int = 0
     metadata: dict[str, dict] = field(default_factory=dict)
+    outcome: dict = field(default_factory=dict)
 
     def column(self, topic: str, name: str) -> np.ndarray:
         """One column (n,) of a parsed topic."""
@@ -501,6 +505,7 @@ def read_log(
         max_time_s=latest,
         skipped_chunks=skipped,
         metadata={k: dict(v) for k, v in w.metadata.items()},
+        outcome=_metadata_json(w, METADATA_OUTCOME, path, required=False),
     )
 
 

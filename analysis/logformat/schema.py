@@ -8,7 +8,16 @@ against time. Frames: the paper's inertial
 frame (x, y horizontal, z up), in metres, seconds and radians.
 
 Metadata records: `scenario` (the resolved scenario, JSON in key "json"),
-`design` (the gain design including K), `engine` (which engine wrote the log).
+`design` (the gain design including K), `engine` (which engine wrote the log), and
+`outcome` (how the run ended, written last, just before the file is closed): JSON in key
+"json", {"completed": bool, "ended_by": str, "end_time_s": float, "detail": str | null},
+and the same values as strings under their own keys ("completed": "true"/"false",
+"ended_by", "end_time_s", "detail" when there is one), for MCAP tools that show metadata as
+text. `completed` is true when the run ran its course (ended_by "duration", or "diverged":
+the in-process engine stops past 1 km of error); otherwise ended_by says what cut it short
+("interrupted", "process_died:NAME", "peer_silent:NAME", "bus_lost", "not_ready:NAME"; see
+`tandem.sitl.sim.summary.ENDED_BY`). A log without it predates the record, or its writer
+was killed before it finished the file.
 """
 
 from __future__ import annotations
@@ -32,6 +41,7 @@ __all__ = [
     "EVENT_TOUCHDOWN",
     "METADATA_DESIGN",
     "METADATA_ENGINE",
+    "METADATA_OUTCOME",
     "METADATA_SCENARIO",
     "NUMBER_DECIMALS",
     "NUMBER_WIDTH",
@@ -45,6 +55,7 @@ __all__ = [
 METADATA_SCENARIO = "scenario"
 METADATA_DESIGN = "design"
 METADATA_ENGINE = "engine"
+METADATA_OUTCOME = "outcome"
 
 # Numbers are written in fixed point: NUMBER_DECIMALS decimals, right-aligned in
 # NUMBER_WIDTH characters (sign included, padded with spaces); magnitudes must be
@@ -146,8 +157,13 @@ TOPICS: dict[str, Topic] = {
         Topic(
             "/mavlink",
             ("process", "tx", "rx", "rx_bad", "rx_stale", "rx_foreign"),
-            "SITL MAVLink traffic counters, every sim second; process 1 quad-sim, 2 ugv-sim, "
-            "3 quad-ctrl, 4 ugv-ctrl",
+            "SITL MAVLink traffic counters of each port, every sim second and at a sim's end "
+            "(running totals); process 1 quad-sim, 2 ugv-sim, 3 quad-ctrl, 4 ugv-ctrl (the "
+            "sim↔controller link ends), 5 quad-gcs, 6 ugv-gcs (the sims' ground-station "
+            "ports: tx messages sent, rx accepted, rx_bad datagrams or frames that are not "
+            "MAVLink, rx_stale 0, rx_foreign messages ignored: another system or component, "
+            "our own system id, an unknown message id). Every rx_bad, rx_stale and "
+            "rx_foreign was dropped",
         ),
         Topic(
             "/failsafe",

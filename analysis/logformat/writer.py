@@ -71,6 +71,7 @@ except ImportError:  # pragma: no cover
 from tandem.analysis.logformat.schema import (
     METADATA_DESIGN,
     METADATA_ENGINE,
+    METADATA_OUTCOME,
     METADATA_SCENARIO,
     NUMBER_WIDTH,
     TOPICS,
@@ -346,6 +347,7 @@ class LogWriter:
         self._metadata_indexes: list[MetadataIndex] = []
         self._counts: dict[int, int] = {}
         self._seq = 0
+        self.last_time_s: dict[str, float] = {}  # topic → the t_s of its last row written
         self._t0: int | None = None
         self._t1 = 0
         b = RecordBuilder()
@@ -361,12 +363,13 @@ class LogWriter:
         self._f.write(MAGIC + b.end())
 
     def metadata(self, name: str, value: dict) -> None:
-        """A metadata record holding `value` as JSON under the key "json"."""
+        """A metadata record holding `value` as JSON under the key "json" (`outcome`: also
+        each value as text under its own key, `tandem.analysis.logformat.schema`)."""
         self._metadata_json(name, json.dumps(value))
 
     def _metadata_json(self, name: str, text: str) -> None:
         b = RecordBuilder()
-        Metadata(name=name, metadata={"json": text}).write(b)
+        Metadata(name=name, metadata=_metadata_map(name, text)).write(b)
         data = b.end()
         self._metadata_indexes.append(
             MetadataIndex(offset=self._f.tell(), length=len(data), name=name)
@@ -379,6 +382,7 @@ class LogWriter:
         if arr.shape[0] == 0:
             return 0
         self._add_checked(topic, arr)
+        self.last_time_s[topic] = float(arr[-1, 0])
         return arr.shape[0]
 
     def _add_checked(self, topic: str, arr: np.ndarray) -> None:
@@ -480,6 +484,17 @@ class LogWriter:
         self._f.close()
 
 
+def _metadata_map(name: str, text: str) -> dict[str, str]:
+    """A metadata record's string map: the JSON under "json"; for `outcome` also each
+    value as text under its own key (JSON spelling: "true", "false"; null left out)."""
+    out = {"json": text}
+    if name == METADATA_OUTCOME:
+        for k, v in json.loads(text).items():
+            if v is not None:
+                out[k] = v if isinstance(v, str) else json.dumps(v)
+    return out
+
+
 def _checked_rows(topic: str, rows) -> np.ndarray:
     """rows as a float64 array (n, m) of the topic's columns; ValueError if they are not."""
     arr = np.asarray(rows, dtype=np.float64)
@@ -540,6 +555,7 @@ class BackgroundLogWriter:
         _grow_pipe(self._proc.stdin.fileno())
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._send_error: Exception | None = None
+        self.last_time_s: dict[str, float] = {}  # topic → the t_s of its last row queued
         self._failure = ""
         self._closed = False
         self._sender = threading.Thread(target=self._send_loop, name="tandem-log-send", daemon=True)
@@ -579,6 +595,7 @@ class BackgroundLogWriter:
         n, m = arr.shape
         if n:  # a copy (tobytes): the caller may reuse its array
             self._put(_ROWS, arr.tobytes(), _TOPIC_NAMES.index(topic), m)
+            self.last_time_s[topic] = float(arr[-1, 0])
         return n
 
     def _reply(self) -> str:

@@ -7,6 +7,7 @@ import contextlib
 import dataclasses
 import json
 import secrets
+import signal
 import socket
 import sys
 import time
@@ -151,21 +152,38 @@ def run_main(args: argparse.Namespace) -> int:
     log_path = out / "run.mcap"
     progress = _Progress(not args.quiet)
     writer = BackgroundLogWriter(log_path)  # writes in a child process while we simulate
+    stopped: list[int] = []  # the signal that interrupted the run
     try:
         from tandem.analysis.logformat.schema import (
             METADATA_DESIGN,
             METADATA_ENGINE,
+            METADATA_OUTCOME,
             METADATA_SCENARIO,
         )
+        from tandem.sitl.sim.summary import outcome
 
         writer.metadata(METADATA_SCENARIO, sc.to_dict())
         writer.metadata(METADATA_DESIGN, sc.design.to_dict())
         writer.metadata(METADATA_ENGINE, {"engine": "inprocess"})
         t0 = time.perf_counter()
-        rec = run_inprocess(sc, sink=writer, progress=progress)
+        try:
+            with _interrupting_signals(stopped):
+                rec = run_inprocess(sc, sink=writer, progress=progress)
+        except KeyboardInterrupt:  # Ctrl-C, SIGTERM, SIGHUP: the log keeps what was written
+            rec = None
+            stopped[:] = stopped or [signal.SIGINT]
+            detail = f"tandem run got {signal.Signals(stopped[0]).name}"
+            writer.metadata(METADATA_OUTCOME, {
+                "completed": False, "ended_by": "interrupted",
+                "end_time_s": writer.last_time_s.get("/relative", 0.0), "detail": detail,
+            })  # fmt: skip
+        else:
+            writer.metadata(METADATA_OUTCOME, outcome(rec))
     finally:
         writer.close()  # whatever happened, what was recorded stays readable
         progress.done()
+    if rec is None:
+        return _inprocess_interrupted(sc, out, time.perf_counter() - t0, detail, stopped[0])
     rec.wall_s = time.perf_counter() - t0  # including the log writing
     summary = summarize(rec, str(log_path))
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -183,6 +201,42 @@ def run_main(args: argparse.Namespace) -> int:
     else:
         _print_human(summary)
     return 0
+
+
+@contextlib.contextmanager
+def _interrupting_signals(got: list[int]):
+    """In-process run: SIGTERM and SIGHUP interrupt it as Ctrl-C does (KeyboardInterrupt),
+    so the log and the summary say so; the signal number goes into got."""
+
+    def handler(signum, frame):
+        got[:] = got or [signum]
+        raise KeyboardInterrupt
+
+    saved = {}
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        with contextlib.suppress(ValueError):  # not the main thread: leave them alone
+            saved[sig] = signal.signal(sig, handler)
+    try:
+        yield
+    finally:
+        for sig, h in saved.items():
+            signal.signal(sig, h)
+
+
+def _inprocess_interrupted(sc, out: Path, wall_s: float, detail: str, signum: int) -> int:
+    """The summary of an interrupted in-process run, from what its log kept; 128 + signum."""
+    from tandem.analysis.logformat.reader import read_log
+    from tandem.sitl.sim.summary import record_of_rows, summarize
+
+    log_path = out / "run.mcap"
+    rec = record_of_rows(sc, "inprocess", read_log(log_path).rows, wall_s)
+    rec.ended_by = "interrupted"
+    summary = summarize(rec, str(log_path), detail=detail)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    with contextlib.suppress(OSError):
+        print(f"tandem run: interrupted at t = {rec.end_time_s:g} s ({detail}); what was "
+              f"recorded is in {log_path}", file=sys.stderr)  # fmt: skip
+    return 128 + signum
 
 
 _LOOPBACK = "127.0.0.1"
@@ -279,12 +333,14 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
     except LaunchError as exc:
         status.done()
         print(f"tandem run: {exc}", file=sys.stderr)
+        _summary_of_cut(out, sc.name, "sitl-realtime" if args.realtime else "sitl-lockstep", exc)
         return 1
     except LaunchStopped as exc:  # SIGINT, SIGTERM, SIGHUP: every process stopped and reaped
         with contextlib.suppress(OSError):  # after SIGHUP the terminal may be gone
             status.done()
             print(f"tandem run: stopped by {exc}; what was recorded is in {out / 'run.mcap'}",
                   file=sys.stderr)  # fmt: skip
+        _summary_of_cut(out, sc.name, "sitl-realtime" if args.realtime else "sitl-lockstep", exc)
         return 128 + exc.signum
     status.done()
     summary_path = out / "summary.json"
@@ -310,6 +366,23 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
     else:
         _print_human(summary)
     return 0
+
+
+def _summary_of_cut(out: Path, scenario: str, engine: str, exc) -> None:
+    """A run cut short: the recorder's summary.json says how it ended (kept as it is); if
+    the recorder wrote none (it died, or never started), the launcher's own account."""
+    path = out / "summary.json"
+    if path.exists():
+        return
+    log_path = out / "run.mcap"
+    summary = {
+        "scenario": scenario, "engine": engine,
+        "completed": False, "ended_by": getattr(exc, "ended_by", None) or "interrupted",
+        "ended_detail": getattr(exc, "detail", None), "summary_by": "launcher",
+        "log": str(log_path) if log_path.exists() else None,
+    }  # fmt: skip
+    with contextlib.suppress(OSError):
+        path.write_text(json.dumps(summary, indent=2) + "\n")
 
 
 def _print_human(s: dict) -> None:

@@ -19,11 +19,25 @@ Lifetime: no process outlives its run.
   launcher's reader threads running), and everywhere it watches the read end of a
   "lifeline" pipe ($TANDEM_LIFELINE_FD) whose write end only the launcher holds: the
   launcher's death closes it, the process reads EOF and stops, with a 1.5 s deadline.
+
+How the run ended: before it stops anything, the launcher tells the recorder why, one
+JSON line on the recorder's outcome pipe ($TANDEM_OUTCOME_FD,
+`tandem.sitl.procs.common.watch_launcher_word`): {"ended_by": "process_died:NAME",
+"detail": "NAME was killed by SIGKILL"} for a process it saw die (any exit status but 0),
+{"ended_by": "interrupted", "detail": "tandem run got SIGTERM"} for a signal,
+"not_ready:NAME" for a process that was not ready within READY_TIMEOUT_S. The same
+facts are on the exception (`LaunchError.ended_by`, `LaunchStopped`). The stop then goes
+in stages, so that the recorder gets every row the others flush when they stop: first
+the vehicle processes (SIGINT, GRACE_S, SIGKILL), then the recorder, which ends by itself
+once it has seen them go (it is given GRACE_S for that, then SIGINT, GRACE_S, SIGKILL),
+then the radio, which hosts the Zenoh endpoint everyone talks through (SIGINT, GRACE_S,
+SIGKILL). A second signal skips the waits.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import subprocess
@@ -34,7 +48,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from tandem.sitl.deploy.process_table import ProcessSpec, process_table
-from tandem.sitl.procs.common import LAUNCHER_PID_ENV, LIFELINE_FD_ENV
+from tandem.sitl.procs.common import (
+    EXIT_PEER_SILENT,
+    LAUNCHER_PID_ENV,
+    LIFELINE_FD_ENV,
+    OUTCOME_FD_ENV,
+)
 from tandem.sitl.procs.options import SitlOptions
 
 __all__ = ["LaunchError", "LaunchStopped", "launch"]
@@ -47,7 +66,16 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 class LaunchError(RuntimeError):
-    """A SITL process failed; the message names it, its status and its last lines."""
+    """A SITL process failed; the message names it, its status and its last lines.
+
+    ended_by: "process_died:NAME", or "not_ready:NAME" (NAME was not ready within
+    READY_TIMEOUT_S); detail: "NAME was killed by SIGKILL".
+    """
+
+    def __init__(self, message: str, ended_by: str | None = None, detail: str | None = None):
+        super().__init__(message)
+        self.ended_by = ended_by
+        self.detail = detail
 
 
 class LaunchStopped(KeyboardInterrupt):
@@ -56,6 +84,8 @@ class LaunchStopped(KeyboardInterrupt):
     def __init__(self, signum: int) -> None:
         super().__init__(signal_name(signum))
         self.signum = signum
+        self.ended_by = "interrupted"
+        self.detail = f"tandem run got {signal_name(signum)}"
 
 
 def signal_name(signum: int) -> str:
@@ -104,15 +134,19 @@ class _Child:
         return f"last lines of {self.log_path}:\n{tail}"
 
 
-def _start(spec: ProcessSpec, log_dir: Path, lifeline: int) -> _Child:
+def _start(spec: ProcessSpec, log_dir: Path, lifeline: int, outcome: int) -> _Child:
     log_path = log_dir / f"{spec.name}.log"
     err = open(log_path, "w")  # noqa: SIM115 (the child owns it; closed at reap)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env[LAUNCHER_PID_ENV] = str(os.getpid())
     env[LIFELINE_FD_ENV] = str(lifeline)
+    fds = (lifeline,)
+    if spec.name == "recorder":  # only the recorder hears how the run ended
+        env[OUTCOME_FD_ENV] = str(outcome)
+        fds = (lifeline, outcome)
     proc = subprocess.Popen(
         spec.command(), stdout=subprocess.PIPE, stderr=err, text=True, env=env,
-        start_new_session=True, pass_fds=(lifeline,),
+        start_new_session=True, pass_fds=fds,
     )  # fmt: skip
     err.close()
     _pin(spec.name, proc.pid)
@@ -139,9 +173,21 @@ def _pin(name: str, pid: int) -> None:
 
 
 def _died(child: _Child) -> LaunchError:
-    return LaunchError(
-        f"{child.spec.name} {exit_status(child.proc.returncode)}; {child.last_lines()}"
-    )
+    name, code = child.spec.name, child.proc.returncode
+    how = exit_status(code)
+    if code == EXIT_PEER_SILENT and name in ("quad-sim", "ugv-sim"):
+        how = f"ended the run: a peer went silent ({how})"
+    return LaunchError(f"{name} {how}; {child.last_lines()}",
+                       ended_by=f"process_died:{name}", detail=f"{name} {how}")  # fmt: skip
+
+
+def _tell(fd: int, exc: LaunchError | LaunchStopped) -> None:
+    """Tell the recorder how the run ended (one JSON line on its outcome pipe)."""
+    if fd < 0 or exc.ended_by is None:
+        return
+    line = json.dumps({"ended_by": exc.ended_by, "detail": exc.detail}) + "\n"
+    with contextlib.suppress(OSError):  # the recorder is gone: nobody to tell
+        os.write(fd, line.encode())
 
 
 class _Signals:
@@ -171,24 +217,39 @@ class _Signals:
         raise LaunchStopped(signum)
 
 
+VEHICLES = ("quad-sim", "ugv-sim", "quad-ctrl", "ugv-ctrl")
+
+
 def _stop_all(children: list[_Child], signals: _Signals) -> None:
-    """SIGINT to every process still running, SIGKILL to those left after GRACE_S (or at
-    once on a second signal), then reap them all."""
+    """Stop what still runs, in stages (the module docstring): the vehicle processes, then
+    the recorder (given GRACE_S to end by itself first), then the radio; each stage SIGINT,
+    GRACE_S, SIGKILL (no waits after a second signal); then reap them all."""
     signals.stopping = True
+    by_stage: list[list[_Child]] = [[], [], []]
     for c in children:
-        if c.proc.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(c.proc.pid, signal.SIGINT)
-    deadline = time.monotonic() + GRACE_S
-    while any(c.proc.poll() is None for c in children):
+        by_stage[{"recorder": 1, "radio": 2}.get(c.spec.name, 0)].append(c)
+    for stage, group in enumerate(by_stage):
+        if stage == 1:
+            _wait_exit(group, signals, GRACE_S)
+        for c in group:
+            if c.proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(c.proc.pid, signal.SIGINT)
+        _wait_exit(group, signals, GRACE_S)
+        for c in group:
+            if c.proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(c.proc.pid, signal.SIGKILL)
+            c.proc.wait()
+
+
+def _wait_exit(group: list[_Child], signals: _Signals, timeout_s: float) -> None:
+    """Until every process of group has exited, timeout_s passed, or a second signal came."""
+    deadline = time.monotonic() + timeout_s
+    while any(c.proc.poll() is None for c in group):
         if signals.hurry.is_set() or time.monotonic() > deadline:
-            break
+            return
         time.sleep(0.02)
-    for c in children:
-        if c.proc.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(c.proc.pid, signal.SIGKILL)
-        c.proc.wait()
 
 
 def launch(opts: SitlOptions, out_dir: Path, force: bool = False, progress=None) -> float:
@@ -206,15 +267,17 @@ def launch(opts: SitlOptions, out_dir: Path, force: bool = False, progress=None)
     # The lifeline: each process holds the read end, only we hold the write end (os.pipe
     # gives non-inheritable descriptors; pass_fds hands over the read end alone).
     lifeline_r, lifeline_w = os.pipe()
+    outcome_r, outcome_w = os.pipe()  # how the run ended, to the recorder
     with _Signals() as signals:
         try:
             # All at once: each process waits for what it needs itself (the Zenoh client
             # retries until the router listens, the readiness queries, the controllers'
             # re-sent HEARTBEAT), so imports overlap and start-up takes one process's time.
             for spec in table:
-                children[spec.name] = _start(spec, log_dir, lifeline_r)
+                children[spec.name] = _start(spec, log_dir, lifeline_r, outcome_r)
             os.close(lifeline_r)
-            lifeline_r = -1
+            os.close(outcome_r)
+            lifeline_r = outcome_r = -1
             for c in children.values():
                 _wait_ready(c, children)
             marks = {"ready": time.perf_counter() - t0}
@@ -239,9 +302,12 @@ def launch(opts: SitlOptions, out_dir: Path, force: bool = False, progress=None)
             if os.environ.get("TANDEM_LAUNCH_TIMES"):
                 print(f"launch times (s): {marks}", file=sys.stderr)
             return time.perf_counter() - t0
+        except (LaunchError, LaunchStopped) as exc:
+            _tell(outcome_w, exc)
+            raise
         finally:
             _stop_all(list(children.values()), signals)
-            for fd in (lifeline_r, lifeline_w):
+            for fd in (lifeline_r, lifeline_w, outcome_r, outcome_w):
                 if fd >= 0:
                     os.close(fd)
 
@@ -253,5 +319,6 @@ def _wait_ready(child: _Child, children: dict[str, _Child]) -> None:
             if c.proc.poll() is not None and not (c.ready.is_set() and c.proc.returncode == 0):
                 raise _died(c)
         if time.monotonic() > deadline:
-            raise LaunchError(f"{child.spec.name} not ready after {READY_TIMEOUT_S:g} s; "
-                              f"{child.last_lines()}")  # fmt: skip
+            what = f"{child.spec.name} not ready after {READY_TIMEOUT_S:g} s"
+            raise LaunchError(f"{what}; {child.last_lines()}",
+                              ended_by=f"not_ready:{child.spec.name}", detail=what)  # fmt: skip

@@ -1,7 +1,15 @@
-"""What every SITL process does alike: Zenoh session, log streams, readiness, signals."""
+"""What every SITL process does alike: Zenoh session, log streams, readiness, signals.
+
+Liveliness: `say_ready(name)` also declares the process's Zenoh liveliness token
+(`keys.alive(name)`) on the session `open_bus` opened, so the recorder learns that a process
+is gone even when it cannot say so (SIGKILL, a crash): the token disappears with its
+session, and a token gone before its process's done message means the process died.
+`tandem run` also tells the recorder itself how a run ended (`watch_launcher_word`).
+"""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -17,6 +25,8 @@ from tandem.comms import keys
 from tandem.comms.bus import BusConfig, RowPublisher, open_session
 
 __all__ = [
+    "EXIT_PEER_SILENT",
+    "OUTCOME_FD_ENV",
     "LogStreams",
     "Stop",
     "ask_yes",
@@ -24,6 +34,7 @@ __all__ = [
     "say_ready",
     "wait_for",
     "wait_recorder",
+    "watch_launcher_word",
 ]
 
 log = logging.getLogger(__name__)
@@ -32,11 +43,17 @@ log = logging.getLogger(__name__)
 # Set by the launcher (tandem.sitl.deploy.launcher) for each process it starts.
 LAUNCHER_PID_ENV = "TANDEM_LAUNCHER_PID"
 LIFELINE_FD_ENV = "TANDEM_LIFELINE_FD"  # read end of a pipe only the launcher writes to
+# recorder only: read end of a pipe on which the launcher writes how the run ended
+OUTCOME_FD_ENV = "TANDEM_OUTCOME_FD"
+# a sim whose peer (its controller, or the other sim's true pose) stayed silent for
+# --peer-timeout: it logged one line naming the peer and ended the run
+EXIT_PEER_SILENT = 3
 STOP_DEADLINE_S = 10.0  # after a stop signal, SIGALRM ends a process that still runs
 ORPHAN_DEADLINE_S = 1.5  # ... this soon when the launcher is gone
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 _bound: dict[str, int] = {}  # "launcher": the pid of the launcher this process belongs to
+_bus: dict[str, object] = {}  # "session": the session open_bus opened; "token": our liveliness
 
 
 class Stop:
@@ -173,7 +190,15 @@ def wait_recorder(session: zenoh.Session, timeout_s: float) -> None:
 
 def say_ready(name: str) -> None:
     """Tell the launcher this process is ready: one line on stdout, and the file named by
-    TANDEM_READY_FILE if set (docker compose health checks test for it)."""
+    TANDEM_READY_FILE if set (docker compose health checks test for it); and declare this
+    process's liveliness token `keys.alive(name)` on the session `open_bus` opened (it
+    lives as long as the session: the recorder sees it go when the process ends)."""
+    session = _bus.get("session")
+    if session is not None and "token" not in _bus:
+        try:
+            _bus["token"] = session.liveliness().declare_token(keys.alive(name))
+        except zenoh.ZError as exc:  # not fatal: the recorder then cannot tell a death
+            log.warning("%s: no liveliness token: %s", name, exc)
     print(f"READY {name}", flush=True)
     ready_file = os.environ.get("TANDEM_READY_FILE")
     if ready_file:
@@ -210,5 +235,40 @@ def publish_done(
 
 
 def open_bus(endpoint: str, router: bool = False) -> zenoh.Session:
-    """The process's Zenoh session."""
-    return open_session(BusConfig(endpoint=endpoint, router=router))
+    """The process's Zenoh session (`say_ready` declares the liveliness token on it)."""
+    session = open_session(BusConfig(endpoint=endpoint, router=router))
+    _bus["session"] = session
+    return session
+
+
+def watch_launcher_word(put) -> bool:
+    """Recorder: call put(word) for each word `tandem run` writes on the outcome pipe.
+
+    A word is one JSON line {"ended_by": ..., "detail": ...}: the launcher saw a process
+    die ("process_died:NAME", detail "NAME was killed by SIGKILL") or was stopped by a
+    signal ("interrupted"), and says so before it stops the processes. The pipe's read end
+    is $TANDEM_OUTCOME_FD (removed from the environment); returns False without it (docker
+    compose, a recorder started by hand: liveliness tokens alone tell a death there).
+    put runs on a reader thread (hand the word to a queue).
+    """
+    fd = os.environ.pop(OUTCOME_FD_ENV, None)
+    if fd is None or not fd.isdigit():
+        return False
+
+    def read() -> None:
+        with contextlib.suppress(OSError), os.fdopen(int(fd), "rb", buffering=0) as f:
+            buf = b""
+            while chunk := f.read(4096):
+                buf += chunk
+                while b"\n" in buf:
+                    line, buf = buf.split(b"\n", 1)
+                    try:
+                        word = json.loads(line)
+                    except ValueError:
+                        log.warning("recorder: unreadable word from the launcher: %r", line)
+                        continue
+                    if isinstance(word, dict) and isinstance(word.get("ended_by"), str):
+                        put(word)
+
+    threading.Thread(target=read, name="launcher-word", daemon=True).start()
+    return True

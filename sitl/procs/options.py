@@ -36,11 +36,15 @@ GCS_PORT = 14550  # where QGroundControl / MAVProxy listen (PX4 SITL sends there
 # internal streams (not log topics): name → columns
 RADIO_TX = {"quad": QuadSample._fields, "ugv": UgvSample._fields}  # float64 row columns
 RADIO_USED_COLUMNS = ("t_s", "stamp_s", "delay_s")  # a controller's use of a radio sample
-PROCESS_CODE = {"quad-sim": 1, "ugv-sim": 2, "quad-ctrl": 3, "ugv-ctrl": 4}  # /mavlink process
+# /mavlink `process`: the sim↔controller link ends (1–4) and the sims' GCS ports (5, 6)
+PROCESS_CODE = {
+    "quad-sim": 1, "ugv-sim": 2, "quad-ctrl": 3, "ugv-ctrl": 4, "quad-gcs": 5, "ugv-gcs": 6,
+}  # fmt: skip
 
 
 def counters_row(t_s: float, process: str, c) -> tuple:
-    """The /mavlink row of a link's traffic counters."""
+    """The /mavlink row of a port's traffic counters (anything with tx, rx, rx_bad, rx_stale
+    and rx_foreign: `tandem.comms.simlink.Counters`, `GcsEndpoint.link_counters`)."""
     return (t_s, PROCESS_CODE[process], c.tx, c.rx, c.rx_bad, c.rx_stale, c.rx_foreign)
 
 

@@ -10,6 +10,20 @@ processes: /relative (quadrotor and UGV true states of the same step) and
 the four vehicle processes and the radio have said they are done and every row
 they announced (each done message carries its row counts) has arrived, then writes
 summary.json with the same keys as the in-process engine.
+
+How the run ended (`tandem.sitl.sim.summary`: `completed`, `ended_by`, `ended_detail`;
+the same in the log's `outcome` metadata record, written just before the footer): the
+first cause it hears wins (`_Ending`): `tandem run`'s word on its outcome pipe (a process
+it saw die, or the signal that stopped it), a sim's done message that ends with a silent
+peer, a producer's Zenoh liveliness token gone before its done message (a death nobody
+announced: docker compose, or before the launcher's word), its own SIGINT/SIGTERM/SIGHUP
+("interrupted"). Cut short, it stops waiting for the radio and ends once each vehicle
+process has either sent its done message or left the Zenoh network (at most
+CUT_GRACE_S), takes the rows still in flight (DRAIN_S), and writes everything it
+received: the log is complete up to the cut (every physics step it got, /relative joined
+up to the last step both sims sent), then summary.json with completed false. Without any
+cause the run ran its course ("duration"). The summary's `port_drops` table
+(`port_drops`) says what each MAVLink port of the run accepted and dropped.
 """
 
 from __future__ import annotations
@@ -21,12 +35,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from tandem.analysis.logformat.schema import (
-    EVENT_BELOW_DECK,
-    EVENT_TOUCHDOWN,
     METADATA_DESIGN,
     METADATA_ENGINE,
+    METADATA_OUTCOME,
     METADATA_SCENARIO,
     TOPICS,
 )
@@ -34,19 +48,24 @@ from tandem.analysis.logformat.writer import LogWriter
 from tandem.comms import keys
 from tandem.comms.bus import decode_rows
 from tandem.comms.errors import CommsError
-from tandem.sitl.procs.common import Stop, open_bus, say_ready
-from tandem.sitl.procs.options import RADIO_USED_COLUMNS, SitlOptions
-from tandem.sitl.sim.engine import RunRecord, landing_counts
-from tandem.sitl.sim.summary import summarize
+from tandem.sitl.procs.common import Stop, open_bus, say_ready, watch_launcher_word
+from tandem.sitl.procs.options import PROCESS_CODE, RADIO_USED_COLUMNS, SitlOptions
+from tandem.sitl.sim.summary import NATURAL_ENDS, outcome, record_of_rows, summarize
 
-__all__ = ["PRODUCERS", "recorder_main"]
+__all__ = ["PORTS", "PRODUCERS", "VEHICLES", "port_drops", "recorder_main"]
 
 log = logging.getLogger(__name__)
 
-PRODUCERS = ("quad-sim", "ugv-sim", "quad-ctrl", "ugv-ctrl", "radio")
+VEHICLES = ("quad-sim", "ugv-sim", "quad-ctrl", "ugv-ctrl")
+PRODUCERS = (*VEHICLES, "radio")
 FLUSH_S = 0.5
 FLUSH_ROWS = 5000
 COMPLETE_TIMEOUT_S = 10.0  # wall seconds to wait for rows announced but not yet in
+DIED_GRACE_S = 0.3  # a token gone without a done message: wait this long for a better word
+CUT_GRACE_S = 8.0  # cut short: wait at most this long for the vehicles' end (> launcher's 5 s)
+DRAIN_S = 0.2  # cut short: then take rows in flight until none came for this long
+_TICK_S = 0.05  # the loop's longest wait for a message
+_ALIVE, _WORD = "\0alive", "\0word"  # inbox keys of a liveliness change, a launcher word
 
 
 class _Joiner:
@@ -76,7 +95,8 @@ class _Joiner:
 
 
 def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
-    """Record the run into out_dir/run.mcap and out_dir/summary.json."""
+    """Record the run into out_dir/run.mcap and out_dir/summary.json (see the module
+    docstring for how it ends and what it records of how the run ended)."""
     sc = opts.resolve()
     stop = Stop()
     out_dir = Path(out_dir)
@@ -102,7 +122,9 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
         session.declare_subscriber(
             keys.done("*"), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))
         ),
+        session.liveliness().declare_subscriber(keys.alive("*"), _on_token(inbox), history=True),
     ]
+    watch_launcher_word(lambda word: inbox.put((_WORD, word)))
     ready_q = session.declare_queryable(
         keys.RECORDER_READY, lambda q: q.reply(keys.RECORDER_READY, "yes")
     )
@@ -124,6 +146,7 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
     kept: dict[str, list[np.ndarray]] = {name: [] for name in TOPICS}
     held = dict.fromkeys(TOPICS, 0)
     done: dict[str, dict] = {}
+    end = _Ending()
     deck_top = sc.deck.top_m
     steps_per_s = sc.physics_rate_hz
 
@@ -158,52 +181,90 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
                 held[topic] = 0
         writer.flush()
 
+    def handle(key: str, data) -> None:
+        if key == _ALIVE:
+            end.token(data[0], data[1], data[0] in done)
+        elif key == _WORD:
+            end.word(data.get("ended_by"), data.get("detail"))
+        elif key.startswith(keys.DONE):
+            info = json.loads(data or b"{}")
+            name = key.rsplit("/", 1)[-1]
+            done[name] = info
+            end.done(name, info)
+            for k, n in info.get("rows", {}).items():
+                expected[k] = expected.get(k, 0) + n
+        elif key in ncols:
+            arr = decode_rows(data, ncols[key])
+            if arr is None:
+                return
+            received[key] = received.get(key, 0) + len(arr)
+            if key in (used_ugv, used_quad):
+                radio(rad.add("a" if key == used_ugv else "b", arr))
+                return
+            topic = key[len(keys.log("")) :]
+            put(topic, arr)
+            if topic == "/quad/state":
+                relative(rel.add("a", arr))
+            elif topic == "/ugv/state":
+                relative(rel.add("b", arr))
+
     flush.due = False
     last_flush = time.monotonic()
     try:
-        say_ready("recorder")
-        all_done_at = None
-        while not stop.requested:
-            if len(done) == len(PRODUCERS):
-                if complete():
-                    break
-                all_done_at = all_done_at or time.monotonic()
-                if time.monotonic() - all_done_at > COMPLETE_TIMEOUT_S:
-                    log.warning("rows missing after every producer was done: %s", {
-                        k: n - received.get(k, 0) for k, n in expected.items()
-                        if received.get(k, 0) < n})  # fmt: skip
-                    break
-            try:
-                key, data = inbox.get(timeout=FLUSH_S)
-            except queue.Empty:
-                key = None
-            if key is not None and key.startswith(keys.DONE):
-                info = json.loads(data or b"{}")
-                done[key.rsplit("/", 1)[-1]] = info
-                for k, n in info.get("rows", {}).items():
-                    expected[k] = expected.get(k, 0) + n
-            elif key is not None and key in ncols:
-                arr = decode_rows(data, ncols[key])
-                if arr is None:
-                    continue
-                received[key] = received.get(key, 0) + len(arr)
-                if key in (used_ugv, used_quad):
-                    radio(rad.add("a" if key == used_ugv else "b", arr))
-                    continue
-                topic = key[len(keys.log("")) :]
-                put(topic, arr)
-                if topic == "/quad/state":
-                    relative(rel.add("a", arr))
-                elif topic == "/ugv/state":
-                    relative(rel.add("b", arr))
-            now = time.monotonic()
-            flush.due = now - last_flush >= FLUSH_S
-            if flush.due or any(h >= FLUSH_ROWS for h in held.values()):
-                flush()
-                last_flush = now
+        try:
+            say_ready("recorder")
+            all_done_at = None
+            while not stop.requested:
+                end.settle(done)
+                if end.cause is not None:  # cut short: the vehicles' rows up to their end
+                    if end.accounted(VEHICLES, done) and complete():
+                        break
+                    if end.waited_s() > CUT_GRACE_S:
+                        log.warning("recorder: run cut short (%s); not heard the end of %s "
+                                    "within %g s", end.cause, ", ".join(
+                                        n for n in VEHICLES if not end.accounted((n,), done)),
+                                    CUT_GRACE_S)  # fmt: skip
+                        break
+                elif len(done) == len(PRODUCERS):
+                    if complete():
+                        break
+                    all_done_at = all_done_at or time.monotonic()
+                    if time.monotonic() - all_done_at > COMPLETE_TIMEOUT_S:
+                        log.warning("rows missing after every producer was done: %s", {
+                            k: n - received.get(k, 0) for k, n in expected.items()
+                            if received.get(k, 0) < n})  # fmt: skip
+                        break
+                try:
+                    key, data = inbox.get(timeout=_TICK_S)
+                except queue.Empty:
+                    key = None
+                if key is not None:
+                    handle(key, data)
+                now = time.monotonic()
+                flush.due = now - last_flush >= FLUSH_S
+                if flush.due or any(h >= FLUSH_ROWS for h in held.values()):
+                    flush()
+                    last_flush = now
+            if end.cause is not None:  # rows still in flight from the processes' last flush
+                quiet_until = time.monotonic() + DRAIN_S
+                while time.monotonic() < quiet_until:
+                    try:
+                        handle(*inbox.get(timeout=DRAIN_S))
+                        quiet_until = time.monotonic() + DRAIN_S
+                    except queue.Empty:
+                        break
+        except KeyboardInterrupt:
+            end.interrupted()
         flush(force_all=True)
-    except KeyboardInterrupt:
-        flush(force_all=True)
+        rows = {
+            t: np.concatenate(b) if b else np.empty((0, len(TOPICS[t].columns)))
+            for t, b in kept.items()
+        }
+        for t in ("/quad/state", "/ugv/state", "/relative", "/mavlink"):  # blocks interleave
+            rows[t] = rows[t][np.argsort(rows[t][:, 0], kind="stable")]
+        rec = record_of_rows(sc, engine, rows, time.perf_counter() - wall0)
+        rec.ended_by = end.ended_by()
+        writer.metadata(METADATA_OUTCOME, outcome(rec, end.detail))
     finally:
         writer.close()
         session.put(keys.done("recorder"), json.dumps({"log": str(path)}))
@@ -212,38 +273,154 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
         for s in subs:
             s.undeclare()
         session.close()
-    rows = {
-        t: np.concatenate(b) if b else np.empty((0, len(TOPICS[t].columns)))
-        for t, b in kept.items()
-    }
-    for t in ("/quad/state", "/ugv/state", "/relative"):  # blocks may interleave
-        rows[t] = rows[t][np.argsort(rows[t][:, 0], kind="stable")]
-    rec = _record(sc, engine, rows, time.perf_counter() - wall0)
-    if len(rows["/relative"]):
-        summary = summarize(rec, str(path))
-        loop = done.get("quad-sim", {}).get("loop_wall_s")
-        summary["loop_wall_s"] = loop  # the sims' stepping alone, without start-up
-        if loop:
-            summary["real_time_factor"] = rec.end_time_s / loop
-        summary["radio_counts"] = done.get("radio", {}).get("counts")
-        cpu = {name: info.get("cpu_s") for name, info in done.items()}
-        cpu["recorder"] = time.process_time()
-        summary["process_cpu_s"] = cpu  # CPU time of each process (the radio's at its end)
-        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    ports = port_drops(done, rows["/mavlink"])
+    summary = summarize(rec, str(path), detail=end.detail, port_drops=ports)
+    loop = done.get("quad-sim", {}).get("loop_wall_s")
+    summary["loop_wall_s"] = loop  # the sims' stepping alone, without start-up
+    if loop:
+        summary["real_time_factor"] = rec.end_time_s / loop
+    summary["radio_counts"] = done.get("radio", {}).get("counts")
+    cpu = {name: info.get("cpu_s") for name, info in done.items()}
+    cpu["recorder"] = time.process_time()
+    summary["process_cpu_s"] = cpu  # CPU time of each process (the radio's at its end)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if end.cause is not None:
+        log.warning("recorder: run cut short at t = %.3f s: %s%s", rec.end_time_s,
+                    rec.ended_by, f" ({end.detail})" if end.detail else "")  # fmt: skip
     return 0
 
 
-def _record(sc, engine: str, rows: dict, wall_s: float) -> RunRecord:
-    """A RunRecord of the SITL run, for `summarize` (the same fields as the engine's)."""
-    rec = RunRecord(scenario=sc, engine=engine, rows=rows, wall_s=wall_s)
-    contact = rows["/contact"]
-    event = contact[:, 1] if len(contact) else contact
-    touch = contact[event == EVENT_TOUCHDOWN] if len(contact) else contact
-    if len(touch):
-        rec.touchdown_time_s = float(touch[0, 0])
-        rec.touchdown_offset_m = (float(touch[0, 2]), float(touch[0, 3]))
-    rec.below_deck_outside_footprint = bool(len(contact) and np.any(event == EVENT_BELOW_DECK))
-    rec.descents, rec.aborts = landing_counts(rows["/landing"])
-    rel = rows["/relative"]
-    rec.end_time_s = float(rel[-1, 0]) if len(rel) else 0.0
-    return rec
+def _on_token(inbox: queue.SimpleQueue):
+    """Liveliness callback: (process name, whether its token is present) into the inbox."""
+
+    def on_token(sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        inbox.put((_ALIVE, (name, sample.kind == zenoh.SampleKind.PUT)))
+
+    return on_token
+
+
+class _Ending:
+    """How the run ends, from what the recorder hears (first cause wins).
+
+    Causes, definitive at once: the launcher's word (`watch_launcher_word`), a done message
+    whose ended_by is not a natural end (a sim's "peer_silent:NAME"), the recorder's own
+    stop signal ("interrupted", unless a cause came first). Inferred: a producer's
+    liveliness token that goes before its done message is a tentative death, confirmed
+    DIED_GRACE_S later if no definitive cause and no done message for it came meanwhile
+    (the done message, and `tandem run`'s word, may travel behind the token's end):
+    "process_died:NAME", or "bus_lost" when several producers went within that time (the
+    recorder's Zenoh router is gone).
+    """
+
+    def __init__(self) -> None:
+        self.cause: str | None = None
+        self.detail: str | None = None
+        self._at = 0.0
+        self._gone: dict[str, float] = {}  # producer → when its token went (no done then)
+        self._seen: set[str] = set()  # producers whose token we saw
+
+    def _set(self, cause: str, detail: str | None) -> None:
+        if self.cause is None:
+            self.cause, self.detail, self._at = cause, detail, time.monotonic()
+
+    def word(self, cause: str | None, detail: str | None) -> None:
+        if cause:
+            self._set(cause, detail)
+
+    def done(self, name: str, info: dict) -> None:
+        self._gone.pop(name, None)
+        e = info.get("ended_by")
+        if isinstance(e, str) and e not in NATURAL_ENDS:
+            self._set(e, info.get("ended_detail") or f"{name} ended its loop: {e}")
+
+    def token(self, name: str, present: bool, is_done: bool) -> None:
+        if name not in PRODUCERS:
+            return
+        if present:
+            self._seen.add(name)
+        elif not is_done:
+            self._gone.setdefault(name, time.monotonic())
+
+    def settle(self, done: dict) -> None:
+        """Confirm tentative deaths older than DIED_GRACE_S (no done message came)."""
+        for name in [n for n in self._gone if n in done]:
+            del self._gone[name]
+        if self.cause is not None or not self._gone:
+            return
+        first = min(self._gone.values())
+        if time.monotonic() - first < DIED_GRACE_S:
+            return
+        names = sorted(n for n, t in self._gone.items() if t - first < DIED_GRACE_S)
+        if len(names) > 1:
+            self._set("bus_lost", f"{', '.join(names)} left the Zenoh network at once")
+        else:
+            self._set(f"process_died:{names[0]}",
+                      f"{names[0]} left the Zenoh network without its done message")  # fmt: skip
+
+    def interrupted(self) -> None:
+        self._set("interrupted", "the recorder was stopped by a signal")
+
+    def accounted(self, names, done: dict) -> bool:
+        """Whether each of names has ended: its done message, its token gone, or (once a
+        cause is DIED_GRACE_S old) no token ever seen: it never got ready, so sent no row."""
+        never = self.cause is not None and self.waited_s() > DIED_GRACE_S
+        return all(n in done or n in self._gone or (never and n not in self._seen)
+                   for n in names)  # fmt: skip
+
+    def waited_s(self) -> float:
+        return time.monotonic() - self._at
+
+    def ended_by(self) -> str | None:
+        """The cause (None: the run ran its course)."""
+        return self.cause
+
+
+PORTS = {  # summary port name → (the process that owns it, its /mavlink process name)
+    "quad-sim/ctrl": ("quad-sim", "quad-sim"),
+    "quad-sim/gcs": ("quad-sim", "quad-gcs"),
+    "ugv-sim/ctrl": ("ugv-sim", "ugv-sim"),
+    "ugv-sim/gcs": ("ugv-sim", "ugv-gcs"),
+    "quad-ctrl/sim": ("quad-ctrl", "quad-ctrl"),
+    "ugv-ctrl/sim": ("ugv-ctrl", "ugv-ctrl"),
+}
+_COUNTS = ("tx", "rx", "rx_bad", "rx_stale", "rx_foreign")
+
+
+def port_drops(done: dict[str, dict], mavlink: np.ndarray) -> dict[str, dict]:
+    """The summary's `port_drops`: each MAVLink port of the run with what it accepted and
+    dropped.
+
+    Per port (`PORTS`: "quad-sim/ctrl" the quad-sim's controller link, "quad-sim/gcs" its
+    ground-station port, ..., "quad-ctrl/sim" the controller's end of the link):
+    tx, rx, rx_bad, rx_stale, rx_foreign (as in /mavlink), dropped = rx_bad + rx_stale +
+    rx_foreign, `address` (host:port, null if not reported), `source` "done" (the
+    process's final counts, with its finer reasons in `reasons`) or "mavlink" (it sent no
+    done message: its last /mavlink row, at sim time `as_of_s`). A port with neither is
+    left out.
+    """
+    cols = TOPICS["/mavlink"].columns
+    out: dict[str, dict] = {}
+    for port, (proc, code_name) in PORTS.items():
+        info = done.get(proc)
+        counts = None
+        if info is not None:
+            if port in info.get("ports", {}):
+                counts = dict(info["ports"][port])
+            elif port.endswith(("/sim", "/ctrl")) and "counters" in info:
+                counts = dict(info["counters"])
+        if counts is not None:
+            entry = {"address": counts.pop("address", None), "source": "done", "as_of_s": None}
+            detail = counts.pop("detail", None)
+            entry.update({k: int(counts.pop(k, 0)) for k in _COUNTS})
+            entry["reasons"] = detail if detail is not None else counts
+        else:
+            rows = mavlink[mavlink[:, 1] == PROCESS_CODE[code_name]] if len(mavlink) else mavlink
+            if not len(rows):
+                continue
+            last = rows[-1]
+            entry = {"address": None, "source": "mavlink", "as_of_s": float(last[0])}
+            entry.update({k: int(last[cols.index(k)]) for k in _COUNTS})
+        entry["dropped"] = entry["rx_bad"] + entry["rx_stale"] + entry["rx_foreign"]
+        out[port] = entry
+    return out

@@ -6,6 +6,17 @@ engine), talks to its onboard controller over the lockstep MAVLink link
 its true state to the recorder. Lockstep: a sim sends the measured state of control
 step j and steps only when its controller answered for j. Real time (`--realtime`):
 each physics step is paced to the shared epoch plus its sim time.
+
+Every sim second each sim logs a /mavlink row of its controller link's counters and one of
+its GCS port's (process codes in `tandem.sitl.procs.options.PROCESS_CODE`), and one more of
+each at its end. Its done message says how its loop ended (`ended_by`: "duration", or
+"peer_silent:PEER"), the sim time it reached, its ports and their counters.
+
+A silent peer (the controller does not answer a step, or the quad-sim gets no UGV true
+pose, for --peer-timeout wall seconds: a hung or dead peer that `tandem run` did not
+already stop the run for) is one line on stderr naming it and the sim time; the sim then
+sends its done message with ended_by "peer_silent:PEER" and exits with status
+`EXIT_PEER_SILENT` (3), so the run ends and the recorder records why.
 """
 
 from __future__ import annotations
@@ -20,9 +31,11 @@ import numpy as np
 from tandem.analysis.logformat.schema import TOPICS
 from tandem.comms import frames, keys
 from tandem.comms.bus import RowSubscriber
+from tandem.comms.errors import CommsError
 from tandem.comms.gcs import GcsEndpoint, Telemetry
 from tandem.comms.simlink import SimLink, StateMsg, mavlink
 from tandem.sitl.procs.common import (
+    EXIT_PEER_SILENT,
     LogStreams,
     Stop,
     open_bus,
@@ -40,6 +53,44 @@ log = logging.getLogger(__name__)
 
 _ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
 _IN_AIR = mavlink.MAV_LANDED_STATE_IN_AIR
+
+
+class _PeerSilentError(Exception):
+    """The sim's peer (its controller, or the ugv-sim's true pose) stayed silent."""
+
+    def __init__(self, peer: str, detail: str) -> None:
+        super().__init__(detail)
+        self.peer = peer
+
+
+def _controls(link: SimLink, time_usec: int, peer: str) -> tuple[float, ...]:
+    """The controller's answer for time_usec; _PeerSilentError after the link's peer timeout."""
+    try:
+        return link.recv_controls(time_usec)
+    except CommsError as exc:
+        raise _PeerSilentError(peer, str(exc)) from None
+
+
+def _ports_info(name: str, link: SimLink, gcs: GcsEndpoint) -> dict:
+    """The done message's ports: the controller link and the GCS port, with counters."""
+    host, port = link.address
+    ghost, gport = gcs.local_address
+    return {
+        "ports": {
+            f"{name}/ctrl": {"address": f"{host}:{port}", **link.counters.as_dict()},
+            f"{name}/gcs": {"address": f"{ghost}:{gport}", **gcs.link_counters._asdict(),
+                            "detail": {k: v for k, v in gcs.counters.items() if "." not in k}},
+        },
+        "counters": link.counters.as_dict(), "gcs": dict(gcs.counters),
+    }  # fmt: skip
+
+
+def _silent(name: str, exc: _PeerSilentError, t_s: float, timeout_s: float) -> dict:
+    """One line naming the silent peer; the done message's ending."""
+    log.error("%s: %s silent for %g s at t = %.3f s (%s); ending the run", name, exc.peer,
+              timeout_s, t_s, exc)  # fmt: skip
+    detail = f"{name}: {exc.peer} silent for {timeout_s:g} s at t = {t_s:.3f} s"
+    return {"ended_by": f"peer_silent:{exc.peer}", "end_time_s": t_s, "ended_detail": detail}
 
 
 def _epoch(session, timeout_s: float) -> float:
@@ -73,6 +124,20 @@ def quad_sim_main(opts: SitlOptions) -> int:
                       bind=(opts.host, 0))  # fmt: skip
     plant = QuadPlant(sc)
     ugv_rows: dict[int, list] = {}
+    t = 0.0
+    loop0 = time.perf_counter()
+
+    def counters(t_s: float) -> None:
+        logs.add("/mavlink", counters_row(t_s, "quad-sim", link.counters))
+        logs.add("/mavlink", counters_row(t_s, "quad-gcs", gcs.link_counters))
+
+    def done(ending: dict) -> None:
+        counters(t)
+        logs.flush()
+        publish_done(session, "quad-sim", {**ending, **_ports_info("quad-sim", link, gcs),
+                                           "loop_wall_s": time.perf_counter() - loop0},
+                     [logs])  # fmt: skip
+
     try:
         wait_recorder(session, SETUP_TIMEOUT_S)
         say_ready("quad-sim")
@@ -101,7 +166,7 @@ def quad_sim_main(opts: SitlOptions) -> int:
                     round(t * 1000), roll, pitch, yaw, p, q, r, north, east, down, vn, ve, vd,
                     _ON_GROUND if plant.landed else _IN_AIR,
                 ))  # fmt: skip
-                u = tuple(link.recv_controls(round(t * 1e6))[:4])
+                u = tuple(_controls(link, round(t * 1e6), "quad-ctrl")[:4])
                 if t >= gcs.next_due_s:
                     gcs.update(t, _quad_telemetry(qs, plant.landed))
                 if k % (ppc * 50) == 0:
@@ -117,14 +182,13 @@ def quad_sim_main(opts: SitlOptions) -> int:
             if event is not None:
                 logs.add("/contact", contact_row(event, (k + 1) * dt, plant))
             if k % round(1.0 / dt) == 0:
-                logs.add("/mavlink", counters_row(t, "quad-sim", link.counters))
+                counters(t)
                 print(f"PROGRESS {t:.3f}", flush=True)
-        logs.flush()
-        publish_done(session, "quad-sim", {
-            "counters": link.counters.as_dict(), "gcs": dict(gcs.counters),
-            "loop_wall_s": time.perf_counter() - loop0,
-        }, [logs])  # fmt: skip
+        done({"ended_by": "duration" if k == n else "interrupted", "end_time_s": t})
         return 0
+    except _PeerSilentError as exc:
+        done(_silent("quad-sim", exc, t, opts.peer_timeout_s))
+        return EXIT_PEER_SILENT
     except KeyboardInterrupt:
         logs.flush()
         return 0
@@ -163,7 +227,7 @@ def _ugv_pose(sub: RowSubscriber, rows: dict, k: int, dt: float, timeout_s: floa
     while k not in rows or k + 1 not in rows:
         item = sub.recv(timeout_s)
         if item is None:
-            raise OSError(f"ugv-sim sent no true pose for {timeout_s:g} s")
+            raise _PeerSilentError("ugv-sim", f"no true pose for physics step {k}")
         _store(rows, item[1], dt)
     return rows[k][1:4], rows[k + 1][1:4]
 
@@ -183,6 +247,18 @@ def ugv_sim_main(opts: SitlOptions) -> int:
     gcs = GcsEndpoint(UGV_SYSID, "rover", remote=opts.gcs_address,
                       bind=(opts.host, 0))  # fmt: skip
     plant = UgvPlant(sc)
+    t = 0.0
+
+    def counters(t_s: float) -> None:
+        logs.add("/mavlink", counters_row(t_s, "ugv-sim", link.counters))
+        logs.add("/mavlink", counters_row(t_s, "ugv-gcs", gcs.link_counters))
+
+    def done(ending: dict) -> None:
+        counters(t)
+        logs.flush()
+        publish_done(session, "ugv-sim", {**ending, **_ports_info("ugv-sim", link, gcs)},
+                     [logs])  # fmt: skip
+
     try:
         wait_recorder(session, SETUP_TIMEOUT_S)
         say_ready("ugv-sim")
@@ -207,7 +283,7 @@ def ugv_sim_main(opts: SitlOptions) -> int:
                     StateMsg(round(t * 1000), zero, zero, yaw, zero, zero, zero,
                              north, east, zero, zero, zero, zero, stopped_state)
                 )  # fmt: skip
-                c = link.recv_controls(round(t * 1e6))
+                c = _controls(link, round(t * 1e6), "ugv-ctrl")
                 vc = (c[0], c[1])
                 if t >= gcs.next_due_s:
                     gcs.update(t, _ugv_telemetry(us, vc))
@@ -215,13 +291,14 @@ def ugv_sim_main(opts: SitlOptions) -> int:
                     gcs.poll()
             plant.step(vc)
             if k % round(1.0 / dt) == 0:
-                logs.add("/mavlink", counters_row(t, "ugv-sim", link.counters))
-        logs.flush()
-        publish_done(session, "ugv-sim", {"counters": link.counters.as_dict(),
-                                          "gcs": dict(gcs.counters)}, [logs])  # fmt: skip
+                counters(t)
+        done({"ended_by": "duration" if k == n else "interrupted", "end_time_s": t})
         if not quad_done.wait(opts.peer_timeout_s):
             log.warning("ugv-sim: the quad-sim did not finish within %g s", opts.peer_timeout_s)
         return 0
+    except _PeerSilentError as exc:
+        done(_silent("ugv-sim", exc, t, opts.peer_timeout_s))
+        return EXIT_PEER_SILENT
     except KeyboardInterrupt:
         logs.flush()
         return 0
