@@ -1,4 +1,7 @@
-"""Shared fixtures: engine runs are cached per session (each takes seconds)."""
+"""Shared fixtures: engine runs are cached per session (each takes seconds); helpers for
+tests that start real processes (free loopback ports, process groups, the processes and
+UDP ports of one run found through /proc, never by name machine-wide, so that tests run
+side by side under `pytest -n 2`)."""
 
 from __future__ import annotations
 
@@ -81,3 +84,61 @@ def reap(procs: dict[str, subprocess.Popen], grace_s: float = 5.0) -> None:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(p.pid, signal.SIGKILL)
             p.wait()
+
+
+def run_processes(root: int) -> dict[int, tuple[int, list[str]]]:
+    """Every live process descending from pid root (e.g. a `tandem run` launcher):
+    pid -> (start time in clock ticks, command line). Zombies are left out."""
+    parent, info = {}, {}
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            stat = Path(f"/proc/{pid}/stat").read_text()
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        fields = stat.rsplit(")", 1)[1].split()  # after "pid (comm)": state ppid ...
+        if fields[0] == "Z":
+            continue
+        parent[int(pid)] = int(fields[1])
+        info[int(pid)] = (int(fields[19]), cmd.split("\0")[:-1])
+    out = {}
+    for pid, item in info.items():
+        p = pid
+        for _ in range(20):
+            p = parent.get(p, 0)
+            if p == root:
+                out[pid] = item
+                break
+            if p <= 1:
+                break
+    return out
+
+
+def process_alive(pid: int, start_ticks: int) -> bool:
+    """True while the process pid started at start_ticks (not a reused pid) is alive and
+    not a zombie."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return False
+    return fields[0] != "Z" and int(fields[19]) == start_ticks
+
+
+def udp_ports(pids) -> dict[int, int]:
+    """The loopback/any UDP sockets the processes pids hold: local port -> the kernel's
+    drop count of that socket (/proc/net/udp)."""
+    inodes = set()
+    for pid in pids:
+        try:
+            for fd in os.listdir(f"/proc/{pid}/fd"):
+                link = os.readlink(f"/proc/{pid}/fd/{fd}")
+                if link.startswith("socket:["):
+                    inodes.add(int(link[8:-1]))
+        except OSError:
+            continue
+    ports = {}
+    for line in Path("/proc/net/udp").read_text().splitlines()[1:]:
+        f = line.split()
+        if int(f[9]) in inodes:
+            ports[int(f[1].split(":")[1], 16)] = int(f[12])
+    return ports

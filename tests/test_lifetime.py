@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -72,7 +73,8 @@ class _Run:
         return (self.tmp / f"{name}.stderr").read_text()
 
     def left(self) -> list[int]:
-        return _pids(self.tag)
+        # the port as a whole word: 127.0.0.1:4123 must not match another run's :41234
+        return _pids(f"tcp/{re.escape(self.tag)}( |$)")
 
     def cleanup(self) -> None:
         for p in self.procs:
@@ -160,7 +162,7 @@ def test_a_killed_launcher_leaves_no_process(run):
 @pytest.mark.timeout(180)
 def test_a_killed_process_is_named_with_its_signal(run):
     proc, _ = _start_long_run(run)
-    (sim,) = _pids(f"tandem.sitl.cli quad-sim .*{run.tag}")
+    (sim,) = _pids(f"tandem.sitl.cli quad-sim .*tcp/{re.escape(run.tag)}( |$)")
     os.kill(sim, signal.SIGKILL)
     assert proc.wait(timeout=30) == 1
     err = run.stderr("first")

@@ -208,7 +208,7 @@ def test_a_killed_recorder_leaves_a_readable_log(tmp_path):
             not log_path.exists() or log_path.stat().st_size < 2_000_000
         ):
             time.sleep(0.2)
-        pattern = f"tandem.sitl.cli recorder seed-delay-1s.*{q}"
+        pattern = f"tandem.sitl.cli recorder seed-delay-1s .*--quad-port {q}( |$)"
         found = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True,
                                check=False)  # fmt: skip
         out = found.stdout.split()
