@@ -49,6 +49,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 from tandem.analysis.logformat.reader import read_log
 from tandem.analysis.logformat.schema import TOPICS
@@ -421,8 +422,9 @@ def test_junk_on_the_radio_tx_key_is_dropped_and_the_run_completes(quiet, tmp_pa
         junk = _radio_junk(w.tx["quad"], w.tx["ugv"], 200, random.Random(10))
         replayed = sum(1 for m in junk for msgid, sysid, _, _ in parse_states(m)
                        if (msgid, sysid) == (MSG_TANDEM_QUAD_STATE, 1))  # fmt: skip
-        for data in junk:
-            w.session.put(net.key("radio/tx/quad"), data)
+        for data in junk:  # BLOCK: none of the 200 is dropped on our side
+            w.session.put(net.key("radio/tx/quad"), data,
+                          congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
         assert run.finish() == 0, run.stderr()[-3000:]
         w.wait(lambda: "radio" in w.done, "the radio's done message", run, 10)
     rows = run.rows()

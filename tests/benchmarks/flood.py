@@ -13,8 +13,8 @@ Prints the datagrams sent per port; what each port's owner dropped, from its don
 message (link counters: foreign address/ids, bad, stale, duplicates, future; GCS
 endpoint: bad, foreign, ignored, and how many it read at all), the last /mavlink row
 of the log, the kernel's drops of each socket (/proc/net/udp, sampled while it is
-open), and summary.json's radio counts; and whether /quad/state and /ugv/state are
-identical. Exit 0 if identical and N were sent, 1 otherwise. Not collected by pytest.
+open), and summary.json's radio counts and per-port drops; and whether /quad/state and
+/ugv/state are identical. Exit 0 if identical and N were sent, 1 otherwise. Not collected by pytest.
 """
 
 from __future__ import annotations
@@ -149,7 +149,9 @@ def main() -> int:
             r = rows[-1]
             print(f"  /mavlink last row {role:9s} t {r[0]:g} s: tx {r[2]:.0f} rx {r[3]:.0f} "
                   f"rx_bad {r[4]:.0f} rx_stale {r[5]:.0f} rx_foreign {r[6]:.0f}")  # fmt: skip
-    print(f"  summary.json radio_counts {json.dumps(run.summary().get('radio_counts'))}")
+    for key in ("radio_counts", "port_drops"):  # port_drops: summaries from 53e66cf on
+        if key in run.summary():
+            print(f"  summary.json {key} {json.dumps(run.summary()[key])}")
     for topic, ok in same.items():
         print(f"{topic}: {'identical' if ok else 'DIFFERENT'} ({b[topic].shape[0]} rows)")
     print(f"logs in {tmp}")
