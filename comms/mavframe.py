@@ -11,9 +11,10 @@ without checking the signature; anything else (bad CRC, unknown id, garbage) is
 counted and skipped. Tests check both directions against pymavlink.
 
 The radio's two state messages (the tandem dialect, `comms/dialect/tandem.xml`:
-TANDEM_QUAD_STATE 61000 and TANDEM_UGV_STATE 61001, all state fields float64) are
-framed here too, a batch at a time: `pack_states` writes concatenated MAVLink 2
-frames, `parse_states` reads them back, counting (`StateStats`) and skipping
+TANDEM_QUAD_STATE 61000 and TANDEM_UGV_STATE 61001, all state fields float64), and
+the radio's lockstep slot marker TANDEM_RADIO_SLOT 61002, are framed here too, a batch
+at a time: `pack_states` writes concatenated MAVLink 2 frames, `parse_states` reads them
+back, counting (`StateStats`) and skipping
 whatever is malformed. Their ids, CRC extras and wire layouts are written out
 below rather than imported from the generated dialect module (1.8 MB, half a second
 to import); tests check them against that module and the XML.
@@ -39,8 +40,10 @@ except ImportError:  # pragma: no cover - pymavlink's own fallback
 __all__ = [
     "MESSAGES",
     "MSG_TANDEM_QUAD_STATE",
+    "MSG_TANDEM_RADIO_SLOT",
     "MSG_TANDEM_UGV_STATE",
     "QUAD_STATE_FIELDS",
+    "RADIO_SLOT_FIELDS",
     "STATE_MESSAGES",
     "UGV_STATE_FIELDS",
     "FrameStats",
@@ -148,6 +151,7 @@ class Framer:
 
 MSG_TANDEM_QUAD_STATE = 61000
 MSG_TANDEM_UGV_STATE = 61001
+MSG_TANDEM_RADIO_SLOT = 61002
 
 # A sample is a tuple in the XML's declaration order (pymavlink's *_encode arguments);
 # integers for time_usec, seq and landed, floats for the rest.
@@ -155,6 +159,7 @@ QUAD_STATE_FIELDS = (
     "time_usec", "seq", "x", "vx", "ax", "jx", "y", "vy", "ay", "jy", "z", "landed",
 )  # fmt: skip
 UGV_STATE_FIELDS = ("time_usec", "seq", "X", "Y", "heading", "vbar_x", "vbar_y")
+RADIO_SLOT_FIELDS = ("time_usec", "seq", "status")
 
 
 @dataclass(frozen=True)
@@ -180,6 +185,10 @@ STATE_MESSAGES = {
         "TANDEM_UGV_STATE", UGV_STATE_FIELDS, 170, struct.Struct("<Q5dI"),
         itemgetter(0, 2, 3, 4, 5, 6, 1),
         itemgetter(0, 6, 1, 2, 3, 4, 5),
+    ),
+    MSG_TANDEM_RADIO_SLOT: _StateSpec(
+        "TANDEM_RADIO_SLOT", RADIO_SLOT_FIELDS, 105, struct.Struct("<QIB"),
+        itemgetter(0, 1, 2), itemgetter(0, 1, 2),
     ),
 }  # fmt: skip
 
@@ -209,7 +218,7 @@ class StateStats:
     bad_crc: int = 0  # checksum mismatch
     bad_length: int = 0  # payload length 0 (MAVLink 2 sends at least one byte)
     bad_flags: int = 0  # an incompat flag this parser does not know (spec: drop the frame)
-    unknown: int = 0  # a message id other than the two state messages
+    unknown: int = 0  # a message id other than the dialect's three
     truncated: int = 0  # header or frame runs past the end of the data
     junk: int = 0  # bytes skipped while looking for a start marker
 

@@ -2,65 +2,172 @@
 
 A sample stamped t (sim time, first column of its row) is delivered to the other
 vehicle at t + τ, never earlier: the buffer holds it until then. In lockstep the
-receiver itself waits for the sample stamped exactly t − τ, so the radio passes
-samples on at once and the delay is exact to the step; in real time the radio
-holds each sample until the wall clock reaches epoch + t + τ.
+receiver itself waits for its step's deliveries, so the radio passes samples on at
+once and the delay is exact to the step; in real time the radio holds each sample
+until the wall clock reaches epoch + t + τ.
 
-Impairments (robustness runs): a random extra latency before the buffer, uniform
-in [0, jitter_s] (absorbed while it is below τ; beyond, the sample is late), and
-loss with probability `loss` (the sample is dropped). Knows nothing of what the
-rows mean.
+Impairments (off by default; a scenario's `[radio]` table, or `tandem run`/`tandem
+radio` options), the same in every engine:
+
+- loss: each sample is dropped with probability `loss` (status DROPPED);
+- outages: every sample stamped in [start, start + length) of an outage is lost
+  (status OUTAGE), both directions;
+- jitter: a random extra latency L, uniform in [0, jitter_s], before the buffer. While
+  L ≤ τ the buffer absorbs it and the sample is delivered at exactly t + τ; beyond, it
+  is late (status LATE): delivered as soon as it arrives, at t + L (in lockstep at the
+  first control step at or after t + L).
+
+Fates are drawn per direction in stamp order from their own seeded stream
+(`LinkFates`: two uniforms per sample, whatever becomes of it), so a lockstep run is
+deterministic and the in-process engine and the SITL radio lose, and delay, the
+same samples. Knows nothing of what the rows mean.
 """
 
 from __future__ import annotations
 
 import heapq
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["DELIVERED", "DROPPED", "LATE", "Impairments", "RadioBuffer"]
+__all__ = [
+    "DELIVERED",
+    "DROPPED",
+    "LATE",
+    "OUTAGE",
+    "Impairments",
+    "LinkFates",
+    "LockstepLink",
+    "RadioBuffer",
+    "link_fates",
+]
 
-DELIVERED, LATE, DROPPED = 0, 1, 2
+DELIVERED, LATE, DROPPED, OUTAGE = 0, 1, 2, 3  # /radio/link status codes
+_STREAM = 7919  # the radio's stream key beside the run's seed (the plants use others)
+_BLOCK = 1024  # uniforms drawn at a time, per direction
 
 
 @dataclass(frozen=True)
 class Impairments:
-    """Optional link impairments (off by default)."""
+    """Link impairments (off by default). Times in sim seconds."""
 
     jitter_s: float = 0.0  # extra latency, uniform in [0, jitter_s]
     loss: float = 0.0  # probability a sample is dropped
+    # (start_s, length_s) each: every sample stamped inside is lost, both directions
+    outages: tuple[tuple[float, float], ...] = ()
 
     def __post_init__(self) -> None:
-        if self.jitter_s < 0.0:
-            raise ValueError("radio jitter must be non-negative")
+        if not (math.isfinite(self.jitter_s) and self.jitter_s >= 0.0):
+            raise ValueError(f"radio jitter_s must be finite and non-negative, got {self.jitter_s}")
         if not 0.0 <= self.loss < 1.0:
-            raise ValueError("radio loss probability must be in [0, 1)")
+            raise ValueError(f"radio loss probability must be in [0, 1), got {self.loss}")
+        for out in self.outages:
+            if len(out) != 2:
+                raise ValueError(f"radio outage must be (start_s, length_s), got {out!r}")
+            start, length = out
+            if not (math.isfinite(start) and start >= 0.0):
+                raise ValueError(f"radio outage start must be finite and ≥ 0 s, got {start}")
+            if not (math.isfinite(length) and length > 0.0):
+                raise ValueError(f"radio outage length must be finite and > 0 s, got {length}")
+
+    @property
+    def active(self) -> bool:
+        """Whether any impairment is on."""
+        return bool(self.loss or self.jitter_s or self.outages)
+
+    def in_outage(self, stamp_s: float) -> bool:
+        """Whether a sample stamped stamp_s falls in an outage."""
+        return any(start <= stamp_s < start + length for start, length in self.outages)
+
+
+class LinkFates:
+    """The fate of each sample on one direction of the link, in stamp order.
+
+    `next(stamp_s)` → (status, extra latency L in s): OUTAGE or DROPPED (L = 0), or
+    DELIVERED with L (the caller compares L with τ). Two uniforms are used per sample
+    (loss, then jitter) whatever its fate, so an outage does not shift the later draws.
+    """
+
+    def __init__(self, impairments: Impairments, seed: int, direction: int) -> None:
+        self.imp = impairments
+        self._rng = np.random.default_rng([int(seed), _STREAM, int(direction)])
+        self._u: list[float] = []
+        self._i = 0
+
+    def next(self, stamp_s: float) -> tuple[int, float]:
+        if self._i >= len(self._u):
+            self._u = self._rng.random(2 * _BLOCK).tolist()
+            self._i = 0
+        u_loss, u_jitter = self._u[self._i], self._u[self._i + 1]
+        self._i += 2
+        imp = self.imp
+        if imp.outages and imp.in_outage(stamp_s):
+            return OUTAGE, 0.0
+        if u_loss < imp.loss:
+            return DROPPED, 0.0
+        return DELIVERED, u_jitter * imp.jitter_s
+
+
+def link_fates(impairments: Impairments, seed: int) -> tuple[LinkFates, LinkFates]:
+    """Both directions' fates (0 quadrotor→UGV, 1 UGV→quadrotor) of a run's seed."""
+    return LinkFates(impairments, seed, 0), LinkFates(impairments, seed, 1)
+
+
+class LockstepLink:
+    """One direction in lockstep: the control step each sample is delivered at, or none.
+
+    A sample of the sender's step s (stamp s·Δt_c) with extra latency L is delivered at
+    step s + max(N, ⌈L/Δt_c⌉) (N = τ in control steps): at s + N exactly while L ≤ τ,
+    later (LATE) beyond. Lists of one step stay in stamp order (samples are pushed in it).
+    """
+
+    def __init__(self, delay_steps: int, control_dt_s: float, fates: LinkFates) -> None:
+        self.n = int(delay_steps)
+        self.dtc = control_dt_s
+        self.fates = fates
+        self._due: dict[int, list] = {}
+
+    def push(self, seq: int, item) -> tuple[int, int]:
+        """The sample of the sender's step `seq` → (status, delivery step; −1 if lost)."""
+        status, latency = self.fates.next(seq * self.dtc)
+        if status != DELIVERED:
+            return status, -1
+        step = seq + max(self.n, math.ceil(latency / self.dtc - 1e-9))
+        self._due.setdefault(step, []).append(item)
+        return (LATE if step > seq + self.n else DELIVERED), step
+
+    def due(self, step: int) -> list:
+        """The samples delivered at control step `step` (oldest first), once."""
+        return self._due.pop(step, [])
 
 
 @dataclass
 class RadioBuffer:
-    """Scheduling of samples for delivery at stamp + τ (wall seconds since the epoch)."""
+    """Real time: scheduling of samples for delivery at stamp + τ (wall s since the epoch)."""
 
     delay_s: float
-    impairments: Impairments = Impairments()
-    rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
-    counts: dict = field(default_factory=lambda: {"delivered": 0, "late": 0, "dropped": 0})
+    fates: tuple[LinkFates, LinkFates] | None = None  # by direction; None: no impairments
+    counts: dict = field(
+        default_factory=lambda: {"delivered": 0, "late": 0, "dropped": 0, "outage": 0}
+    )
     _heap: list = field(default_factory=list)
     _seq: int = 0
 
     def accept(self, direction: int, row: tuple, now_s: float) -> tuple[float, int]:
         """Take a sample that arrived at now_s; return (due_s, status) and schedule it.
 
-        A dropped sample is not scheduled; a late one is scheduled for as soon as it
-        arrives (after its jitter).
+        A lost sample (DROPPED, OUTAGE) is not scheduled; a late one is scheduled for as
+        soon as it arrives (after its extra latency).
         """
-        imp = self.impairments
-        if imp.loss and self.rng.random() < imp.loss:
-            self.counts["dropped"] += 1
-            return row[0] + self.delay_s, DROPPED
-        arrival = now_s + (self.rng.uniform(0.0, imp.jitter_s) if imp.jitter_s else 0.0)
         due = row[0] + self.delay_s
+        latency = 0.0
+        if self.fates is not None:
+            status, latency = self.fates[direction].next(row[0])
+            if status != DELIVERED:
+                self.counts["dropped" if status == DROPPED else "outage"] += 1
+                return due, status
+        arrival = now_s + latency
         status = DELIVERED if arrival <= due else LATE
         heapq.heappush(self._heap, (max(due, arrival), self._seq, direction, row, status))
         self._seq += 1

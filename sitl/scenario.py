@@ -17,6 +17,9 @@ and are usable by name; any other path to a `.toml` file works too.
     [wind]         DrydenParams fields
     [altitude]     AltitudeGains fields     [yaw]    YawGains fields
     [estimator]    EstimatorParams fields
+    [failsafe]     FailsafeParams fields (the built-in controllers' radio-loss hold)
+    [radio]        loss (probability), jitter_s, outages = [[start_s, length_s], ...]
+                   (impairments, every engine, seeded by run.seed: `tandem.comms.radio`)
     [controller]   quad, ugv ("pkg.module:Class" or "path/file.py:Class"; default the
                    built-in halves of (13)), quad_params, ugv_params (tables passed to them)
 
@@ -34,11 +37,13 @@ from dataclasses import dataclass, field, fields
 from importlib import resources
 from pathlib import Path
 
+from tandem.comms.radio import Impairments
 from tandem.sitl.sim.control_step import ControllerError, controller_class
 from tandem.vehicles.controllers import (
     BUILTIN_CONTROLLERS,
     AltitudeGains,
     EstimatorParams,
+    FailsafeParams,
     YawGains,
 )
 from tandem.vehicles.design import DesignError, GainDesign, from_gains, lqr_design, place_design
@@ -118,6 +123,8 @@ class Scenario:
     altitude: AltitudeGains = AltitudeGains()
     yaw: YawGains = YawGains()
     estimator: EstimatorParams = EstimatorParams()
+    failsafe: FailsafeParams = FailsafeParams()
+    radio: Impairments = Impairments()
     controller: ControllerSpec = ControllerSpec()
     source: str = field(default="", compare=False)
 
@@ -180,6 +187,7 @@ _SECTIONS = {
     "altitude": AltitudeGains,
     "yaw": YawGains,
     "estimator": EstimatorParams,
+    "failsafe": FailsafeParams,
 }
 _EXTRA = {
     "quadrotor": {"position_m": 3, "attitude_deg": 3},
@@ -293,6 +301,28 @@ def _design(where: str, table: dict) -> GainDesign:
         raise ScenarioError(f"{where}: {exc}") from None
 
 
+def _radio(table) -> Impairments:
+    """The `[radio]` table: loss, jitter_s, outages = [[start_s, length_s], ...]."""
+    if not isinstance(table, dict):
+        raise ScenarioError("radio: expected a table")
+    kw: dict = {}
+    for key, value in table.items():
+        if key in ("loss", "jitter_s"):
+            kw[key] = _number(f"radio.{key}", value)
+        elif key == "outages":
+            if not isinstance(value, list):
+                raise ScenarioError(
+                    f"radio.outages: expected a list of [start_s, length_s], got {value!r}"
+                )
+            kw[key] = tuple(_vector(f"radio.outages[{i}]", o, 2) for i, o in enumerate(value))
+        else:
+            raise ScenarioError(f"radio.{key}: unknown key (allowed: jitter_s, loss, outages)")
+    try:
+        return Impairments(**kw)
+    except ValueError as exc:
+        raise ScenarioError(f"radio: {exc}") from None
+
+
 def _controller(table, folder: Path) -> ControllerSpec:
     if not isinstance(table, dict):
         raise ScenarioError("controller: expected a table")
@@ -316,7 +346,8 @@ def _controller(table, folder: Path) -> ControllerSpec:
 
 
 def _resolve(raw: dict, source: str, default_name: str) -> Scenario:
-    allowed = {"name", "description", "run", "environment", "design", "controller", *_SECTIONS}
+    allowed = {"name", "description", "run", "environment", "design", "controller", "radio",
+               *_SECTIONS}  # fmt: skip
     for key in raw:
         if key not in allowed:
             raise ScenarioError(f"{key}: unknown key (allowed: {', '.join(sorted(allowed))})")
@@ -359,6 +390,7 @@ def _resolve(raw: dict, source: str, default_name: str) -> Scenario:
         wind_on=env["wind"],
         drag_on=env["drag"],
         design=design,
+        radio=_radio(raw.get("radio", {})),
         controller=controller,
         source=source,
         **kwargs,
@@ -431,8 +463,11 @@ def with_overrides(
     seed: int | None = None,
     quad_controller: str | None = None,
     ugv_controller: str | None = None,
+    radio: Impairments | None = None,
 ) -> Scenario:
     """The scenario with command-line overrides applied and checked.
+
+    radio: impairments replacing the scenario's `[radio]` table.
 
     A controller given here replaces the scenario's (its params table is dropped, since it
     was written for the other class); references resolve from the current folder.
@@ -461,6 +496,8 @@ def with_overrides(
         if isinstance(seed, bool) or not isinstance(seed, int):
             raise ScenarioError(f"seed: expected an integer, got {seed!r}")
         changes["seed"] = seed
+    if radio is not None:
+        changes["radio"] = radio
     out = dataclasses.replace(s, **changes)
     validate(out)
     return out

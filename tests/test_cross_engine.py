@@ -73,4 +73,6 @@ def test_the_report_slices_are_the_schema_columns():
     assert len(cmd[:4]) == len(QuadCommand._fields) and cmd[4:] == f[cs._COMMAND_TERMS]
     assert TOPICS["/joint"].fields == f[cs._JOINT_TERMS]
     assert TOPICS["/landing"].fields == f[cs._LANDING_TERMS]
-    assert TOPICS["/ugv/command"].fields == UgvCommand._fields + UgvReport._fields
+    ugv = UgvReport._fields
+    assert TOPICS["/ugv/command"].fields == UgvCommand._fields + ugv[cs._UGV_COMMAND_TERMS]
+    assert f[cs._FAILSAFE] == ugv[cs._UGV_FAILSAFE] == "failsafe"

@@ -20,6 +20,7 @@ from tandem.comms.dialect import generate as gen
 from tandem.comms.dialect import tandem_mavlink as tmav
 from tandem.comms.mavframe import (
     MSG_TANDEM_QUAD_STATE,
+    MSG_TANDEM_RADIO_SLOT,
     MSG_TANDEM_UGV_STATE,
     QUAD_STATE_FIELDS,
     STATE_MESSAGES,
@@ -30,8 +31,12 @@ from tandem.comms.mavframe import (
     parse_states,
 )
 
-QUAD, UGV = MSG_TANDEM_QUAD_STATE, MSG_TANDEM_UGV_STATE
-CLASSES = {QUAD: tmav.MAVLink_tandem_quad_state_message, UGV: tmav.MAVLink_tandem_ugv_state_message}
+QUAD, UGV, SLOT = MSG_TANDEM_QUAD_STATE, MSG_TANDEM_UGV_STATE, MSG_TANDEM_RADIO_SLOT
+CLASSES = {
+    QUAD: tmav.MAVLink_tandem_quad_state_message,
+    UGV: tmav.MAVLink_tandem_ugv_state_message,
+    SLOT: tmav.MAVLink_tandem_radio_slot_message,
+}
 TYPE_SIZE = {"uint64_t": 8, "double": 8, "uint32_t": 4, "uint8_t": 1}
 
 
@@ -94,7 +99,7 @@ def test_xml_includes_common_and_every_field_has_a_description_and_units():
 def test_ids_are_mavlink2_only_16_bit_and_unused_by_every_dialect_pymavlink_ships():
     from pymavlink.dialects.v20 import all as every
 
-    for msgid in (QUAD, UGV):
+    for msgid in (QUAD, UGV, SLOT):
         assert 255 < msgid < 65536
         assert msgid not in every.mavlink_map
         assert tmav.mavlink_map[msgid] is CLASSES[msgid]

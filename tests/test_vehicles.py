@@ -719,7 +719,7 @@ def test_ugv_controller_stands_still_before_first_sample():
     for k in range(10):
         out = ugv.step(_ugv_in(k, 1e-3, [1.0, 2.0, 0.7]))
         assert out.command == (0.0, 0.0)
-        assert out.report == (0.0, 0.0)
+        assert out.report[:2] == (0.0, 0.0) and out.report.failsafe == 0
         assert out.sample == UgvSample(k, k * 0.001, 1.0, 2.0, 0.7, 0.0, 0.0)
 
 
@@ -735,7 +735,7 @@ def test_ugv_controller_law_13_and_stop_on_landed():
     e1x, e1y = 5.0 - own[0][0], 4.0 - own[0][1]  # own pose at the sample's stamp
     vbx = -(k11 * e1x + k12 * 0.5 + k13 * 0.1 + k14 * 0.01)
     vby = -(k11 * e1y + k12 * -0.5 + k13 * -0.1 + k14 * 0.02)
-    assert out.report == pytest.approx((vbx, vby), rel=1e-14)
+    assert out.report[:2] == pytest.approx((vbx, vby), rel=1e-14)
     assert out.command == pytest.approx(
         ugv_linearizing_input((vbx, vby), 0.3, UgvParams()), rel=1e-14
     )

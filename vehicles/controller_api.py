@@ -15,8 +15,11 @@ What the engines guarantee (the same in the in-process engine and the SITL proce
 - `peer` holds the peer's radio samples delivered at this step (new since the previous
   step, oldest first). A sample stamped s is never delivered before s + τ. Lockstep and
   in-process: for j ≥ N = τ/Δt_c, exactly the sample stamped (j − N)·Δt_c, and none
-  before j = N. Real time: whatever the radio has delivered with a stamp ≤ t − τ (none,
-  one, or several after a gap); `peer_latest` is the newest delivered so far.
+  before j = N; with radio impairments (`tandem.comms.radio`) a lost sample is missing
+  and a late one comes at a later step, beside that step's own. Real time: whatever the
+  radio has delivered with a stamp ≤ t − τ (none, one, or several after a gap).
+  `peer_latest` is the newest (highest seq) delivered so far: a late sample older than
+  it is in `peer` but does not replace it.
 - Its own history is the controller's to keep.
 
 Records are `typing.NamedTuple`s: immutable, typed, read by field name. They are built
@@ -34,6 +37,9 @@ import math
 from typing import Any, ClassVar, NamedTuple, Protocol
 
 __all__ = [
+    "FAILSAFE_HOLD",
+    "FAILSAFE_JOINT",
+    "FAILSAFE_RESUMING",
     "NO_EVENT",
     "QuadCommand",
     "QuadControllerProtocol",
@@ -54,6 +60,8 @@ __all__ = [
 
 NAN = math.nan
 NO_EVENT = 0  # QuadReport.event: nothing happened at this step (else a landing event code)
+# QuadReport.failsafe / UgvReport.failsafe, logged on /failsafe when it changes
+FAILSAFE_JOINT, FAILSAFE_HOLD, FAILSAFE_RESUMING = 0, 1, 2
 
 
 class QuadMeasurement(NamedTuple):
@@ -171,6 +179,7 @@ class QuadReport(NamedTuple):
     event: int
     est_error_m: float
     aborts: int
+    failsafe: int = 0  # radio-loss failsafe state (/failsafe): 0 joint law, 1 hold, 2 resuming
 
 
 class UgvReport(NamedTuple):
@@ -178,6 +187,7 @@ class UgvReport(NamedTuple):
 
     vbar_x_mps: float
     vbar_y_mps: float
+    failsafe: int = 0  # radio-loss failsafe state (/failsafe): 0 joint law, 1 hold, 2 resuming
 
 
 class QuadOutput(NamedTuple):
@@ -202,7 +212,7 @@ def quad_report(
     """A QuadReport with NaN for what a law does not have (for user controllers)."""
     base = dict.fromkeys(QuadReport._fields, NAN)
     base.update(v1=v[0], v2=v[1], v3=v[2], w1=w1, z_ref_m=z_ref_m, phase=phase)
-    base.update(event=NO_EVENT, aborts=0)
+    base.update(event=NO_EVENT, aborts=0, failsafe=FAILSAFE_JOINT)
     base.update(terms)
     return QuadReport(**base)
 

@@ -12,6 +12,21 @@ first sample is due): every delayed term is zero. The UGV stands still
 ξ(θ) = 0 for θ ∈ [−τ, 0) with ξ(0) the initial state; `tandem.analysis.rfde_sim`
 integrates the delay equation with the same initial function.
 
+Radio-loss failsafe (ours; the paper's radio never fails), documented like an
+autopilot's: once the newest peer sample is older than τ + `grace_s` (for t ≥ τ +
+grace_s; before, the initial function applies), each controller switches to a hold
+and blends into it over `blend_s`: the quadrotor holds the horizontal position it had
+when the hold began (the second row of K on x − x_hold with its own ẋ, ẍ, x⁽³⁾; the
+row is used only if its polynomial s⁴ + k24 s³ + k23 s² + k22 s + k21 is Hurwitz,
+else all four poles at −0.5 /s) and the altitude reference it had, aborting a descent
+(a /landing abort); the UGV brings v̄ to 0. When samples come back (the newest again
+no older than τ + grace_s: the delay buffer is full again, since the sample stamped
+t − τ is there), each blends back into the joint law over `blend_s`: its command is
+α·(joint law) + (1 − α)·(hold), α moving by Δt/blend_s a step, so the command never
+jumps by more than the two laws' difference times Δt/blend_s (plus the laws' own
+change) in a step. States are reported in `failsafe` (0 joint law, 1 hold, 2
+resuming) and logged on /failsafe when they change.
+
 Radio samples: `QuadSample` (t, x, ẋ, ẍ, x⁽³⁾, y, ẏ, ÿ, y⁽³⁾, z, landed) and
 `UgvSample` (t, X, Y, θ, v̄x, v̄y) of `tandem.vehicles.controller_api`.
 
@@ -35,6 +50,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from tandem.vehicles.controller_api import (
+    FAILSAFE_HOLD,
+    FAILSAFE_JOINT,
+    FAILSAFE_RESUMING,
     NO_EVENT,
     QuadCommand,
     QuadInput,
@@ -69,6 +87,7 @@ __all__ = [
     "BUILTIN_CONTROLLERS",
     "AltitudeGains",
     "EstimatorParams",
+    "FailsafeParams",
     "QuadController",
     "UgvController",
     "YawGains",
@@ -111,6 +130,57 @@ class YawGains:
 
     k_psi1: float = 24.0  # on ψ̇ − ψ̇_d
     k_psi2: float = 144.0  # on ψ − ψ_d
+
+
+@dataclass(frozen=True)
+class FailsafeParams:
+    """The built-in controllers' radio-loss hold (ours, see the module docstring)."""
+
+    grace_s: float = 0.25  # hold once the newest peer sample is older than τ + grace_s
+    blend_s: float = 1.0  # blend into the hold, and back into the joint law, over this long
+
+    def __post_init__(self) -> None:
+        if not self.grace_s > 0.0:
+            raise ValueError("failsafe grace_s must be positive")
+        if not self.blend_s > 0.0:
+            raise ValueError("failsafe blend_s must be positive")
+
+
+class _Failsafe:
+    """The hold's state machine and blend factor α (1: the joint law alone)."""
+
+    def __init__(self, scenario: Any) -> None:
+        fs = getattr(scenario, "failsafe", FailsafeParams())
+        self.after_s = scenario.delay_steps * scenario.control_dt_s + fs.grace_s
+        self.rate = scenario.control_dt_s / fs.blend_s
+        self.state = FAILSAFE_JOINT
+        self.alpha = 1.0
+
+    def update(self, t_s: float, peer) -> int:
+        """Advance one step; returns the transition (FAILSAFE_HOLD on entry, else 0)."""
+        after = self.after_s
+        lost = t_s >= after and (peer is None or t_s - peer[1] > after)
+        entered = 0
+        if lost:
+            if self.state != FAILSAFE_HOLD:
+                self.state = entered = FAILSAFE_HOLD
+            self.alpha = max(0.0, self.alpha - self.rate)
+        elif self.state != FAILSAFE_JOINT:
+            self.state = FAILSAFE_RESUMING
+            self.alpha = min(1.0, self.alpha + self.rate)
+            if self.alpha >= 1.0:
+                self.state = FAILSAFE_JOINT
+        return entered
+
+
+def _hold_gains(row: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+    """(k21..k24) for the position hold: K's row if Hurwitz, else poles at −0.5 /s."""
+    import numpy as np
+
+    k1, k2, k3, k4 = row
+    if np.all(np.roots([1.0, k4, k3, k2, k1]).real < 0.0):
+        return row
+    return (0.0625, 0.5, 1.5, 2.0)  # (s + 0.5)⁴
 
 
 def _no_params(name: str, params: dict[str, Any] | None) -> None:
@@ -162,6 +232,10 @@ class QuadController:
         self.supervisor = LandingSupervisor(sc.landing, sc.deck, dt_s)
         self._own: deque = deque(maxlen=2 * self.delay_steps + 1)  # own (x, y), oldest first
         self.landed = False
+        self.failsafe = _Failsafe(sc)
+        self.hold_gains = _hold_gains((self.k21, *self.k2d))
+        self.hold_xy = (0.0, 0.0)  # m, where the hold began
+        self.hold_z = 0.0  # m, the altitude reference when the hold began
 
     def step(self, inp: QuadInput) -> QuadOutput:
         """One control step (see `tandem.vehicles.controller_api`)."""
@@ -190,10 +264,16 @@ class QuadController:
         if self.landed:
             report = _new(QuadReport, (0.0, 0.0, 0.0, 0.0, self.ref[0], PHASE_CODE[sup.phase],
                                        0.0, 0.0, ax, jx, ay, jy, event, self._est_error(),
-                                       sup.aborts))  # fmt: skip
+                                       sup.aborts, FAILSAFE_JOINT))  # fmt: skip
             return _new(QuadOutput, (_new(QuadCommand, (0.0, 0.0, 0.0, 0.0)), sample, report))
         k22, k23, k24 = self.k2d
         ugv = inp.peer_latest
+        fs = self.failsafe
+        if fs.update(t_s, ugv) == FAILSAFE_HOLD:  # entering the hold: here, at this height
+            self.hold_xy, self.hold_z = (x, y), self.ref[0]
+            self.ref = filter_rest_state(self.ref[0])
+            if sup.abort():
+                event = EVENT_ABORT
         if ugv is not None and len(self._own) > self.delay_steps:
             e1x, e1y = self.joint_error(ugv, inp.step, x, y)
             tau = self.tau_s
@@ -206,13 +286,22 @@ class QuadController:
             heading = 0.0
         v1 = -self.k21 * e1x - (k22 * vx + k23 * ax + k24 * jx)
         v2 = -self.k21 * e1y - (k22 * vy + k23 * ay + k24 * jy)
+        alpha = fs.alpha
+        if alpha < 1.0:  # in, or blending out of, the hold (see the module docstring)
+            h1, h2, h3, h4 = self.hold_gains
+            hx, hy = self.hold_xy
+            v1 = alpha * v1 - (1.0 - alpha) * (h1 * (x - hx) + h2 * vx + h3 * ax + h4 * jx)
+            v2 = alpha * v2 - (1.0 - alpha) * (h1 * (y - hy) + h2 * vy + h3 * ay + h4 * jy)
         # altitude: supervisor command → reference filter → tracking law (4)
-        phase_before = sup.phase
-        cmd = sup.update(t_s, rel_pos, rel_vel, heading)
-        if sup.just_aborted:
-            self.ref = filter_rest_state(self.ref[0])
-        if sup.phase is not phase_before:
-            event = EVENT_DESCENT if sup.phase is LandingPhase.DESCENT else EVENT_ABORT
+        if fs.state == FAILSAFE_HOLD:
+            cmd = self.hold_z
+        else:
+            phase_before = sup.phase
+            cmd = sup.update(t_s, rel_pos, rel_vel, heading)
+            if sup.just_aborted:
+                self.ref = filter_rest_state(self.ref[0])
+            if sup.phase is not phase_before:
+                event = EVENT_DESCENT if sup.phase is LandingPhase.DESCENT else EVENT_ABORT
         r = self.ref
         a = self.altitude
         v3 = r[4] - a.k1 * (jz - r[3]) - a.k2 * (az - r[2]) - a.k3 * (vz - r[1]) - a.k4 * (z - r[0])
@@ -226,7 +315,7 @@ class QuadController:
         self.z2 += self.dt_s * w1
         report = _new(QuadReport, (
             v1, v2, v3, w1, r[0], PHASE_CODE[sup.phase], e1x, e1y, ax, jx, ay, jy, event,
-            self._est_error(), sup.aborts,
+            self._est_error(), sup.aborts, fs.state,
         ))  # fmt: skip
         return _new(QuadOutput, (command, sample, report))
 
@@ -266,6 +355,7 @@ class UgvController:
         self.params = scenario.ugv
         self._own: deque = deque(maxlen=2 * self.delay_steps + 1)  # own (x, y), oldest first
         self.stopped = False
+        self.failsafe = _Failsafe(scenario)
 
     def step(self, inp: UgvInput) -> UgvOutput:
         """One control step (see `tandem.vehicles.controller_api`)."""
@@ -282,9 +372,13 @@ class UgvController:
             k11, k12, k13, k14 = self.k1
             vbx = -(k11 * (x - Xd) + k12 * vx + k13 * ax + k14 * jx)
             vby = -(k11 * (y - Yd) + k12 * vy + k13 * ay + k14 * jy)
+        fs = self.failsafe
+        fs.update(inp.t_s, quad)
+        if fs.alpha < 1.0:  # the hold stops the UGV (v̄ → 0), blending (module docstring)
+            vbx, vby = fs.alpha * vbx, fs.alpha * vby
         v, w = ugv_linearizing_input((vbx, vby), th, self.params)
         return _new(UgvOutput, (
             _new(UgvCommand, (v, w)),
             _new(UgvSample, (inp.step, inp.t_s, X, Y, th, vbx, vby)),
-            _new(UgvReport, (vbx, vby)),
+            _new(UgvReport, (vbx, vby, fs.state)),
         ))  # fmt: skip

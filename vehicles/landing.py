@@ -191,6 +191,15 @@ class LandingSupervisor:
             return p.approach_altitude_m
         return self.deck.top_m - p.press_m
 
+    def abort(self) -> bool:
+        """Abort a descent from outside (the radio-loss hold); True if one was going."""
+        if self.phase is not LandingPhase.DESCENT:
+            return False
+        self.phase = _APPROACH
+        self.aborts += 1
+        self._settled_s = 0.0
+        return True
+
     def _start_descent(self, t_s: float) -> None:
         self.phase = LandingPhase.DESCENT
         self.descents += 1

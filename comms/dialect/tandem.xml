@@ -4,7 +4,7 @@
     tandem.xml: the MAVLink dialect for what the quadrotor and the UGV tell each other
     over the radio (project "tandem"; the radio delays every frame by a constant tau).
 
-    Message id range: tandem uses 61000 - 61099 (only 61000 and 61001 so far).
+    Message id range: tandem uses 61000 - 61099 (61000 - 61002 so far).
     Source for the rules: the MAVLink developer guide, "How to Define MAVLink Messages &
     Enums", section "Message Id Ranges" (https://mavlink.io/en/guide/define_xml_element.html#message_id_ranges):
     for MAVLink 2 each public dialect is allocated a range (common.xml 300 - 10000,
@@ -50,6 +50,12 @@
       <field type="double" name="heading" units="rad">Heading theta: angle from the inertial frame's x axis to the UGV body frame's forward axis, counter-clockwise seen from above (positive about z up), rad.</field>
       <field type="double" name="vbar_x" units="m/s">Linearized velocity command vbar_x of the UGV law (dX/dt = vbar_x), inertial frame, m/s.</field>
       <field type="double" name="vbar_y" units="m/s">Linearized velocity command vbar_y of the UGV law (dY/dt = vbar_y), inertial frame, m/s.</field>
+    </message>
+    <message id="61002" name="TANDEM_RADIO_SLOT">
+      <description>Radio to a receiving controller, in lockstep runs with radio impairments only: closes the receiver's control step seq. The sender's samples sent since the previous slot frame (late ones first, then the sample stamped (seq - N) * dt_control unless it is lost or late; N = tau in control steps) are the ones delivered at step seq; the receiver may be steps behind and files them under seq. Without impairments no slot frame is sent: the sample stamped (seq - N) * dt_control itself is step seq's. System id: the sender's; component id 68 (MAV_COMP_ID_TELEMETRY_RADIO).</description>
+      <field type="uint64_t" name="time_usec" units="us">Simulation time of the receiver's control step seq (seq * dt_control), microseconds.</field>
+      <field type="uint32_t" name="seq">The receiver's control step this frame closes. Dimensionless.</field>
+      <field type="uint8_t" name="status">What became of the sample stamped (seq - N) * dt_control: 0 delivered at step seq (it precedes this frame), 1 late (delivered at a later step), 2 dropped (random loss), 3 lost in an outage. Dimensionless.</field>
     </message>
   </messages>
 </mavlink>

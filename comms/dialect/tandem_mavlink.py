@@ -6318,6 +6318,7 @@ MAVLINK_MSG_ID_BAD_DATA = -1
 MAVLINK_MSG_ID_UNKNOWN = -2
 MAVLINK_MSG_ID_TANDEM_QUAD_STATE = 61000
 MAVLINK_MSG_ID_TANDEM_UGV_STATE = 61001
+MAVLINK_MSG_ID_TANDEM_RADIO_SLOT = 61002
 MAVLINK_MSG_ID_SYS_STATUS = 1
 MAVLINK_MSG_ID_SYSTEM_TIME = 2
 MAVLINK_MSG_ID_PING = 4
@@ -6627,6 +6628,54 @@ class MAVLink_tandem_ugv_state_message(MAVLink_message):
 # Define name on the class for backwards compatibility (it is now msgname).
 # Done with setattr to hide the class variable from mypy.
 setattr(MAVLink_tandem_ugv_state_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_tandem_radio_slot_message(MAVLink_message):
+    """
+    Radio to a receiving controller, in lockstep runs with radio
+    impairments only: closes the receiver's control step seq. The
+    sender's samples sent since the previous slot frame (late ones
+    first, then the sample stamped (seq - N) * dt_control unless it is
+    lost or late; N = tau in control steps) are the ones delivered at
+    step seq; the receiver may be steps behind and files them under
+    seq. Without impairments no slot frame is sent: the sample stamped
+    (seq - N) * dt_control itself is step seq's. System id: the
+    sender's; component id 68 (MAV_COMP_ID_TELEMETRY_RADIO).
+    """
+
+    id = MAVLINK_MSG_ID_TANDEM_RADIO_SLOT
+    msgname = "TANDEM_RADIO_SLOT"
+    fieldnames = ["time_usec", "seq", "status"]
+    ordered_fieldnames = ["time_usec", "seq", "status"]
+    fieldtypes = ["uint64_t", "uint32_t", "uint8_t"]
+    fielddisplays_by_name: Dict[str, str] = {}
+    fieldenums_by_name: Dict[str, str] = {}
+    fieldunits_by_name: Dict[str, str] = {"time_usec": "us"}
+    native_format = bytearray(b"<QIB")
+    orders = [0, 1, 2]
+    lengths = [1, 1, 1]
+    array_lengths = [0, 0, 0]
+    crc_extra = 105
+    unpacker = struct.Struct("<QIB")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, time_usec: int, seq: int, status: int):
+        MAVLink_message.__init__(self, MAVLink_tandem_radio_slot_message.id, MAVLink_tandem_radio_slot_message.msgname)
+        self._fieldnames = MAVLink_tandem_radio_slot_message.fieldnames
+        self._instance_field = MAVLink_tandem_radio_slot_message.instance_field
+        self._instance_offset = MAVLink_tandem_radio_slot_message.instance_offset
+        self.time_usec = time_usec
+        self.seq = seq
+        self.status = status
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.seq, self.status), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_tandem_radio_slot_message, "name", mavlink_msg_deprecated_name_property())
 
 
 class MAVLink_sys_status_message(MAVLink_message):
@@ -16704,6 +16753,7 @@ setattr(MAVLink_heartbeat_message, "name", mavlink_msg_deprecated_name_property(
 mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_TANDEM_QUAD_STATE: MAVLink_tandem_quad_state_message,
     MAVLINK_MSG_ID_TANDEM_UGV_STATE: MAVLink_tandem_ugv_state_message,
+    MAVLINK_MSG_ID_TANDEM_RADIO_SLOT: MAVLink_tandem_radio_slot_message,
     MAVLINK_MSG_ID_SYS_STATUS: MAVLink_sys_status_message,
     MAVLINK_MSG_ID_SYSTEM_TIME: MAVLink_system_time_message,
     MAVLINK_MSG_ID_PING: MAVLink_ping_message,
@@ -17391,6 +17441,46 @@ class MAVLink(object):
 
         """
         self.send(self.tandem_ugv_state_encode(time_usec, seq, X, Y, heading, vbar_x, vbar_y), force_mavlink1=force_mavlink1)
+
+    def tandem_radio_slot_encode(self, time_usec: int, seq: int, status: int) -> MAVLink_tandem_radio_slot_message:
+        """
+        Radio to a receiving controller, in lockstep runs with radio
+        impairments only: closes the receiver's control step seq. The
+        sender's samples sent since the previous slot frame (late ones
+        first, then the sample stamped (seq - N) * dt_control unless
+        it is lost or late; N = tau in control steps) are the ones
+        delivered at step seq; the receiver may be steps behind and
+        files them under seq. Without impairments no slot frame is
+        sent: the sample stamped (seq - N) * dt_control itself is step
+        seq's. System id: the sender's; component id 68
+        (MAV_COMP_ID_TELEMETRY_RADIO).
+
+        time_usec                 : Simulation time of the receiver's control step seq (seq * dt_control), microseconds. [us] (type:uint64_t)
+        seq                       : The receiver's control step this frame closes. Dimensionless. (type:uint32_t)
+        status                    : What became of the sample stamped (seq - N) * dt_control: 0 delivered at step seq (it precedes this frame), 1 late (delivered at a later step), 2 dropped (random loss), 3 lost in an outage. Dimensionless. (type:uint8_t)
+
+        """
+        return MAVLink_tandem_radio_slot_message(time_usec, seq, status)
+
+    def tandem_radio_slot_send(self, time_usec: int, seq: int, status: int, force_mavlink1: bool = False) -> None:
+        """
+        Radio to a receiving controller, in lockstep runs with radio
+        impairments only: closes the receiver's control step seq. The
+        sender's samples sent since the previous slot frame (late ones
+        first, then the sample stamped (seq - N) * dt_control unless
+        it is lost or late; N = tau in control steps) are the ones
+        delivered at step seq; the receiver may be steps behind and
+        files them under seq. Without impairments no slot frame is
+        sent: the sample stamped (seq - N) * dt_control itself is step
+        seq's. System id: the sender's; component id 68
+        (MAV_COMP_ID_TELEMETRY_RADIO).
+
+        time_usec                 : Simulation time of the receiver's control step seq (seq * dt_control), microseconds. [us] (type:uint64_t)
+        seq                       : The receiver's control step this frame closes. Dimensionless. (type:uint32_t)
+        status                    : What became of the sample stamped (seq - N) * dt_control: 0 delivered at step seq (it precedes this frame), 1 late (delivered at a later step), 2 dropped (random loss), 3 lost in an outage. Dimensionless. (type:uint8_t)
+
+        """
+        self.send(self.tandem_radio_slot_encode(time_usec, seq, status), force_mavlink1=force_mavlink1)
 
     def sys_status_encode(self, onboard_control_sensors_present: int, onboard_control_sensors_enabled: int, onboard_control_sensors_health: int, load: int, voltage_battery: int, current_battery: int, battery_remaining: int, drop_rate_comm: int, errors_comm: int, errors_count1: int, errors_count2: int, errors_count3: int, errors_count4: int, onboard_control_sensors_present_extended: int = 0, onboard_control_sensors_enabled_extended: int = 0, onboard_control_sensors_health_extended: int = 0) -> MAVLink_sys_status_message:
         """

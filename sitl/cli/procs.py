@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from tandem.sitl.cli.radio_args import add_radio_arguments, radio_override
 from tandem.sitl.procs.options import add_common_arguments, options_from_args
 
 __all__ = ["register"]
@@ -30,15 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                 metavar="ENDPOINT",
                 help="host the Zenoh endpoint here (router mode; embedded default)",
             )
-            p.add_argument(
-                "--jitter",
-                type=float,
-                default=0.0,
-                metavar="S",
-                help="impairment: extra latency uniform in [0, S] (real time only)",
-            )
-            p.add_argument("--loss", type=float, default=0.0, metavar="P",
-                           help="impairment: drop probability (real time only)")  # fmt: skip
+            add_radio_arguments(p)
         if name == "recorder":
             p.add_argument("--out", type=Path, required=True, help="output folder")
             p.add_argument("--force", action="store_true", help="overwrite an existing log")
@@ -64,10 +57,9 @@ def _run(args: argparse.Namespace) -> int:
     opts = options_from_args(args)
     name = args.process
     if name == "radio":
-        from tandem.comms.radio import Impairments
         from tandem.sitl.procs.radio import radio_main
 
-        return radio_main(opts, args.listen, Impairments(args.jitter, args.loss))
+        return radio_main(opts, args.listen, radio_override(args, opts.resolve().radio))
     if name == "recorder":
         from tandem.sitl.procs.recorder import recorder_main
 

@@ -8,7 +8,10 @@ in-process engine does. What differs between the two vehicles is only the `_Vehi
 table below: which MAVLink fields make the measurement, which topics it logs.
 
 Lockstep: at step j ≥ N (N = τ in control steps) it waits for the peer's sample
-stamped exactly (j − N)·Δt and delivers it; streams the other side waits on are
+stamped exactly (j − N)·Δt and delivers it, with any late samples the radio passed on
+for step j before it; with radio impairments, when that sample is lost or late, the
+radio closes step j with a TANDEM_RADIO_SLOT frame instead (docs/wire-protocol.md).
+Streams the other side waits on are
 flushed at least every N/4 rows, so the two vehicle loops run in parallel with
 lookahead τ. Real time: it delivers every sample the radio has passed on whose stamp
 is ≤ t − τ (the radio holds each for τ of wall time, releasing it slightly early).
@@ -35,6 +38,7 @@ from tandem.comms import frames, keys
 from tandem.comms.bus import BytesPublisher, BytesSubscriber, RowPublisher
 from tandem.comms.mavframe import (
     MSG_TANDEM_QUAD_STATE,
+    MSG_TANDEM_RADIO_SLOT,
     MSG_TANDEM_UGV_STATE,
     StateStats,
     pack_states,
@@ -77,6 +81,7 @@ _ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
 SETUP_TIMEOUT_S = 30.0
 PEER_LINK_BATCH = 10  # frames per peer-link datagram at most (10 TANDEM_QUAD_STATE: 970 B)
 _LATE_WARNINGS = 10  # late peer-link samples logged one by one, then every 1000th
+_DELIVERED_WINDOW = 1 << 16  # radio samples remembered as delivered (duplicates dropped)
 
 
 def _quad_measurement(st: StateMsg) -> QuadMeasurement:
@@ -175,7 +180,10 @@ class RadioDecoder:
 
     Malformed frames (`parse_states`' rejections) and frames of another message or
     system id than the peer's are counted and dropped; a payload with no valid frame
-    decodes to None (the subscriber counts it in `bad`).
+    decodes to None (the subscriber counts it in `bad`). With radio impairments in
+    lockstep every delivery step is closed by a TANDEM_RADIO_SLOT frame (the peer's
+    system id): the samples before it (since the previous one) are that step's, and go
+    to `slots[step]` instead of the return value.
     """
 
     def __init__(self, peer: str, sample, dtc: float) -> None:
@@ -183,15 +191,23 @@ class RadioDecoder:
         self.sample = sample  # _quad_sample or _ugv_sample
         self.stats = StateStats()
         self.foreign = 0
+        self.slots: dict[int, list] = {}  # receiver step → the samples the radio gave it
 
     def __call__(self, data: bytes) -> list | None:
         msgid, sysid, dtc, sample = self.msgid, self.sysid, self.dtc, self.sample
         out = []
+        slot = False
         for m, sys_, _, s in parse_states(data, self.stats):
             if m == msgid and sys_ == sysid:
                 out.append(sample(s, dtc))
+            elif m == MSG_TANDEM_RADIO_SLOT and sys_ == sysid:
+                self.slots[s[1]] = out
+                out, slot = [], True
             else:
                 self.foreign += 1
+        if slot:
+            self.foreign += len(out)  # samples after the last slot belong to no step
+            return []
         return out or None
 
     def as_dict(self) -> dict:
@@ -215,9 +231,10 @@ class _Vehicle:
 
 
 QUAD = _Vehicle("quad-ctrl", "quad", "ugv", QUAD_SYSID,
-                ("/quad/measured", "/quad/command", "/joint", "/landing"),
+                ("/quad/measured", "/quad/command", "/joint", "/landing", "/failsafe"),
                 _quad_measurement, _ugv_sample)  # fmt: skip
-UGV = _Vehicle("ugv-ctrl", "ugv", "quad", UGV_SYSID, ("/ugv/measured", "/ugv/command"),
+UGV = _Vehicle("ugv-ctrl", "ugv", "quad", UGV_SYSID,
+               ("/ugv/measured", "/ugv/command", "/failsafe"),
                _ugv_measurement, _quad_sample)  # fmt: skip
 
 
@@ -229,35 +246,67 @@ class RadioIn:
     a sample when it is delivered.
     """
 
-    def __init__(self, sub, decode, dtc: float, timeout_s: float) -> None:
+    def __init__(self, sub, decode, dtc: float, timeout_s: float, slots=None) -> None:
         self.sub, self.decode, self.dtc, self.timeout_s = sub, decode, dtc, timeout_s
         self.rows: dict[int, tuple] = {}  # by the sender's step (seq)
         self.duplicates = 0
+        self._delivered: set[int] = set()  # seqs delivered lately (a repeat is a duplicate)
+        self._newest = -1  # the newest seq delivered
+        # receiver step → its samples, from slot frames (RadioDecoder.slots)
+        self.slots: dict[int, list] = {} if slots is None else slots
 
     def _take(self, arr) -> None:
+        rows, delivered = self.rows, self._delivered
         for row in arr.tolist() if isinstance(arr, np.ndarray) else arr:
             seq = int(row[0])
-            if seq in self.rows:
+            if seq in rows or seq in delivered:
                 self.duplicates += 1
-            self.rows[seq] = row
+                continue
+            rows[seq] = row
 
-    def exact(self, seq: int) -> tuple:
-        """Lockstep: the sample of the peer's step `seq`, waiting for it; older ones dropped."""
-        while seq not in self.rows:
+    def _pop(self, seq: int):
+        """Deliver the sample of `seq`: remembered (for _DELIVERED_WINDOW steps) as done."""
+        delivered = self._delivered
+        delivered.add(seq)
+        if seq > self._newest:
+            self._newest = seq
+            if len(delivered) > 2 * _DELIVERED_WINDOW:
+                floor = seq - _DELIVERED_WINDOW
+                self._delivered = {s for s in delivered if s >= floor}
+        return self.decode(self.rows.pop(seq))
+
+    def exact(self, j: int, n: int) -> tuple:
+        """Lockstep: what is delivered at step j, waiting for it: the sample of the peer's
+        step j − n; or, with radio impairments, the samples of the slot the radio closed
+        step j with (late ones, then the sample j − n unless it is lost or late)."""
+        seq = j - n
+        rows, slots = self.rows, self.slots
+        while seq not in rows and j not in slots:
             item = self.sub.recv(self.timeout_s)
             if item is None:
-                have = f"{min(self.rows)}..{max(self.rows)}" if self.rows else "none"
+                have = f"{min(rows)}..{max(rows)}" if rows else "none"
                 raise OSError(
                     f"no radio sample of step {seq} for {self.timeout_s:g} s "
                     f"(holding steps {have}; {self.sub.bad} malformed batches)"
                 )
             self._take(item[1])
+        if j in slots:
+            out = []
+            delivered = self._delivered
+            for sample in slots.pop(j):
+                s = sample[0]
+                if s in delivered:
+                    self.duplicates += 1
+                    continue
+                delivered.add(s)
+                out.append(sample)
+            return tuple(out)
         rows = self.rows
-        row = rows.pop(seq)
+        row = self._pop(seq)
         # samples arrive in step order, so anything older sits at the front of the dict
         while rows and next(iter(rows)) < seq:
             del rows[next(iter(rows))]
-        return (self.decode(row),)
+        return (row,)
 
     def released(self, t_s: float, tau_s: float) -> tuple:
         """Real time: every sample delivered so far with stamp ≤ t − τ, oldest first."""
@@ -265,7 +314,7 @@ class RadioIn:
             self._take(item[1])
         limit = math.floor((t_s - tau_s) / self.dtc + 1e-9)  # never a sample stamped later
         due = sorted(s for s in self.rows if s <= limit)
-        return tuple(self.decode(self.rows.pop(s)) for s in due)
+        return tuple(self._pop(s) for s in due)
 
 
 class PeerOut(_Batched):
@@ -341,7 +390,7 @@ def controller_main(opts: SitlOptions, v: _Vehicle) -> int:
                               peer_timeout_s=opts.peer_timeout_s)  # fmt: skip
         emit = {topic: logs.pubs[topic].add for topic in v.topics}
         step = QuadStep(quad_ctrl, emit) if v.me == "quad" else UgvStep(ugv_ctrl, emit)
-        radio = RadioIn(rx, _delivered, sc.control_dt_s, opts.peer_timeout_s)
+        radio = RadioIn(rx, _delivered, sc.control_dt_s, opts.peer_timeout_s, rx_decode.slots)
         wait_recorder(session, SETUP_TIMEOUT_S)
         _wait_radio_ready(session, v.me, SETUP_TIMEOUT_S)
         say_ready(v.name)
@@ -358,7 +407,7 @@ def controller_main(opts: SitlOptions, v: _Vehicle) -> int:
             elif opts.realtime:
                 peer = radio.released(t, sc.delay_s)
             else:
-                peer = radio.exact(j - N) if j >= N else none
+                peer = radio.exact(j, N) if j >= N else none
             meas = v.measurement(st)
             if v.me == "quad":
                 out = step(j, t, meas, st.landed_state == _ON_GROUND, peer)

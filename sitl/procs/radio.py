@@ -19,6 +19,16 @@ Lockstep: a message whose every byte is a valid frame of its sender is forwarded
 unchanged; otherwise only its valid frames are, re-packed (their own sysid, compid
 and payload; the radio's packet sequence numbers). Real time: due frames are
 re-packed, one message per direction and release.
+
+Impairments (the scenario's `[radio]` table or this process' options; `tandem.comms.radio`)
+apply in both modes, drawn from the run's seed. In lockstep the radio then passes each
+sample on for its delivery step: on the sender's sample of step s it sends the
+receiver what is due at step s + N (late samples first, oldest first, then the sample
+itself if it is on time) followed by a TANDEM_RADIO_SLOT frame (sender's sysid,
+component 68) closing step s + N: the receiver, which may be steps behind, files the
+samples under that step, and never waits for a sample that will not come. Repeated or
+older steps of a sender are dropped and counted (`stale`), so a repeat cannot shift the
+fates.
 """
 
 from __future__ import annotations
@@ -28,19 +38,26 @@ import logging
 import queue
 import time
 
-import numpy as np
 import zenoh
 
 from tandem.comms import keys
-from tandem.comms.errors import CommsError
 from tandem.comms.mavframe import (
     MSG_TANDEM_QUAD_STATE,
+    MSG_TANDEM_RADIO_SLOT,
     MSG_TANDEM_UGV_STATE,
     StateStats,
     pack_states,
     parse_states,
 )
-from tandem.comms.radio import DELIVERED, Impairments, RadioBuffer
+from tandem.comms.radio import (
+    DELIVERED,
+    DROPPED,
+    LATE,
+    Impairments,
+    LockstepLink,
+    RadioBuffer,
+    link_fates,
+)
 from tandem.sitl.procs.common import LogStreams, Stop, open_bus, publish_done, say_ready
 from tandem.sitl.procs.options import QUAD_SYSID, RADIO_TX, UGV_SYSID, SitlOptions
 
@@ -52,6 +69,8 @@ _PEER = {"quad": "ugv", "ugv": "quad"}
 _MSGID = {"quad": MSG_TANDEM_QUAD_STATE, "ugv": MSG_TANDEM_UGV_STATE}  # what each end sends
 _SYSID = {"quad": QUAD_SYSID, "ugv": UGV_SYSID}
 _SENDER = ("quad", "ugv")  # by direction
+SLOT_COMPID = 68  # MAV_COMP_ID_TELEMETRY_RADIO: the radio's own TANDEM_RADIO_SLOT frames
+_STATUS_NAME = {DELIVERED: "delivered", LATE: "late", DROPPED: "dropped"}  # else "outage"
 _EPOCH_LEAD_S = 0.5  # the epoch is set this far after the first query
 # Real time: a sample is passed on this much before its due wall time, so that it is
 # waiting in the receiver's buffer when the receiver's step at stamp + τ comes (the
@@ -61,11 +80,13 @@ _EPOCH_LEAD_S = 0.5  # the epoch is set this far after the first query
 RELEASE_LEAD_S = 0.02
 
 
-def radio_main(opts: SitlOptions, listen: str | None, impairments: Impairments) -> int:
-    """Run the radio until the recorder is done (or a signal)."""
+def radio_main(opts: SitlOptions, listen: str | None, impairments: Impairments | None) -> int:
+    """Run the radio until the recorder is done (or a signal).
+
+    impairments: replace the scenario's `[radio]` table (None: the scenario's).
+    """
     sc = opts.resolve()
-    if (impairments.loss or impairments.jitter_s) and not opts.realtime:
-        raise CommsError("radio impairments need --realtime (lockstep waits for every sample)")
+    imp = sc.radio if impairments is None else impairments
     stop = Stop()
     session = open_bus(listen or opts.endpoint, router=listen is not None)
     inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -108,9 +129,13 @@ def radio_main(opts: SitlOptions, listen: str | None, impairments: Impairments) 
         session.declare_queryable(keys.radio_ready("*"), on_ready),
         session.declare_queryable(keys.EPOCH, on_epoch),
     ]
-    buf = RadioBuffer(sc.delay_s, impairments, np.random.default_rng(sc.seed + 7919))
+    fates = link_fates(imp, sc.seed) if imp.active else None
+    buf = RadioBuffer(sc.delay_s, fates)
     rx = _Frames(sc.control_dt_s)
     tau = sc.delay_s
+    lock = None
+    if fates is not None and not opts.realtime:
+        lock = _Impaired(sc.delay_steps, sc.control_dt_s, fates, rx, buf.counts)
     t_start = time.monotonic()
     ctrl_done: set[str] = set()
     try:
@@ -129,7 +154,11 @@ def radio_main(opts: SitlOptions, listen: str | None, impairments: Impairments) 
                 frames_in, clean = rx.parse(who, data)
                 wall = time.monotonic() - t_start
                 d = _DIRECTION[who]
-                if not opts.realtime:
+                if lock is not None:
+                    out = lock.carry(d, frames_in, logs, wall, tau)
+                    if out:
+                        pubs[_PEER[who]].put(out)
+                elif not opts.realtime:
                     if frames_in:  # lockstep: the receiver holds until due
                         pubs[_PEER[who]].put(data if clean else rx.repack(d, frames_in))
                     for stamp, _, _ in frames_in:
@@ -139,7 +168,7 @@ def radio_main(opts: SitlOptions, listen: str | None, impairments: Impairments) 
                     now = time.time() - epoch[0] if epoch else 0.0
                     for item in frames_in:
                         due, status = buf.accept(d, item, now)
-                        if status == 2:
+                        if status > LATE:  # lost: logged now (the others when passed on)
                             logs.add("/radio/link", (item[0], d, due, wall, status))
             elif kind == "done":
                 if who in ("quad-ctrl", "ugv-ctrl"):
@@ -166,6 +195,35 @@ def radio_main(opts: SitlOptions, listen: str | None, impairments: Impairments) 
         log.info("radio counts %s, frames %s", json.dumps(buf.counts), json.dumps(rx.as_dict()))
 
 
+class _Impaired:
+    """Lockstep with impairments: each sample passed on at its delivery step, or a slot."""
+
+    def __init__(self, n: int, dtc: float, fates, rx: _Frames, counts: dict) -> None:
+        self.n, self.dtc, self.rx, self.counts = n, dtc, rx, counts
+        self.links = [LockstepLink(n, dtc, fates[d]) for d in (0, 1)]
+        self.last = [-1, -1]  # the newest sender step seen, by direction
+
+    def carry(self, d: int, frames_in: list, logs: LogStreams, wall: float, tau: float) -> bytes:
+        """The frames of one tx message of direction d → the bytes for the receiver."""
+        parts = []
+        link, rx, counts = self.links[d], self.rx, self.counts
+        for item in frames_in:
+            seq = item[2][1]
+            if seq <= self.last[d]:
+                rx.stale[_SENDER[d]] += 1
+                continue
+            self.last[d] = seq
+            status, _ = link.push(seq, item)
+            counts[_STATUS_NAME.get(status, "outage")] += 1
+            logs.add("/radio/link", (item[0], d, item[0] + tau, wall, status))
+            step = seq + self.n
+            due = link.due(step)
+            if due:
+                parts.append(rx.repack(d, due))
+            parts.append(rx.slot(d, step, status))
+        return b"".join(parts)
+
+
 class _Frames:
     """Parsing and re-packing of the radio's MAVLink frames, with their counts."""
 
@@ -173,8 +231,10 @@ class _Frames:
         self.dtc = dtc
         self.stats = {me: StateStats() for me in RADIO_TX}
         self.foreign = {me: 0 for me in RADIO_TX}
+        self.stale = {me: 0 for me in RADIO_TX}  # impaired lockstep: repeated/older steps
         self.empty = 0  # empty messages
         self.repacked = 0  # messages forwarded re-packed (lockstep: not clean)
+        self.slots = 0  # TANDEM_RADIO_SLOT frames sent
         self._seq = [0, 0]  # the radio's packet sequence numbers, by direction
 
     def parse(self, who: str, data: bytes) -> tuple[list[tuple], bool]:
@@ -218,14 +278,25 @@ class _Frames:
         self.repacked += 1
         return b"".join(parts)
 
+    def slot(self, direction: int, step: int, status: int) -> bytes:
+        """A TANDEM_RADIO_SLOT frame closing the receiver's `step` (for direction's sender)."""
+        seq = self._seq[direction]
+        self._seq[direction] = (seq + 1) & 0xFF
+        self.slots += 1
+        fields = (round(step * self.dtc * 1e6), step, status)
+        return pack_states(MSG_TANDEM_RADIO_SLOT, [fields], _SYSID[_SENDER[direction]],
+                           SLOT_COMPID, seq)  # fmt: skip
+
     def as_dict(self) -> dict:
         out = {}
         for me, st in self.stats.items():
             out[me] = {"frames": st.frames, "foreign": self.foreign[me],
                        "malformed": st.bad_crc + st.bad_length + st.bad_flags + st.unknown
-                       + st.truncated, "junk_bytes": st.junk, "signed": st.signed}  # fmt: skip
+                       + st.truncated, "junk_bytes": st.junk, "signed": st.signed,
+                       "stale": self.stale[me]}  # fmt: skip
         out["empty_messages"] = self.empty
         out["repacked_messages"] = self.repacked
+        out["slot_frames"] = self.slots
         return out
 
 

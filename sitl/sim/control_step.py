@@ -4,9 +4,10 @@
 `tandem.vehicles.controller_api`) to the log rows it produces. The in-process engine and
 the SITL controller processes (lockstep and real time) call them with the measurement
 and the peer samples their transport delivered; the rows of /quad/measured,
-/quad/command, /joint, /landing, /ugv/measured and /ugv/command are written here and
-nowhere else. `emit` maps a topic to a callable taking one row (a tuple, t_s first, in
-the column order of `tandem.analysis.logformat.schema.TOPICS`).
+/quad/command, /joint, /landing, /ugv/measured, /ugv/command and /failsafe are written
+here and nowhere else (/failsafe when a report's `failsafe` state changes). `emit` maps
+a topic to a callable taking one row (a tuple, t_s first, in the column order of
+`tandem.analysis.logformat.schema.TOPICS`).
 
 Also here: `controller_class`, which turns a `pkg.module:Class` (or `path/file.py:Class`)
 reference into a class with the interface checked, and `build_controllers`.
@@ -18,6 +19,7 @@ import argparse
 import importlib
 import importlib.util
 import inspect
+import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -51,6 +53,10 @@ _new = tuple.__new__  # the records' constructor without its Python-level wrappe
 _COMMAND_TERMS = slice(0, 6)
 _JOINT_TERMS = slice(6, 12)
 _LANDING_TERMS = slice(12, 15)
+_FAILSAFE = 15  # QuadReport.failsafe
+_UGV_COMMAND_TERMS = slice(0, 2)  # UgvReport's v̄ (its failsafe state goes to /failsafe)
+_UGV_FAILSAFE = 2
+_QUAD_CODE, _UGV_CODE = 1.0, 2.0  # /failsafe vehicle codes
 
 
 class ControllerError(ValueError):
@@ -67,6 +73,8 @@ class QuadStep:
         self._command = emit["/quad/command"]
         self._joint = emit["/joint"]
         self._landing = emit["/landing"]
+        self._failsafe = emit["/failsafe"]
+        self._state = 0  # the failsafe state last logged
         self.latest: UgvSample | None = None
 
     def __call__(
@@ -78,7 +86,9 @@ class QuadStep:
         peer: tuple[UgvSample, ...],
     ) -> QuadOutput:
         """Step j at t_s with the UGV samples delivered now (oldest first)."""
-        latest = self.latest = peer[-1] if peer else self.latest
+        latest = self.latest
+        if peer and (latest is None or peer[-1][0] > latest[0]):  # a late sample is older
+            latest = self.latest = peer[-1]
         try:
             out = self._step(_new(QuadInput, (step, t_s, measured, on_deck, peer, latest)))
         except Exception as exc:
@@ -93,6 +103,9 @@ class QuadStep:
         self._joint((t_s, *r[_JOINT_TERMS]))
         if r.event:
             self._landing((t_s, *r[_LANDING_TERMS]))
+        if r[_FAILSAFE] != self._state:
+            self._state = r[_FAILSAFE]
+            self._failsafe((t_s, _QUAD_CODE, float(self._state), _age(t_s, latest)))
         return out
 
 
@@ -104,13 +117,17 @@ class UgvStep:
         self._step = controller.step
         self._measured = emit["/ugv/measured"]
         self._command = emit["/ugv/command"]
+        self._failsafe = emit["/failsafe"]
+        self._state = 0  # the failsafe state last logged
         self.latest: QuadSample | None = None
 
     def __call__(
         self, step: int, t_s: float, measured: UgvMeasurement, peer: tuple[QuadSample, ...]
     ) -> UgvOutput:
         """Step j at t_s with the quadrotor samples delivered now (oldest first)."""
-        latest = self.latest = peer[-1] if peer else self.latest
+        latest = self.latest
+        if peer and (latest is None or peer[-1][0] > latest[0]):  # a late sample is older
+            latest = self.latest = peer[-1]
         try:
             out = self._step(_new(UgvInput, (step, t_s, measured, peer, latest)))
         except Exception as exc:
@@ -119,9 +136,18 @@ class UgvStep:
             raise ControllerError(
                 f"{_name(self.controller)}.step returned {type(out).__name__}, not UgvOutput"
             )
+        r = out.report
         self._measured((t_s, *measured))
-        self._command((t_s, *out.command, *out.report))
+        self._command((t_s, *out.command, *r[_UGV_COMMAND_TERMS]))
+        if len(r) > _UGV_FAILSAFE and r[_UGV_FAILSAFE] != self._state:
+            self._state = r[_UGV_FAILSAFE]
+            self._failsafe((t_s, _UGV_CODE, float(self._state), _age(t_s, latest)))
         return out
+
+
+def _age(t_s: float, latest) -> float:
+    """The age of the newest peer sample at t_s (s), NaN if none."""
+    return math.nan if latest is None else t_s - latest[1]
 
 
 def _failed(controller: Any, t_s: float, exc: Exception) -> ControllerError:

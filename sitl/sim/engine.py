@@ -2,9 +2,11 @@
 
 Explicit Euler at the physics rate (1 kHz by default, section IV); controllers run
 every `physics_per_control` steps and hold their inputs in between; the radio is
-an exact delay line of τ/Δt_control samples each way. The controllers are driven
-through the one control step (`tandem.sitl.sim.control_step`), as in the SITL
-processes. Records every step of every topic (columns in the order of
+an exact delay line of τ/Δt_control samples each way, or, with the scenario's radio
+impairments, `tandem.comms.radio.LockstepLink`s drawing the same fates as the SITL
+radio (every sample then also logged on /radio/link, without a wall time). The
+controllers are driven through the one control step (`tandem.sitl.sim.control_step`),
+as in the SITL processes. Records every step of every topic (columns in the order of
 `tandem.analysis.logformat.schema.TOPICS`) into flat lists; every `flush_steps` they become
 arrays, handed to the optional `sink` (a log writer, e.g. in another process)
 and kept for the summary and plots.
@@ -24,6 +26,7 @@ import numpy as np
 
 from tandem.analysis.logformat.schema import EVENT_ABORT, EVENT_DESCENT, TOPICS
 from tandem.comms.delay_line import DelayLine
+from tandem.comms.radio import LockstepLink, link_fates
 from tandem.sitl.scenario import Scenario
 from tandem.sitl.sim.control_step import QuadStep, UgvStep, build_controllers
 from tandem.sitl.sim.plants import QuadPlant, UgvPlant, contact_row
@@ -122,8 +125,16 @@ def _run(scenario, sink, flush_steps, divergence_m, progress) -> RunRecord:
     emit = {name: flat.extend for name, flat in R.items()}
     quad_ctrl, ugv_ctrl = build_controllers(sc)
     quad_step, ugv_step = QuadStep(quad_ctrl, emit), UgvStep(ugv_ctrl, emit)
-    q2u = DelayLine(sc.delay_steps)
-    u2q = DelayLine(sc.delay_steps)
+    impaired = sc.radio.active
+    if impaired:
+        fates = link_fates(sc.radio, sc.seed)
+        q2u = LockstepLink(sc.delay_steps, sc.control_dt_s, fates[0])
+        u2q = LockstepLink(sc.delay_steps, sc.control_dt_s, fates[1])
+        r_link = R["/radio/link"]
+        tau, nan = sc.delay_steps * sc.control_dt_s, math.nan
+    else:
+        q2u = DelayLine(sc.delay_steps)
+        u2q = DelayLine(sc.delay_steps)
     rec = RunRecord(scenario=sc, engine="inprocess")
     r_qstate, r_ustate, r_rel, r_env, r_radio, r_contact = (
         R["/quad/state"], R["/ugv/state"], R["/relative"], R["/environment"], R["/radio"],
@@ -152,15 +163,26 @@ def _run(scenario, sink, flush_steps, divergence_m, progress) -> RunRecord:
         # -- control step: the radio delivers the sample pushed τ ago, exactly
         if k % ppc == 0:
             j = k // ppc
-            q_in = u2q.due()
-            u_in = q2u.due()
-            qout = quad_step(j, t, qp.measure(), qp.landed, none if q_in is None else (q_in,))
-            uout = ugv_step(j, t, up.measure(), none if u_in is None else (u_in,))
-            q2u.push(qout.sample)
-            u2q.push(uout.sample)
-            u, vc = qout.command, uout.command
-            if q_in is not None and u_in is not None:
-                r_radio += (t, u_in.t_s, t - u_in.t_s, q_in.t_s, t - q_in.t_s)
+            if impaired:
+                qout = quad_step(j, t, qp.measure(), qp.landed, tuple(u2q.due(j)))
+                uout = ugv_step(j, t, up.measure(), tuple(q2u.due(j)))
+                for d, line, sample in ((0, q2u, qout.sample), (1, u2q, uout.sample)):
+                    status = line.push(j, sample)[0]
+                    r_link += (t, d, t + tau, nan, status)
+                u, vc = qout.command, uout.command
+                q_in, u_in = quad_step.latest, ugv_step.latest
+                if q_in is not None and u_in is not None:
+                    r_radio += (t, u_in.t_s, t - u_in.t_s, q_in.t_s, t - q_in.t_s)
+            else:
+                q_in = u2q.due()
+                u_in = q2u.due()
+                qout = quad_step(j, t, qp.measure(), qp.landed, none if q_in is None else (q_in,))
+                uout = ugv_step(j, t, up.measure(), none if u_in is None else (u_in,))
+                q2u.push(qout.sample)
+                u2q.push(uout.sample)
+                u, vc = qout.command, uout.command
+                if q_in is not None and u_in is not None:
+                    r_radio += (t, u_in.t_s, t - u_in.t_s, q_in.t_s, t - q_in.t_s)
         # -- plants
         up.step(vc)
         event = qp.step(u, us, up.state)
