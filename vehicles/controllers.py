@@ -16,9 +16,9 @@ Radio-loss failsafe (ours; the paper's radio never fails), documented like an
 autopilot's: once the newest peer sample is older than τ + `grace_s` (for t ≥ τ +
 grace_s; before, the initial function applies), each controller switches to a hold
 and blends into it over `blend_s`: the quadrotor holds the horizontal position it had
-when the hold began (the second row of K on x − x_hold with its own ẋ, ẍ, x⁽³⁾; the
-row is used only if its polynomial s⁴ + k24 s³ + k23 s² + k22 s + k21 is Hurwitz,
-else all four poles at −0.5 /s) and the altitude reference it had, aborting a descent
+when the hold began (v = −h1 (x − x_hold) − h2 ẋ − h3 ẍ − h4 x⁽³⁾ per axis, all four
+poles at −`hold_pole_radps`: (s + p)⁴; faster than the joint law's, which is tuned for
+the delay, so that it brakes) and the altitude reference it had, aborting a descent
 (a /landing abort); the UGV brings v̄ to 0. When samples come back (the newest again
 no older than τ + grace_s: the delay buffer is full again, since the sample stamped
 t − τ is there), each blends back into the joint law over `blend_s`: its command is
@@ -138,12 +138,18 @@ class FailsafeParams:
 
     grace_s: float = 0.25  # hold once the newest peer sample is older than τ + grace_s
     blend_s: float = 1.0  # blend into the hold, and back into the joint law, over this long
+    hold_pole_radps: float = 0.5  # the quadrotor's position hold: four poles at −p
 
     def __post_init__(self) -> None:
-        if not self.grace_s > 0.0:
-            raise ValueError("failsafe grace_s must be positive")
-        if not self.blend_s > 0.0:
-            raise ValueError("failsafe blend_s must be positive")
+        for name in ("grace_s", "blend_s", "hold_pole_radps"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"failsafe {name} must be positive")
+
+    @property
+    def hold_gains(self) -> tuple[float, float, float, float]:
+        """(h1..h4) of the position hold: the coefficients of (s + p)⁴."""
+        p = self.hold_pole_radps
+        return (p**4, 4.0 * p**3, 6.0 * p**2, 4.0 * p)
 
 
 class _Failsafe:
@@ -171,16 +177,6 @@ class _Failsafe:
             if self.alpha >= 1.0:
                 self.state = FAILSAFE_JOINT
         return entered
-
-
-def _hold_gains(row: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
-    """(k21..k24) for the position hold: K's row if Hurwitz, else poles at −0.5 /s."""
-    import numpy as np
-
-    k1, k2, k3, k4 = row
-    if np.all(np.roots([1.0, k4, k3, k2, k1]).real < 0.0):
-        return row
-    return (0.0625, 0.5, 1.5, 2.0)  # (s + 0.5)⁴
 
 
 def _no_params(name: str, params: dict[str, Any] | None) -> None:
@@ -233,7 +229,7 @@ class QuadController:
         self._own: deque = deque(maxlen=2 * self.delay_steps + 1)  # own (x, y), oldest first
         self.landed = False
         self.failsafe = _Failsafe(sc)
-        self.hold_gains = _hold_gains((self.k21, *self.k2d))
+        self.hold_gains = getattr(sc, "failsafe", FailsafeParams()).hold_gains
         self.hold_xy = (0.0, 0.0)  # m, where the hold began
         self.hold_z = 0.0  # m, the altitude reference when the hold began
 
