@@ -21,9 +21,19 @@ The parts, one module each:
   (ξ = 0 before t = 0, ξ(0) from the first logged states, z1 = hover thrust, z2 = 0), up
   to the free span's end.
 
+A run cut short (the log's `outcome` metadata record says completed false: a process
+died, the run was interrupted, a peer went silent) is judged on what is there: every part
+above runs on the rows up to the common end of the topics the check reads (the cut
+leaves the streams of different processes ending at different times: a controller's
+last batch of rows, or its radio records, may be lost with it, and those missing tails
+are not the radio's fault), and a reason that does not fail says "cut short: ended_by X
+at t = T s". So a cut-short run is never "consistent": at best "undetermined" (exit
+status 1, as for any verdict but "consistent"), "inconsistent" only if what was recorded
+fails a check.
+
 Verdict (`tandem.analysis.verdict`): "consistent" when every check passes,
 "inconsistent" when one fails (the reasons say which), "undetermined" when the log
-cannot decide (too short, no fit). This module reads the log's metadata and runs the
+cannot decide (too short, no fit, cut short). This module reads the log's metadata and runs the
 parts; the names below are importable from here as well as from their modules.
 """
 
@@ -119,6 +129,28 @@ def _cut(rows: dict[str, np.ndarray], t_end_s: float) -> dict[str, np.ndarray]:
     return {k: v[v[:, 0] <= t_end_s + 1e-9] for k, v in rows.items()}
 
 
+# Topics whose ends bound what a cut-short run is checked on (the ones the parts read).
+_CUT_TOPICS = ("/relative", "/quad/state", "/ugv/state", "/quad/command", "/radio")
+
+
+def _cut_short(log: RunLog) -> tuple[Findings, float | None]:
+    """A run cut short (outcome completed false): the reason that says so, and the time up
+    to which every stream the check reads is present (None: not cut short)."""
+    o = log.outcome
+    if not o or o.get("completed") is not False:
+        return Findings(), None
+    ends = [float(log.rows[t][-1, 0]) for t in _CUT_TOPICS if t in log.rows and len(log.rows[t])]
+    upto = min(ends) if ends else 0.0
+    try:
+        at = float(o.get("end_time_s"))
+    except (TypeError, ValueError):
+        at = log.last_time_s
+    detail = f" ({o['detail']})" if o.get("detail") else ""
+    message = (f"cut short: ended_by {o.get('ended_by') or 'unknown'} at t = {at:.3f} s{detail}; "
+               f"checked up to {upto:.3f} s, where every stream checked is present")  # fmt: skip
+    return Findings((Reason(Finding.CUT_SHORT, message, fails=False),)), upto
+
+
 def _log_notes(log: RunLog) -> Findings:
     notes = []
     if log.truncated:
@@ -147,13 +179,16 @@ def check_run(log: RunLog) -> CheckResult:
         if topic not in log.rows or log.rows[topic].shape[0] < 2:
             raise AnalysisError(f"{log.path}: no {topic} rows to check")
     rows = _cut(log.rows, log.last_time_s) if log.truncated else dict(log.rows)
+    cut, upto = _cut_short(log)
+    if upto is not None:
+        rows = _cut(rows, upto)
 
     pred = predict(K, tau)
     radio = check_radio(rows, tau, control_dt)
     obs = observe_error(rows, transient_s=pred.transient_s, noisy=noise or wind)
     ideal = not noise and not wind
     law = law_of(sc)
-    found = _log_notes(log) + radio_findings(radio)
+    found = cut + _log_notes(log) + radio_findings(radio)
     if law == "user":
         found += observed_findings(obs)
     else:
@@ -176,4 +211,6 @@ def check_run(log: RunLog) -> CheckResult:
         truncated=log.truncated,
         last_time_s=log.last_time_s,
         law=law,
+        completed=log.outcome.get("completed") if log.outcome else None,
+        ended_by=log.outcome.get("ended_by") if log.outcome else None,
     )

@@ -50,6 +50,7 @@ class Finding(Enum):
     FIT = "the error is not a damped oscillation"
     RFDE = "the error deviates from the delay equation (11)"
     TOO_SHORT = "the log is too short to decide"
+    CUT_SHORT = "the run was cut short (judged on what was recorded)"
 
 
 @dataclass(frozen=True)
@@ -228,6 +229,9 @@ class CheckResult:
     truncated: bool
     last_time_s: float
     law: str = "paper"  # "user": controllers not of the form (13), no prediction applies
+    # the log's outcome record: False and how for a run cut short; None: no record
+    completed: bool | None = None
+    ended_by: str | None = None
 
     def to_dict(self) -> dict:
         """JSON-ready (complex numbers as [re, im], infinities as None)."""
@@ -243,6 +247,8 @@ class CheckResult:
                 "law": self.law,
                 "truncated": self.truncated,
                 "last_time_s": self.last_time_s,
+                "completed": self.completed,
+                "ended_by": self.ended_by,
                 "predicted": {
                     "delay_s": p.delay_s,
                     "delay_margin_s": p.delay_margin_s,

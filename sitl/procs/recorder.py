@@ -21,7 +21,9 @@ announced: docker compose, or before the launcher's word), its own SIGINT/SIGTER
 process has either sent its done message or left the Zenoh network (at most
 CUT_GRACE_S), takes the rows still in flight (DRAIN_S), and writes everything it
 received: the log is complete up to the cut (every physics step it got, /relative joined
-up to the last step both sims sent), then summary.json with completed false. Without any
+up to the last step both sims sent), then summary.json with completed false. (A process
+that is still running when the recorder ends, without `tandem run` to stop it, goes on
+alone: docker compose, hung processes.) Without any
 cause the run ran its course ("duration"). The summary's `port_drops` table
 (`port_drops`) says what each MAVLink port of the run accepted and dropped.
 """
@@ -64,6 +66,7 @@ COMPLETE_TIMEOUT_S = 10.0  # wall seconds to wait for rows announced but not yet
 DIED_GRACE_S = 0.3  # a token gone without a done message: wait this long for a better word
 CUT_GRACE_S = 8.0  # cut short: wait at most this long for the vehicles' end (> launcher's 5 s)
 DRAIN_S = 0.2  # cut short: then take rows in flight until none came for this long
+DRAIN_MAX_S = 1.0  # ... or for at most this long (a process still running keeps sending)
 _TICK_S = 0.05  # the loop's longest wait for a message
 _ALIVE, _WORD = "\0alive", "\0word"  # inbox keys of a liveliness change, a launcher word
 
@@ -247,7 +250,8 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
                     last_flush = now
             if end.cause is not None:  # rows still in flight from the processes' last flush
                 quiet_until = time.monotonic() + DRAIN_S
-                while time.monotonic() < quiet_until:
+                drain_end = time.monotonic() + DRAIN_MAX_S  # a live process keeps sending
+                while time.monotonic() < min(quiet_until, drain_end):
                     try:
                         handle(*inbox.get(timeout=DRAIN_S))
                         quiet_until = time.monotonic() + DRAIN_S
