@@ -9,7 +9,11 @@ controllers are driven through the one control step (`tandem.sitl.sim.control_st
 as in the SITL processes. Records every step of every topic (columns in the order of
 `tandem.analysis.logformat.schema.TOPICS`) into flat lists; every `flush_steps` they become
 arrays, handed to the optional `sink` (a log writer, e.g. in another process)
-and kept for the summary and plots.
+and kept for the summary and plots: every topic by default, or only those named in `keep`
+(`SUMMARY_TOPICS` for the summary alone), so that a long run with a sink holds only what
+it needs (the other rows go to the sink and are dropped). Topics of known length (one row
+per physics or control step) are kept in one preallocated array, filled in place, not in
+blocks joined at the end.
 
 The plants (state, environment, sensors, deck contact) are `tandem.sitl.sim.plants`, shared
 with the SITL sim processes.
@@ -20,6 +24,7 @@ from __future__ import annotations
 import gc
 import math
 import time
+from collections.abc import Collection
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,7 +36,12 @@ from tandem.sitl.scenario import Scenario
 from tandem.sitl.sim.control_step import QuadStep, UgvStep, build_controllers
 from tandem.sitl.sim.plants import QuadPlant, UgvPlant, contact_row
 
-__all__ = ["RunRecord", "landing_counts", "run_inprocess"]
+__all__ = ["SUMMARY_TOPICS", "RunRecord", "landing_counts", "run_inprocess"]
+
+# what `tandem.sitl.sim.summary.summarize` reads of a record's rows (its events and counts
+# are RunRecord fields, counted whatever is kept); /relative whole, so the numbers are the
+# same as with every topic kept
+SUMMARY_TOPICS = ("/relative", "/landing", "/contact")
 
 
 def landing_counts(landing_rows: np.ndarray) -> tuple[int, int]:
@@ -64,30 +74,75 @@ class RunRecord:
 
 
 class _Rows:
-    """Flat per-topic row buffers, turned into arrays block by block."""
+    """Flat per-topic row buffers, turned into arrays block by block.
 
-    def __init__(self, sink=None) -> None:
+    Every block goes to the sink; kept topics also into `blocks` (a list of arrays), or,
+    for those whose row count is bounded in advance (`capacity`), into one array filled in
+    place (np.empty: pages are resident only once written). /landing is counted as it
+    passes, kept or not.
+    """
+
+    def __init__(self, sink=None, keep: Collection[str] | None = None,
+                 capacity: dict[str, int] | None = None) -> None:  # fmt: skip
         self.sink = sink
         self.flat = {name: [] for name in TOPICS}
-        self.blocks: dict[str, list[np.ndarray]] = {name: [] for name in TOPICS}
+        self.keep = frozenset(TOPICS if keep is None else keep)
+        unknown = self.keep - set(TOPICS)
+        if unknown:
+            raise ValueError(f"keep: unknown topics {sorted(unknown)}")
+        self.blocks: dict[str, list[np.ndarray]] = {name: [] for name in self.keep}
+        self.capacity = {k: v for k, v in (capacity or {}).items() if k in self.keep}
+        self.filled: dict[str, np.ndarray] = {}  # topic → its preallocated array
+        self.fill = dict.fromkeys(self.capacity, 0)
+        self.descents = self.aborts = 0
 
     def flush(self) -> None:
         for name, flat in self.flat.items():
             if not flat:
                 continue
+            kept = name in self.keep
+            if not kept and self.sink is None:
+                flat.clear()  # nobody wants these rows
+                continue
             ncol = len(TOPICS[name].columns)
             arr = np.fromiter(flat, dtype=np.float64, count=len(flat)).reshape(-1, ncol)
             flat.clear()
-            self.blocks[name].append(arr)
             if self.sink is not None:
                 self.sink.add_rows(name, arr)
+            if name == "/landing":
+                d, a = landing_counts(arr)
+                self.descents += d
+                self.aborts += a
+            if not kept:
+                continue
+            if name in self.capacity:
+                buf = self.filled.get(name)
+                if buf is None:
+                    buf = self.filled[name] = np.empty((self.capacity[name], ncol))
+                i = self.fill[name]
+                if i + len(arr) <= len(buf):
+                    buf[i : i + len(arr)] = arr
+                    self.fill[name] = i + len(arr)
+                    continue
+                self.blocks[name].append(buf[:i].copy())  # a bound that did not hold: blocks
+                del self.capacity[name], self.filled[name]
+            self.blocks[name].append(arr)
 
     def arrays(self) -> dict[str, np.ndarray]:
+        """The kept topics' rows (blocks joined one topic at a time, freed as they go)."""
         self.flush()
-        return {
-            name: np.concatenate(b) if b else np.empty((0, len(TOPICS[name].columns)))
-            for name, b in self.blocks.items()
-        }
+        out = {}
+        for name in TOPICS:
+            if name not in self.keep:
+                continue
+            if name in self.filled:
+                out[name] = self.filled.pop(name)[: self.fill[name]]
+                continue
+            blocks = self.blocks.pop(name)
+            ncol = len(TOPICS[name].columns)
+            out[name] = np.concatenate(blocks) if blocks else np.empty((0, ncol))
+            blocks.clear()
+        return out
 
 
 def run_inprocess(
@@ -96,11 +151,17 @@ def run_inprocess(
     flush_steps: int = 10_000,
     divergence_m: float = 1e3,
     progress=None,
+    keep: Collection[str] | None = None,
 ) -> RunRecord:
     """Run the scenario, recording every step; stop early (diverged) past divergence_m.
 
-    sink: anything with `add_rows(topic, array)` (a log writer), fed every flush_steps.
+    sink: anything with `add_rows(topic, array)` (a log writer), fed every flush_steps
+    with every topic's rows.
     progress: called as progress(t_s, duration_s) about a hundred times.
+    keep: the topics whose rows the record keeps in `rows` (None: every topic); the
+    others only go to the sink. `SUMMARY_TOPICS` is what the summary needs: with a sink,
+    a run then holds about 40 B per physics step (/relative) instead of ~560 B.
+    The record's events, counts and end time do not depend on what is kept.
 
     The cyclic garbage collector is paused during the loop: the loop makes no reference
     cycles, and its collections of the many short-lived records cost 0.35 s per 120 s run.
@@ -108,19 +169,25 @@ def run_inprocess(
     enabled = gc.isenabled()
     gc.disable()
     try:
-        return _run(scenario, sink, flush_steps, divergence_m, progress)
+        return _run(scenario, sink, flush_steps, divergence_m, progress, keep)
     finally:
         if enabled:
             gc.enable()
 
 
-def _run(scenario, sink, flush_steps, divergence_m, progress) -> RunRecord:
+def _run(scenario, sink, flush_steps, divergence_m, progress, keep) -> RunRecord:
     sc = scenario
     wall0 = time.perf_counter()
     dt = sc.dt_s
     ppc = sc.physics_per_control
     qp, up = QuadPlant(sc), UgvPlant(sc)
-    rows = _Rows(sink)
+    n = sc.n_steps
+    n_control = n // ppc + 1
+    capacity = {"/quad/state": n + 1, "/ugv/state": n + 1, "/relative": n + 1,
+                "/environment": n, "/quad/measured": n_control, "/quad/command": n_control,
+                "/ugv/measured": n_control, "/ugv/command": n_control, "/joint": n_control,
+                "/radio": n_control, "/radio/link": 2 * n_control}  # fmt: skip
+    rows = _Rows(sink, keep, capacity)
     R = rows.flat
     emit = {name: flat.extend for name, flat in R.items()}
     quad_ctrl, ugv_ctrl = build_controllers(sc)
@@ -143,7 +210,6 @@ def _run(scenario, sink, flush_steps, divergence_m, progress) -> RunRecord:
     deck_top = sc.deck.top_m
     u = (0.0, 0.0, 0.0, 0.0)
     vc = (0.0, 0.0)
-    n = sc.n_steps
     tick = max(1, n // 100)
     none = ()
     for k in range(n + 1):
@@ -199,7 +265,7 @@ def _run(scenario, sink, flush_steps, divergence_m, progress) -> RunRecord:
         if progress is not None and k % tick == 0:
             progress(t, sc.duration_s)
     rec.rows = rows.arrays()
-    rec.descents, rec.aborts = landing_counts(rec.rows["/landing"])
-    rec.end_time_s = float(rec.rows["/quad/state"][-1, 0])
+    rec.descents, rec.aborts = rows.descents, rows.aborts
+    rec.end_time_s = float(t)  # the t_s of the last /quad/state and /relative rows
     rec.wall_s = time.perf_counter() - wall0
     return rec
