@@ -321,7 +321,9 @@ def _cmd_roots(args: argparse.Namespace) -> int:
 def _cmd_chart(args: argparse.Namespace) -> int:
     subject = resolve_subject(args)
     from tandem.analysis.chart import write_charts
+    from tandem.sitl.cli.main import writable_folder
 
+    writable_folder(Path(args.out), "--out")
     paths = write_charts(
         subject.A0, subject.A1, Path(args.out), poles=subject.poles, label=subject.label
     )

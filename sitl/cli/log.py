@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from tandem.analysis.textfmt import fmt_value
-from tandem.sitl.cli.main import EXIT_NEGATIVE, EXIT_OK, CliError
+from tandem.sitl.cli.main import EXIT_NEGATIVE, EXIT_OK, CliError, writable_folder
 
 __all__ = [
     "check_main",
@@ -109,6 +109,8 @@ def check_main(args: argparse.Namespace) -> int:
     """`tandem check LOG`: the verdict; exit 0 consistent, 1 otherwise."""
     from tandem.analysis.check import CHECK_TOPICS, check_run
 
+    if args.report:  # before the reading and the analysis
+        writable_folder(args.report, "--report")
     log = _read(args.log, CHECK_TOPICS)
     result = check_run(log)
     out = result.to_dict()
@@ -327,11 +329,8 @@ def log_export_main(args: argparse.Namespace) -> int:
     """`tandem log export LOG --csv DIR`: DIR/<topic>.csv, header = the schema's columns."""
     from tandem.analysis.logformat.schema import TOPICS
 
+    out = writable_folder(args.csv, "--csv")  # before the reading
     log = _read(args.log)
-    out = args.csv
-    if out.exists() and not out.is_dir():
-        raise CliError(f"--csv {out} exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
     written = []
     for topic, rows in log.rows.items():
         path = out / (topic.strip("/").replace("/", "_") + ".csv")
@@ -422,9 +421,7 @@ def sweep_main(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     out = args.out or Path("runs") / f"sweep-{base.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    if out.exists() and not out.is_dir():
-        raise CliError(f"--out {out} exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
+    writable_folder(out, "--out")
     progress = _SweepProgress(len(plan.scenarios), not args.quiet)
     result = run_sweep(plan, out, workers=args.jobs, on_run=progress)
     if args.json:

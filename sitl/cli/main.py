@@ -11,8 +11,9 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from pathlib import Path
 
-__all__ = ["CliError", "main"]
+__all__ = ["CliError", "main", "writable_folder"]
 
 EXIT_OK = 0
 EXIT_NEGATIVE = 1
@@ -21,6 +22,47 @@ EXIT_BAD_INPUT = 2
 
 class CliError(Exception):
     """Bad input from the user: printed as one line, exit status 2."""
+
+
+def writable_folder(folder: Path, what: str, files: tuple[str, ...] = ()) -> Path:
+    """`folder`, created if missing, after a trial write in it: CliError (one line naming
+    the folder or file and the reason) if it is not a folder, cannot be created or cannot
+    be written. Permission bits are not consulted but tried, so that a read-only mount or
+    an immutable folder fails here for root too. files: names in it that will be
+    overwritten, checked too when they exist.
+    """
+    import os
+    import tempfile
+
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise CliError(f"{what} {folder}: exists and is not a folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CliError(f"{what} {folder}: cannot create the folder ({_reason(exc)})") from None
+    try:
+        fd, trial = tempfile.mkstemp(prefix=".tandem-write-test-", dir=folder)
+    except OSError as exc:
+        raise CliError(f"{what} {folder}: cannot write in the folder ({_reason(exc)})") from None
+    os.close(fd)
+    os.unlink(trial)
+    for name in files:
+        path = folder / name
+        if not path.exists():
+            continue
+        if path.is_dir():
+            raise CliError(f"{what} {path}: is a folder, not a file")
+        try:
+            with open(path, "r+b"):  # opened for writing, not truncated
+                pass
+        except OSError as exc:
+            raise CliError(f"{what} {path}: cannot overwrite it ({_reason(exc)})") from None
+    return folder
+
+
+def _reason(exc: OSError) -> str:
+    return exc.strerror or exc.__class__.__name__
 
 
 def _expected_errors() -> tuple[type[BaseException], ...]:
