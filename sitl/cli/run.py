@@ -14,7 +14,8 @@ import time
 from pathlib import Path
 
 from tandem.analysis.textfmt import fmt_value
-from tandem.sitl.cli.main import CliError
+from tandem.sitl.cli.main import CliError, writable_folder
+from tandem.sitl.cli.radio_args import add_radio_arguments, radio_override
 from tandem.sitl.scenario import ScenarioError, builtin_scenarios, load_scenario, with_overrides
 from tandem.sitl.sim.control_step import add_controller_arguments
 
@@ -39,6 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="override the duration (s)")
     p.add_argument("--seed", type=int, metavar="N", help="override the random seed")
     add_controller_arguments(p)
+    add_radio_arguments(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--plots", action="store_true", help="write the paper's figures as PNG")
     p.add_argument("--quiet", action="store_true", help="no progress line")
@@ -124,29 +126,38 @@ class _Progress:
 
 
 def _out_dir(args: argparse.Namespace, name: str) -> Path:
+    """The run's folder, created and tried for writing (CliError, one line, if it cannot
+    be): an existing run.mcap is kept unless --force, and then must be writable."""
     out = args.out or Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
     if out.exists() and not out.is_dir():
-        raise CliError(f"--out {out} exists and is not a folder")
+        raise CliError(f"--out {out}: exists and is not a folder")
     if (out / "run.mcap").exists() and not args.force:
         raise CliError(f"{out / 'run.mcap'} already exists (use --force to overwrite it)")
-    out.mkdir(parents=True, exist_ok=True)
-    return out
+    return writable_folder(out, "--out", files=("run.mcap", "summary.json"))
+
+
+# what `tandem.analysis.plots.plot_run` reads of a run (beside the summary's topics) and
+# of its noise-free twin
+_PLOT_TOPICS = ("/relative", "/landing", "/contact", "/quad/state", "/ugv/state")
+_TWIN_TOPICS = ("/relative",)
 
 
 def run_main(args: argparse.Namespace) -> int:
     """Run a scenario with the chosen engine, write the log, summary and plots."""
     from tandem.analysis.logformat.writer import BackgroundLogWriter
-    from tandem.sitl.sim.engine import run_inprocess
+    from tandem.sitl.sim.engine import SUMMARY_TOPICS, run_inprocess
     from tandem.sitl.sim.summary import summarize
 
     try:
-        sc = with_overrides(load_scenario(args.scenario), args.delay, args.duration, args.seed,
-                            args.quad_controller, args.ugv_controller)  # fmt: skip
+        base = load_scenario(args.scenario)
+        radio = radio_override(args, base.radio)
+        sc = with_overrides(base, args.delay, args.duration, args.seed,
+                            args.quad_controller, args.ugv_controller, radio=radio)  # fmt: skip
     except ScenarioError as exc:
         raise CliError(f"scenario {args.scenario}: {exc}") from None
     if not args.inprocess:
         return _run_sitl(args, sc)
-    if args.realtime:
+    if args.realtime:  # (--gcs, --zenoh, --ports, --run-id: SITL only, and ignored here)
         raise CliError("--realtime applies to the SITL engine only, not --inprocess")
     out = _out_dir(args, sc.name)
     log_path = out / "run.mcap"
@@ -168,7 +179,10 @@ def run_main(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         try:
             with _interrupting_signals(stopped):
-                rec = run_inprocess(sc, sink=writer, progress=progress)
+                # every row goes to the log; the record keeps what the summary (and the
+                # figures) read: a 3600 s run peaks at 0.24 GB, not 4.4 (bench_memory.py)
+                keep = _PLOT_TOPICS if args.plots else SUMMARY_TOPICS
+                rec = run_inprocess(sc, sink=writer, progress=progress, keep=keep)
         except KeyboardInterrupt:  # Ctrl-C, SIGTERM, SIGHUP: the log keeps what was written
             rec = None
             stopped[:] = stopped or [signal.SIGINT]
@@ -193,7 +207,7 @@ def run_main(args: argparse.Namespace) -> int:
         twin = None
         if sc.noise_on or sc.wind_on or sc.drag_on:
             ideal = dataclasses.replace(sc, noise_on=False, wind_on=False, drag_on=False)
-            twin = run_inprocess(ideal).rows
+            twin = run_inprocess(ideal, keep=_TWIN_TOPICS).rows
         summary["plots"] = [str(p) for p in plot_run(rec.rows, out, sc.name, twin=twin)]
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if args.json:
@@ -268,15 +282,40 @@ def _check_free(what: str, kind: int, host: str, port: int) -> None:
             raise CliError(f"{what}: {host}:{port} is taken ({exc.strerror})") from None
 
 
+def _check_destination(what: str, text: str) -> None:
+    """HOST:PORT that a sim can send to (IPv4, as `tandem.comms.gcs` resolves it), port
+    1..65535: CliError (one line) if not."""
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit():
+        raise CliError(f"{what} must be HOST:PORT, got {text!r}")
+    if not 0 < int(port) < 65536:
+        raise CliError(f"{what} {text}: port {int(port)} is out of range (1..65535)")
+    try:
+        socket.getaddrinfo(host, int(port), socket.AF_INET, socket.SOCK_DGRAM)
+    except OSError as exc:
+        raise CliError(f"{what} {text}: cannot resolve {host} ({exc})") from None
+
+
+# Zenoh locators whose address is HOST:PORT (others, e.g. unixsock-stream/PATH, as they are)
+_HOST_PORT_PROTOS = ("tcp", "udp", "tls", "quic", "ws")
+
+
 def _check_endpoint(endpoint: str) -> None:
-    """A tcp/HOST:PORT or udp/HOST:PORT endpoint the radio can listen on (others: as is)."""
-    proto, _, addr = endpoint.partition("/")
+    """A PROTO/ADDRESS Zenoh endpoint; tcp/HOST:PORT and udp/HOST:PORT must be free to
+    listen on, other HOST:PORT protocols must have a port in range."""
+    proto, slash, addr = endpoint.partition("/")
+    if not slash or not proto or not addr.partition("#")[0]:
+        raise CliError(f"--zenoh {endpoint}: expected PROTO/ADDRESS, e.g. tcp/127.0.0.1:7447")
     kinds = {"tcp": socket.SOCK_STREAM, "udp": socket.SOCK_DGRAM}
-    host, _, port = addr.partition("#")[0].rpartition(":")
-    if proto not in kinds or not host:
+    if proto not in _HOST_PORT_PROTOS:
         return
-    if not port.isdigit():
+    host, _, port = addr.partition("#")[0].rpartition(":")
+    if not host or not port.isdigit():
         raise CliError(f"--zenoh {endpoint}: expected {proto}/HOST:PORT")
+    if proto not in kinds:
+        if not 0 < int(port) < 65536:
+            raise CliError(f"--zenoh {endpoint}: port {int(port)} is out of range")
+        return
     _check_free(f"--zenoh {endpoint}", kinds[proto], host.strip("[]"), int(port))
 
 
@@ -293,9 +332,7 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
 
     extra: dict = {}
     if args.gcs:
-        host, _, port = args.gcs.rpartition(":")
-        if not host or not port.isdigit():
-            raise CliError(f"--gcs must be HOST:PORT, got {args.gcs!r}")
+        _check_destination("--gcs", args.gcs)
         extra["gcs"] = args.gcs
     if args.zenoh:
         _check_endpoint(args.zenoh)
@@ -320,12 +357,17 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
         extra["run_id"] = check_run_id(args.run_id) if args.run_id else secrets.token_hex(4)
     except ValueError as exc:
         raise CliError(f"--run-id: {exc}") from None
-    out = _out_dir(args, sc.name)
     opts = SitlOptions(
         scenario=args.scenario, delay_s=args.delay, duration_s=args.duration, seed=args.seed,
         realtime=args.realtime, quad_controller=args.quad_controller,
-        ugv_controller=args.ugv_controller, **extra,
+        ugv_controller=args.ugv_controller, loss=args.loss, jitter_s=args.jitter,
+        outages=tuple(args.outage) if args.outage else None, **extra,
     )  # fmt: skip
+    try:  # what every process will resolve, checked once here
+        opts.resolve()
+    except ScenarioError as exc:
+        raise CliError(f"scenario {args.scenario}: {exc}") from None
+    out = _out_dir(args, sc.name)
     status = _Progress(not args.quiet)
     try:
         wall = launch(opts, out, force=args.force,
@@ -357,7 +399,7 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
         twin = None
         if sc.noise_on or sc.wind_on or sc.drag_on:
             ideal = dataclasses.replace(sc, noise_on=False, wind_on=False, drag_on=False)
-            twin = run_inprocess(ideal).rows
+            twin = run_inprocess(ideal, keep=_TWIN_TOPICS).rows
         rows = read_log(out / "run.mcap").rows
         summary["plots"] = [str(p) for p in plot_run(rows, out, sc.name, twin=twin)]
     summary_path.write_text(json.dumps(summary, indent=2) + "\n")

@@ -7,9 +7,11 @@ on τ, the rates and the seed without talking. Addresses default to loopback.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from dataclasses import dataclass
 
 from tandem.comms.bus import DEFAULT_ENDPOINT
+from tandem.sitl.cli.radio_args import add_radio_arguments
 from tandem.sitl.scenario import Scenario, ScenarioError, load_scenario, with_overrides
 from tandem.sitl.sim.control_step import add_controller_arguments
 from tandem.vehicles.controller_api import QuadSample, UgvSample
@@ -72,11 +74,26 @@ class SitlOptions:
     peer_link: str | None = None
     # prefix every Zenoh key with tandem/<run_id>/ (comms/keys.py); None: plain tandem/
     run_id: str | None = None
+    # radio impairments replacing the scenario's [radio] values, key by key (None: the
+    # scenario's); every process gets them, so the radio, the controllers and the
+    # recorder's metadata resolve the same scenario
+    loss: float | None = None
+    jitter_s: float | None = None
+    outages: tuple[tuple[float, float], ...] | None = None
 
     def resolve(self) -> Scenario:
         """The scenario with the overrides, validated (ScenarioError if bad)."""
-        sc = with_overrides(load_scenario(self.scenario), self.delay_s, self.duration_s,
-                            self.seed, self.quad_controller, self.ugv_controller)  # fmt: skip
+        base = load_scenario(self.scenario)
+        changes = {k: v for k, v in (("loss", self.loss), ("jitter_s", self.jitter_s),
+                                     ("outages", self.outages)) if v is not None}  # fmt: skip
+        radio = None
+        if changes:
+            try:
+                radio = dataclasses.replace(base.radio, **changes)
+            except ValueError as exc:
+                raise ScenarioError(f"--loss/--jitter/--outage: {exc}") from None
+        sc = with_overrides(base, self.delay_s, self.duration_s, self.seed,
+                            self.quad_controller, self.ugv_controller, radio=radio)  # fmt: skip
         if sc.control_rate_hz > 1000:
             raise ScenarioError(
                 "run.control_rate_hz: the SITL carries sim time in MAVLink time_boot_ms, "
@@ -111,6 +128,12 @@ class SitlOptions:
             out += ["--peer-link", self.peer_link]
         if self.run_id is not None:
             out += ["--run-id", self.run_id]
+        if self.loss is not None:
+            out += ["--loss", repr(self.loss)]
+        if self.jitter_s is not None:
+            out += ["--jitter", repr(self.jitter_s)]
+        for start, length in self.outages or ():
+            out += ["--outage", f"{start!r}:{length!r}"]
         if self.realtime:
             out.append("--realtime")
         return out
@@ -165,6 +188,7 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
                    help="prefix every Zenoh key with tandem/ID/ (letters, digits, _ or -; "
                    "default: none, plain tandem/)")  # fmt: skip
     add_controller_arguments(p)
+    add_radio_arguments(p)  # every process: they all resolve the same [radio]
 
 
 def check_peer_link(opts: SitlOptions) -> None:
@@ -180,6 +204,16 @@ def check_peer_link(opts: SitlOptions) -> None:
             f"--peer-link {opts.peer_link} needs --realtime (a real telemetry link "
             "cannot run in lockstep)"
         )
+
+
+def _check_gcs(text: str) -> None:
+    """--gcs HOST:PORT with a port in 1..65535 (CommsError, one line, if not): checked when
+    a process starts, before it opens anything."""
+    from tandem.comms.errors import CommsError
+
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise CommsError(f"--gcs must be HOST:PORT with a port in 1..65535, got {text!r}")
 
 
 def options_from_args(a: argparse.Namespace) -> SitlOptions:
@@ -205,8 +239,12 @@ def options_from_args(a: argparse.Namespace) -> SitlOptions:
         ugv_controller=a.ugv_controller,
         peer_link=a.peer_link,
         run_id=a.run_id,
+        loss=a.loss,
+        jitter_s=a.jitter,
+        outages=tuple(a.outage) if a.outage else None,
     )
     check_peer_link(opts)
+    _check_gcs(opts.gcs)
     try:  # once, at the process's start, before any key is spelled
         keys.set_run_id(opts.run_id)
     except ValueError as exc:
