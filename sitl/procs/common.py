@@ -85,7 +85,37 @@ class Stop:
             return
         self.requested = True
         _arm_deadline(ORPHAN_DEADLINE_S if _orphaned() else STOP_DEADLINE_S)
+        if _deferred["depth"]:  # a batch is being published: raise once it is out
+            _deferred["pending"] = True
+            return
         raise KeyboardInterrupt
+
+
+_deferred = {"depth": 0, "pending": False}
+
+
+@contextlib.contextmanager
+def _no_interrupt():
+    """A stop signal inside this block raises KeyboardInterrupt at its end, not inside it
+    (so a batch published is also marked sent, and never published twice)."""
+    _deferred["depth"] += 1
+    try:
+        yield
+    finally:
+        _deferred["depth"] -= 1
+        if _deferred["pending"] and not _deferred["depth"]:
+            _deferred["pending"] = False
+            raise KeyboardInterrupt
+
+
+class _LogPublisher(RowPublisher):
+    """A RowPublisher whose flush a stop signal does not cut between the put and the
+    bookkeeping (a cut there made the flush after the signal publish the batch again: every
+    row of it twice in the log)."""
+
+    def flush(self) -> None:
+        with _no_interrupt():
+            super().flush()
 
 
 def _orphaned() -> bool:
@@ -148,7 +178,7 @@ class LogStreams:
 
     def __init__(self, session: zenoh.Session, topics: list[str], batch: int) -> None:
         self.pubs = {
-            t: RowPublisher(session, keys.log(t), len(TOPICS[t].columns), batch) for t in topics
+            t: _LogPublisher(session, keys.log(t), len(TOPICS[t].columns), batch) for t in topics
         }
 
     def add(self, topic: str, row) -> None:

@@ -4,7 +4,8 @@ It subscribes to `tandem/log/**` (log topics, `tandem.analysis.logformat.schema`
 controllers' records of the radio samples they used, writes blocks as they
 come (at most `FLUSH_S` of wall time or `FLUSH_ROWS` rows held per topic, in
 small chunks, so a SIGKILL loses little: the file stays readable up to its last
-complete chunk), and derives two topics by joining streams from different
+complete chunk; a batch received twice, byte for byte, is dropped: every row carries its
+t_s, so that is always a repeat), and derives two topics by joining streams from different
 processes: /relative (quadrotor and UGV true states of the same step) and
 /radio (both directions' used samples of the same control step). It ends when
 the four vehicle processes and the radio have said they are done and every row
@@ -30,6 +31,7 @@ cause the run ran its course ("duration"). The summary's `port_drops` table
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import queue
@@ -68,6 +70,7 @@ CUT_GRACE_S = 8.0  # cut short: wait at most this long for the vehicles' end (> 
 DRAIN_S = 0.2  # cut short: then take rows in flight until none came for this long
 DRAIN_MAX_S = 1.0  # ... or for at most this long (a process still running keeps sending)
 _TICK_S = 0.05  # the loop's longest wait for a message
+RECENT_BATCHES = 8  # a batch equal to one of the last this many of its key is a repeat
 _ALIVE, _WORD = "\0alive", "\0word"  # inbox keys of a liveliness change, a launcher word
 
 
@@ -149,6 +152,8 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
     kept: dict[str, list[np.ndarray]] = {name: [] for name in TOPICS}
     held = dict.fromkeys(TOPICS, 0)
     done: dict[str, dict] = {}
+    recent: dict[str, collections.deque] = {}  # the last batches of each key, as received
+    duplicates: dict[str, int] = {}  # batches received again, dropped
     end = _Ending()
     deck_top = sc.deck.top_m
     steps_per_s = sc.physics_rate_hz
@@ -197,6 +202,11 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
             for k, n in info.get("rows", {}).items():
                 expected[k] = expected.get(k, 0) + n
         elif key in ncols:
+            seen = recent.setdefault(key, collections.deque(maxlen=RECENT_BATCHES))
+            if data in seen:  # a batch published twice (rows carry t: never legitimate)
+                duplicates[key] = duplicates.get(key, 0) + 1
+                return
+            seen.append(data)
             arr = decode_rows(data, ncols[key])
             if arr is None:
                 return
@@ -288,6 +298,8 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
     cpu["recorder"] = time.process_time()
     summary["process_cpu_s"] = cpu  # CPU time of each process (the radio's at its end)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if duplicates:
+        log.warning("recorder: batches received twice, dropped: %s", duplicates)
     if end.cause is not None:
         log.warning("recorder: run cut short at t = %.3f s: %s%s", rec.end_time_s,
                     rec.ended_by, f" ({end.detail})" if end.detail else "")  # fmt: skip
