@@ -82,12 +82,20 @@ def test_bad_sitl_addresses_are_one_line_before_any_process(tmp_path, args, mess
     assert not (tmp_path / "run").exists()  # checked before the folder and the processes
 
 
+@pytest.mark.parametrize(
+    ("gcs", "message"),
+    [
+        ("127.0.0.1:99999", "--gcs must be HOST:PORT with a port in 1..65535"),
+        ("no-such-host.invalid:14550", "--gcs no-such-host.invalid:14550: cannot resolve"),
+    ],
+)
 @pytest.mark.parametrize("process", ["quad-sim", "ugv-sim"])
-def test_a_sim_with_a_bad_gcs_port_ends_at_once(process):
-    # no router at that endpoint: were --gcs not checked first, it would wait 30 s for one
-    proc = _tandem(process, "seed-delay-1s", "--gcs", "127.0.0.1:99999",
+def test_a_sim_with_a_bad_gcs_ends_at_once(process, gcs, message):
+    """Checked before the sim opens anything: no router at that endpoint, so were --gcs not
+    checked first it would wait 30 s for one (and, with a router, hang at its exit)."""
+    proc = _tandem(process, "seed-delay-1s", "--gcs", gcs,
                    "--zenoh", f"tcp/127.0.0.1:{free_tcp_port()}", timeout=20)  # fmt: skip
-    _one_line(proc, f"tandem {process}: error: --gcs must be HOST:PORT with a port in 1..65535")
+    _one_line(proc, f"tandem {process}: error: {message}")
 
 
 # Each command that writes into a folder, with that folder (or its parent) given as DIR.

@@ -240,10 +240,11 @@ def _interrupting_signals(got: list[int]):
 def _inprocess_interrupted(sc, out: Path, wall_s: float, detail: str, signum: int) -> int:
     """The summary of an interrupted in-process run, from what its log kept; 128 + signum."""
     from tandem.analysis.logformat.reader import read_log
+    from tandem.sitl.sim.engine import SUMMARY_TOPICS
     from tandem.sitl.sim.summary import record_of_rows, summarize
 
     log_path = out / "run.mcap"
-    rec = record_of_rows(sc, "inprocess", read_log(log_path).rows, wall_s)
+    rec = record_of_rows(sc, "inprocess", read_log(log_path, SUMMARY_TOPICS).rows, wall_s)
     rec.ended_by = "interrupted"
     summary = summarize(rec, str(log_path), detail=detail)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -400,7 +401,7 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
         if sc.noise_on or sc.wind_on or sc.drag_on:
             ideal = dataclasses.replace(sc, noise_on=False, wind_on=False, drag_on=False)
             twin = run_inprocess(ideal, keep=_TWIN_TOPICS).rows
-        rows = read_log(out / "run.mcap").rows
+        rows = read_log(out / "run.mcap", _PLOT_TOPICS).rows
         summary["plots"] = [str(p) for p in plot_run(rows, out, sc.name, twin=twin)]
     summary_path.write_text(json.dumps(summary, indent=2) + "\n")
     if args.json:

@@ -206,14 +206,23 @@ def check_peer_link(opts: SitlOptions) -> None:
         )
 
 
-def _check_gcs(text: str) -> None:
-    """--gcs HOST:PORT with a port in 1..65535 (CommsError, one line, if not): checked when
-    a process starts, before it opens anything."""
+def _check_gcs(text: str, resolve: bool) -> None:
+    """--gcs HOST:PORT with a port in 1..65535 and, for the sims (resolve), a host that
+    resolves (IPv4, as `tandem.comms.gcs` does): CommsError, one line, if not. Checked when
+    a process starts, before it opens anything (a sim that failed later, with its Zenoh
+    session open, would not exit)."""
+    import socket
+
     from tandem.comms.errors import CommsError
 
     host, _, port = text.rpartition(":")
     if not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise CommsError(f"--gcs must be HOST:PORT with a port in 1..65535, got {text!r}")
+    if resolve:
+        try:
+            socket.getaddrinfo(host, int(port), socket.AF_INET, socket.SOCK_DGRAM)
+        except OSError as exc:
+            raise CommsError(f"--gcs {text}: cannot resolve {host} ({exc})") from None
 
 
 def options_from_args(a: argparse.Namespace) -> SitlOptions:
@@ -244,7 +253,7 @@ def options_from_args(a: argparse.Namespace) -> SitlOptions:
         outages=tuple(a.outage) if a.outage else None,
     )
     check_peer_link(opts)
-    _check_gcs(opts.gcs)
+    _check_gcs(opts.gcs, resolve=getattr(a, "process", None) in ("quad-sim", "ugv-sim"))
     try:  # once, at the process's start, before any key is spelled
         keys.set_run_id(opts.run_id)
     except ValueError as exc:
