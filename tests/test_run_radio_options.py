@@ -35,3 +35,20 @@ def test_an_outage_on_the_command_line_is_the_same_in_both_engines(tmp_path):
     cols = [0, 1, 2, 4]  # all but the wall time (NaN in process)
     np.testing.assert_array_equal(la[:, cols], lb[:, cols])
     assert set(np.unique(lb[:, 4])) == {DELIVERED, OUTAGE}
+
+
+def test_every_process_of_the_table_resolves_the_same_impairments(tmp_path):
+    from tandem.sitl.cli.main import build_parser
+    from tandem.sitl.deploy.process_table import process_table
+    from tandem.sitl.procs.options import SitlOptions, options_from_args
+
+    opts = SitlOptions("seed-delay-1s", duration_s=20.0, loss=0.05, jitter_s=0.5,
+                       outages=((5.0, 3.0), (12.0, 0.5)))  # fmt: skip
+    # (no run id: options_from_args sets the process's key prefix, here pytest's)
+    want = opts.resolve().radio
+    assert (want.loss, want.jitter_s, want.outages) == (0.05, 0.5, ((5.0, 3.0), (12.0, 0.5)))
+    parser = build_parser()
+    for spec in process_table(opts, tmp_path):
+        got = options_from_args(parser.parse_args([spec.name, *spec.args]))
+        assert (got.loss, got.jitter_s, got.outages) == (opts.loss, opts.jitter_s, opts.outages)
+        assert got.resolve().radio == want, spec.name
