@@ -5,10 +5,13 @@ The parts, one module each:
 - predicted (`tandem.analysis.prediction`, from the log's design K alone): A0, A1 of
   (11), the exact delay margin, the rightmost characteristic roots at the run's nominal
   delay τ, stable ⇔ τ < margin;
-- the radio (`tandem.analysis.radio_stats`, `/radio`): the realized delay of each
-  direction (mean, p99, max), late, early and dropped samples; the analysis assumes a
-  constant delay (section III), so any of them makes the run inconsistent, and the
-  reason names the delay;
+- the radio (`tandem.analysis.radio_stats`, `/radio`, `/radio/link`): the realized delay
+  of each direction (mean, p99, max), late, early and dropped steps, and what the radio
+  did with each sample (delivered, late, dropped, outages as spans); the analysis assumes
+  a constant delay (section III): early or dropped steps make the run inconsistent, and
+  late ones beyond 1 % of the steps or 10 % of τ (fewer and smaller are noted with their
+  numbers); a scenario that impairs the radio on purpose gets its transport reported,
+  not judged, and its stability judged on what the run shows (no margin applies);
 - the relative position error (`tandem.analysis.error_observation`, `/relative`): a
   damped sinusoid (`tandem.analysis.decay_fit`) fitted on both axes at once over the fit
   window; its decay rate σ and frequency ω are the observed mode;
@@ -55,6 +58,7 @@ from tandem.analysis.rfde_compare import (
     rfde_tolerance_m,
 )
 from tandem.analysis.verdict import (
+    IMPAIRED,
     RATE_ABS_TOL_PER_S,
     RATE_REL_TOL,
     CheckResult,
@@ -102,6 +106,7 @@ __all__ = [
 # Topics `check_run` reads (pass to `read_log` to skip the others).
 CHECK_TOPICS = (
     "/relative", "/radio", "/quad/state", "/ugv/state", "/landing", "/contact", "/quad/command",
+    "/radio/link",
 )  # fmt: skip
 
 # The built-in controllers: the law (13), for which the analysis predicts a margin.
@@ -115,6 +120,14 @@ def law_of(scenario: dict) -> str:
     if not isinstance(c, dict):
         return "paper"
     return "paper" if (c.get("quad"), c.get("ugv")) == PAPER_LAW else "user"
+
+
+def impaired_radio(scenario: dict) -> bool:
+    """Whether the log's scenario impaired the radio (its `[radio]` table)."""
+    r = scenario.get("radio")
+    if not isinstance(r, dict):
+        return False
+    return bool(r.get("loss") or r.get("jitter_s") or r.get("outages"))
 
 
 def _scenario_field(sc: dict, name: str, kind=float):
@@ -185,16 +198,20 @@ def check_run(log: RunLog) -> CheckResult:
 
     pred = predict(K, tau)
     radio = check_radio(rows, tau, control_dt)
-    obs = observe_error(rows, transient_s=pred.transient_s, noisy=noise or wind)
+    obs = observe_error(rows, transient_s=pred.transient_s, noisy=noise or wind,
+                        period_s=pred.period_s)  # fmt: skip
     ideal = not noise and not wind
     law = law_of(sc)
-    found = cut + _log_notes(log) + radio_findings(radio)
+    impaired = impaired_radio(sc)
+    found = cut + _log_notes(log) + radio_findings(radio, impaired=impaired)
     if law == "user":
         found += observed_findings(obs)
+    elif impaired:
+        found += observed_findings(obs, IMPAIRED)
     else:
         found += error_findings(pred, obs, ideal=ideal)
     rfde = None
-    if ideal and law == "paper":
+    if ideal and law == "paper" and not impaired:
         dev, scale = compare_rfde(rows, K, tau, sc, obs.free_end_s)
         rfde = RfdeComparison(dev, scale, rfde_tolerance_m(scale), obs.free_end_s, not drag)
         found += rfde_findings(rfde)

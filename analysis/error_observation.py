@@ -3,8 +3,15 @@
 The error (`/relative`) is fitted with one damped sinusoid (`tandem.analysis.decay_fit`)
 over the *fit window*: from half of the free span (the span before touchdown, divergence
 or the log's end, and before the error falls under `FIT_FLOOR_M`) or the predicted
-transient, whichever is later, to the end of the free span. The rate the trend rests on
-is the fit's σ when the fit explains the error (`good_fit`), else the envelope rate.
+transient, whichever is later, to the end of the free span. The trend rests on the fit's
+σ when the fit explains the error (`good_fit`: R² ≥ 0.9 over ≥ 0.75 period), else on the
+tail of the free span (`tandem.analysis.trend.classify_tail`: the envelope over windows
+of one period of the dominant mode, at least three of them after the fit window's start),
+else on the decay over the whole free span when it holds two periods: the largest error
+over its last period against that over its first (`DECADE`: ≤ 1/10 converging, ≥ 10
+diverging; a noisy run that lands decays to its noise floor this way). A span too short
+for all three (a 5 s or 10 s run at τ = 1 s: a fraction of a period) has no trend:
+stability is not called, it is undetermined.
 """
 
 from __future__ import annotations
@@ -15,15 +22,22 @@ from dataclasses import dataclass
 import numpy as np
 
 from tandem.analysis.decay_fit import DecayFit, fit_decay, good_fit
-from tandem.analysis.envelope import envelope_rate
 from tandem.analysis.errors import AnalysisError
 from tandem.analysis.logformat.reader import column
 from tandem.analysis.logformat.schema import EVENT_TOUCHDOWN
-from tandem.analysis.trend import Trend, classify_trend
+from tandem.analysis.trend import TailTrend, Trend, classify_tail, classify_trend
 
-__all__ = ["DIVERGED_M", "FIT_FLOOR_M", "ErrorObservation", "observe_error", "observed_rate"]
+__all__ = [
+    "DECADE",
+    "DIVERGED_M",
+    "FIT_FLOOR_M",
+    "ErrorObservation",
+    "observe_error",
+    "observed_rate",
+]
 
 FIT_FLOOR_M = 1e-6  # the window ends where |e| stays below 1 µm (1000 × the log's 1 nm)
+DECADE = 10.0  # first-period / last-period error ratio of a decay over the free span
 DIVERGED_M = 1e3  # the engine stops a run whose error passes 1 km
 
 
@@ -37,7 +51,7 @@ class ErrorObservation:
     """The relative position error as observed: its fit, extremes and landing."""
 
     fit: DecayFit | None
-    envelope_rate_per_s: float | None
+    envelope_rate_per_s: float | None  # the tail's (`tail`), None without one
     final_xy_error_m: float
     max_xy_error_m: float
     landed: bool
@@ -45,6 +59,7 @@ class ErrorObservation:
     diverged: bool
     free_end_s: float
     stable: bool | None  # None: marginal, or too short to tell
+    tail: TailTrend | None = None  # the free span's tail (None: fewer than 3 periods)
 
     @property
     def rate_per_s(self) -> float | None:
@@ -56,10 +71,12 @@ class ErrorObservation:
         """Where the rate comes from: "fit" (the fit's σ) or "envelope"."""
         return "fit" if good_fit(self.fit) else "envelope"
 
+    trend: Trend | None = None  # what stability rests on (see `observe_error`)
+
     @property
-    def trend(self) -> Trend | None:
-        """`classify_trend` of the rate (None: no rate)."""
-        return classify_trend(self.rate_per_s, diverged=self.diverged)
+    def amplitude_m(self) -> float | None:
+        """The tail's amplitude (the largest |e| over its last window), None without a tail."""
+        return None if self.tail is None else self.tail.amplitude_m
 
 
 def _touchdown(rows: dict[str, np.ndarray]) -> float | None:
@@ -78,8 +95,22 @@ def _touchdown(rows: dict[str, np.ndarray]) -> float | None:
     return None
 
 
+def _decade_trend(t: np.ndarray, exy: np.ndarray, period_s: float) -> Trend | None:
+    """Converging (diverging) when the largest error over the span's last period is a
+    tenth (ten times) of that over its first; None for a span of less than two periods."""
+    if t.size < 2 or t[-1] - t[0] < 2.0 * period_s:
+        return None
+    first = np.nanmax(exy[t <= t[0] + period_s])
+    last = np.nanmax(exy[t >= t[-1] - period_s])
+    if last * DECADE <= first:
+        return "converging"
+    if last >= DECADE * first:
+        return "diverging"
+    return None
+
+
 def _stable(trend: Trend | None, noisy: bool) -> bool | None:
-    if trend == "steady":
+    if trend == "bounded":
         return True if noisy else None  # bounded by the noise floor / marginal
     return None if trend is None else trend == "converging"
 
@@ -89,6 +120,7 @@ def observe_error(
     transient_s: float = 0.0,
     *,
     noisy: bool = False,
+    period_s: float | None = None,
     divergence_m: float = DIVERGED_M,
 ) -> ErrorObservation:
     """The observed error of a run's rows (/relative, and /landing or /quad/state).
@@ -97,9 +129,10 @@ def observe_error(
     at the last row; the fit window (see the module docstring) starts at the later of
     half the free span (cut where |e| stays below FIT_FLOOR_M) and transient_s.
     Stability comes from the trend (`tandem.analysis.trend`) of the fit's σ when
-    `good_fit`, else of the envelope rate (`tandem.analysis.envelope`, windows of one
-    fitted period over the fit window, or over the whole free span when that holds fewer
-    than 3 windows): diverged or diverging → unstable, converging → stable.
+    `good_fit`, else from the free span's tail (`classify_tail` with windows of period_s,
+    the dominant mode's period, or of the fitted period without it, starting at the fit
+    window): diverged or diverging → unstable, converging → stable; no trend (fewer than
+    three periods and no good fit) → not called (None).
     noisy: the run has noise or wind, so an error that neither grows nor decays (a noise
     floor) counts as stable; without them it is marginal (stable None).
     """
@@ -124,13 +157,21 @@ def observe_error(
     if fit_start > fit_end - 0.25 * fit_end:  # the transient bound leaves too little: halve
         fit_start = 0.5 * fit_end
     fit = fit_decay(t, E, fit_start, fit_end) if fit_end > t[0] else None
-    window = fit.t_end_s - fit.t_start_s if fit is not None else 0.0
-    env_w = 2 * math.pi / fit.frequency_rad_s if fit and fit.frequency_rad_s > 0 else window / 3
-    env = envelope_rate(t[free], exy[free], env_w, fit_start) if env_w > 0 else None
-    if env is None and free_end > t[0]:  # too few periods in the window: the whole free span
-        env = envelope_rate(t[free], exy[free], min(env_w, free_end / 4) or free_end / 4)
-    env_rate = None if env is None else env.rate_per_s
-    trend = classify_trend(observed_rate(fit, env_rate), diverged=diverged)
+    window = period_s
+    if window is None and fit is not None and fit.frequency_rad_s > 0:
+        window = 2 * math.pi / fit.frequency_rad_s
+    tail = None
+    if window and free.sum() >= 2:
+        tail = classify_tail(t[free], exy[free], window, t_start_s=fit_start)
+    env_rate = None if tail is None else tail.rate_per_s
+    if diverged:
+        trend = "diverged"
+    elif good_fit(fit):
+        trend = classify_trend(fit.decay_rate_per_s)
+    elif tail is not None:
+        trend = tail.trend
+    else:
+        trend = _decade_trend(t[free], exy[free], window) if window else None
     return ErrorObservation(
         fit=fit,
         envelope_rate_per_s=env_rate,
@@ -141,4 +182,6 @@ def observe_error(
         diverged=diverged,
         free_end_s=free_end,
         stable=_stable(trend, noisy),
+        tail=tail,
+        trend=trend,
     )

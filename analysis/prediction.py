@@ -34,6 +34,12 @@ class Predicted:
     stable: bool
     transient_s: float  # when the faster modes have decayed (see `predict`)
 
+    @property
+    def period_s(self) -> float | None:
+        """The rightmost root's period 2π/ω (s); None for a real root."""
+        w = self.rightmost_root.imag
+        return 2 * np.pi / w if w > 1e-12 else None
+
 
 def predict(K: np.ndarray, delay_s: float) -> Predicted:
     """Margin, rightmost roots and stability of the delayed loop (13) with gain K (2, 4).

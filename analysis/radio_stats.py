@@ -1,9 +1,13 @@
-"""The realized radio delay of a logged run against its nominal τ.
+"""The realized radio delay of a logged run against its nominal τ, and what the radio did.
 
-A sample is *late* (*early*) when its delay exceeds (falls short of) τ by more than half
-a control step; a control step at t ≥ τ (a `/quad/command` time) without a `/radio` row
-is *dropped*. The analysis assumes a constant delay (section III): any late, early or
-dropped sample means the run is not the system the analysis describes.
+`/radio` holds, per control step, the stamp of the newest peer sample each controller had
+(what it used): the step's realized delay is t − stamp. A step is *late* (*early*) when
+that delay exceeds (falls short of) τ by more than half a control step: it used an older
+sample than the one stamped t − τ (one that had not arrived), or a newer one (causality
+broken); a control step at t ≥ τ (a `/quad/command` time) without a `/radio` row is
+*dropped*. `/radio/link` (the SITL radio; the in-process engine with impairments) holds
+every sample the radio carried with its status: delivered, late, dropped (random loss)
+or lost in an outage; consecutive outage samples are reported as spans.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import numpy as np
 from tandem.analysis.logformat.reader import column
 from tandem.analysis.logformat.schema import TOPICS
 
-__all__ = ["DelayStats", "RadioCheck", "check_radio"]
+__all__ = ["DelayStats", "LinkCounts", "RadioCheck", "check_radio", "link_counts"]
 
 
 @dataclass(frozen=True)
@@ -33,6 +37,18 @@ class DelayStats:
 
 
 @dataclass(frozen=True)
+class LinkCounts:
+    """What the radio did with one direction's samples (`/radio/link` statuses)."""
+
+    carried: int
+    delivered: int
+    late: int
+    dropped: int  # random loss
+    outage: int  # lost in an outage
+    outage_spans_s: tuple[tuple[float, float], ...]  # (first, last) stamps of each outage
+
+
+@dataclass(frozen=True)
 class RadioCheck:
     """Both directions, and control steps at t ≥ τ with no `/radio` row."""
 
@@ -42,6 +58,17 @@ class RadioCheck:
     u2q: DelayStats
     expected_steps: int
     dropped: int
+    # /radio/link by direction (None: the log has no such rows, e.g. an unimpaired
+    # in-process run)
+    q2u_link: LinkCounts | None = None
+    u2q_link: LinkCounts | None = None
+
+    @property
+    def late_s(self) -> float:
+        """The worst lateness of a step over both directions (s, 0 without late steps)."""
+        tau = self.nominal_delay_s
+        worst = [d.max_s - tau for d in (self.q2u, self.u2q) if d.late and d.max_s is not None]
+        return max(worst, default=0.0)
 
 
 def _delay_stats(delay: np.ndarray, tau: float, tol: float) -> DelayStats:
@@ -56,6 +83,27 @@ def _delay_stats(delay: np.ndarray, tau: float, tol: float) -> DelayStats:
         min_s=float(np.min(d)),
         late=int(np.count_nonzero(d > tau + tol)),
         early=int(np.count_nonzero(d < tau - tol)),
+    )
+
+
+def link_counts(link: np.ndarray, direction: int, control_dt_s: float) -> LinkCounts:
+    """`/radio/link` rows of one direction (0 quadrotor→UGV, 1 UGV→quadrotor) counted."""
+    rows = link[link[:, 1] == direction]
+    status = rows[:, 4]
+    out = np.sort(rows[status == 3, 0])
+    spans = []
+    if out.size:
+        breaks = np.nonzero(np.diff(out) > 1.5 * control_dt_s)[0]
+        starts = np.concatenate(([0], breaks + 1))
+        ends = np.concatenate((breaks, [out.size - 1]))
+        spans = [(float(out[a]), float(out[b])) for a, b in zip(starts, ends, strict=True)]
+    return LinkCounts(
+        carried=int(rows.shape[0]),
+        delivered=int(np.count_nonzero(status == 0)),
+        late=int(np.count_nonzero(status == 1)),
+        dropped=int(np.count_nonzero(status == 2)),
+        outage=int(out.size),
+        outage_spans_s=tuple(spans),
     )
 
 
@@ -80,4 +128,8 @@ def check_radio(rows: dict[str, np.ndarray], delay_s: float, control_dt_s: float
     ok = np.isfinite(radio[:, 2]) & np.isfinite(radio[:, 4]) if radio.shape[0] else []
     have = np.unique(np.rint(radio[ok, 0] / control_dt_s).astype(np.int64))
     dropped = int(steps.size - np.count_nonzero(np.isin(steps, have)))
-    return RadioCheck(delay_s, tol, q2u, u2q, int(steps.size), dropped)
+    link = rows.get("/radio/link")
+    q_link = u_link = None
+    if link is not None and link.shape[0]:
+        q_link, u_link = link_counts(link, 0, control_dt_s), link_counts(link, 1, control_dt_s)
+    return RadioCheck(delay_s, tol, q2u, u2q, int(steps.size), dropped, q_link, u_link)

@@ -1,8 +1,9 @@
-"""Trend of an error from its fitted exponential rate: converging, steady or diverging.
+"""Trend of an error from its fitted exponential rate: converging, bounded or diverging.
 
 One rule for every caller (the run summary, the log check, the delay sweep): a rate
 (1/s) above +`STEADY_RATE_PER_S` grows, below −`STEADY_RATE_PER_S` decays, and in
-between the error neither grows nor decays (a noise floor or a sustained oscillation).
+between the error neither grows nor decays: it is bounded (a noise floor or a sustained
+oscillation).
 
 `classify_tail` applies the rule to the *tail* of a run, not to the decay of its
 initial transient: beyond the delay margin the origin is unstable but drag
@@ -31,7 +32,7 @@ __all__ = [
 
 STEADY_RATE_PER_S = 1e-3  # |rate| below this (1/s): neither growing nor decaying
 
-Trend = Literal["diverged", "diverging", "steady", "converging"]
+Trend = Literal["diverged", "diverging", "bounded", "converging"]
 
 
 def classify_trend(rate_per_s: float | None, *, diverged: bool = False) -> Trend | None:
@@ -48,10 +49,10 @@ def classify_trend(rate_per_s: float | None, *, diverged: bool = False) -> Trend
         return "diverging"
     if rate_per_s < -STEADY_RATE_PER_S:
         return "converging"
-    return "steady"
+    return "bounded"
 
 
-TailClass = Literal["diverged", "diverging", "bounded", "converging"]
+TailClass = Trend
 MIN_TAIL_WINDOWS = 3  # envelope windows the rate is fitted on, at least
 
 
@@ -105,6 +106,5 @@ def classify_tail(
     last = np.abs(e[t >= t[-1] - window_s])
     amplitude = float(np.max(last[np.isfinite(last)])) if np.isfinite(last).any() else None
     rate = fit.rate_per_s
-    cls = classify_trend(rate)
-    trend: TailClass = "bounded" if cls == "steady" else cls  # type: ignore[assignment]
-    return TailTrend(trend, rate, amplitude, window_s, fit.t_start_s, fit.t_end_s, fit.windows)
+    return TailTrend(classify_trend(rate), rate, amplitude, window_s, fit.t_start_s,
+                     fit.t_end_s, fit.windows)  # fmt: skip

@@ -22,6 +22,8 @@ from tandem.analysis.rfde_compare import RfdeComparison
 from tandem.analysis.trend import STEADY_RATE_PER_S
 
 __all__ = [
+    "LATE_MAX_TAU",
+    "LATE_STEPS_MAX",
     "RATE_ABS_TOL_PER_S",
     "RATE_REL_TOL",
     "CheckResult",
@@ -38,6 +40,10 @@ __all__ = [
 
 RATE_REL_TOL = 0.10  # observed σ within 10 % of the rightmost root's real part ...
 RATE_ABS_TOL_PER_S = 0.002  # ... or within 0.002 /s, whichever is larger (near zero)
+# Late steps (a control step that used a sample older than t − τ) are a fault only beyond
+# either bound; below both they are reported (real time on a loaded machine: a few ms)
+LATE_STEPS_MAX = 0.01  # fraction of the control steps after τ
+LATE_MAX_TAU = 0.10  # worst lateness, as a fraction of τ
 
 
 class Finding(Enum):
@@ -88,24 +94,48 @@ def verdict_of(reasons: tuple[Reason, ...]) -> str:
     return "undetermined" if reasons else "consistent"
 
 
-def radio_findings(radio: RadioCheck) -> Findings:
-    """Late, early and dropped samples; a log that ends before τ."""
+def _link_note(name: str, c) -> str:
+    spans = ", ".join(f"{a:g}–{b:g} s" for a, b in c.outage_spans_s) or "none"
+    return (f"radio {name}: {c.carried} samples carried, {c.delivered} delivered, {c.late} "
+            f"late, {c.dropped} dropped (random loss), {c.outage} lost in outages "
+            f"(stamps {spans})")  # fmt: skip
+
+
+def radio_findings(radio: RadioCheck, *, impaired: bool = False) -> Findings:
+    """The transport: early, late and dropped steps; what the radio did; a log that ends
+    before τ.
+
+    Early steps fail. Late steps fail when more than LATE_STEPS_MAX of the steps, or any
+    by more than LATE_MAX_TAU·τ; fewer and smaller are a note with their numbers.
+    impaired: the scenario asked for radio impairments: nothing of the transport fails,
+    it is reported (the constant-delay prediction does not apply, see `check_run`).
+    """
     tau = radio.nominal_delay_s
     reasons = []
+    notes = []
+    steps = max(1, radio.expected_steps)
     for name, d in (("quadrotor→UGV", radio.q2u), ("UGV→quadrotor", radio.u2q)):
-        if d.late or d.early:
-            reasons.append(
-                Reason(
-                    Finding.DELAY,
-                    (
-                        f"radio delay {name}: mean {d.mean_s:.6g} s, max {d.max_s:.6g} s, min "
-                        f"{d.min_s:.6g} s against the nominal τ = {tau:g} s; {d.late} late "
-                        f"and {d.early} early of {d.count} samples (by more than "
-                        f"{radio.tolerance_s:g} s)"
-                    ),
-                )
-            )
-    if radio.dropped:
+        if not (d.late or d.early):
+            continue
+        text = (f"radio delay {name}: mean {d.mean_s:.6g} s, max {d.max_s:.6g} s, min "
+                f"{d.min_s:.6g} s against the nominal τ = {tau:g} s; {d.late} late and "
+                f"{d.early} early of {d.count} control steps (used a sample more than "
+                f"{radio.tolerance_s:g} s older or newer than t − τ)")  # fmt: skip
+        small = (not d.early and d.late <= LATE_STEPS_MAX * steps
+                 and d.max_s - tau <= LATE_MAX_TAU * tau)  # fmt: skip
+        if impaired or small:
+            bound = "" if impaired else (f"; within ≤ {LATE_STEPS_MAX:.0%} of the steps and "
+                                         f"≤ {LATE_MAX_TAU:.0%} of τ late")  # fmt: skip
+            notes.append(text + bound)
+        else:
+            reasons.append(Reason(Finding.DELAY, text))
+    for name, c in (("quadrotor→UGV", radio.q2u_link), ("UGV→quadrotor", radio.u2q_link)):
+        if c is not None and (impaired or c.late or c.dropped or c.outage):
+            notes.append(_link_note(name, c))
+    if radio.dropped and impaired:
+        notes.append(f"radio: {radio.dropped} of {radio.expected_steps} control steps after "
+                     f"τ = {tau:g} s had no peer sample at all")  # fmt: skip
+    elif radio.dropped:
         reasons.append(
             Reason(
                 Finding.DROPPED,
@@ -117,14 +147,17 @@ def radio_findings(radio: RadioCheck) -> Findings:
         )
     if radio.expected_steps == 0:
         reasons.append(Reason(Finding.TOO_SHORT, f"the log ends before τ = {tau:g} s", False))
-    return Findings(tuple(reasons))
+    return Findings(tuple(reasons), tuple(notes))
 
 
 def error_findings(pred: Predicted, obs: ErrorObservation, *, ideal: bool) -> Findings:
     """Observed stability and decay rate against the prediction.
 
     ideal: no noise and no wind, so the error must be a damped oscillation (a poor fit
-    is a reason); with them a poor fit is only noted.
+    is a reason) and its decay rate is compared; with them only stability is judged (the
+    fitted σ of a noise-driven error is noted, not compared).
+    Stability is called only on enough signal: a good fit (≥ 0.75 period) or a tail of
+    three periods of the dominant mode (`observe_error`); else the run is undetermined.
     """
     tau = pred.delay_s
     reasons: list[Reason] = []
@@ -133,10 +166,13 @@ def error_findings(pred: Predicted, obs: ErrorObservation, *, ideal: bool) -> Fi
     sigma_pred = pred.rightmost_root.real
     tol = rate_tolerance(sigma_pred)
     if obs.stable is None:
-        if obs.diverged or fit is None:
+        if obs.trend is None or fit is None:
+            periods = "" if fit is None else f" ({fit.periods:.2f} periods fitted)"
             reasons.append(
-                Reason(Finding.TOO_SHORT, "too little error signal to call stability", False)
-            )
+                Reason(Finding.TOO_SHORT, f"too little error signal to call stability{periods}: "
+                       "needs a good fit over ≥ 0.75 period, three periods of tail or a tenfold "
+                       "decay over two", False)
+            )  # fmt: skip
         else:
             notes.append(f"observed error is marginal (rate within ±{STEADY_RATE_PER_S:g} /s)")
     elif obs.stable != pred.stable:
@@ -150,7 +186,13 @@ def error_findings(pred: Predicted, obs: ErrorObservation, *, ideal: bool) -> Fi
                 ),
             )
         )
-    if good_fit(fit):
+    if good_fit(fit) and not ideal:
+        notes.append(
+            f"decay rate not compared: noise/wind-driven error (fitted σ "
+            f"{fit.decay_rate_per_s:.4g} /s, rightmost root {sigma_pred:.4g} /s, R² = "
+            f"{fit.r_squared:.3f}, {fit.periods:.2f} periods)"
+        )
+    elif good_fit(fit):
         diff = fit.decay_rate_per_s - sigma_pred
         if abs(diff) > tol:
             reasons.append(
@@ -164,7 +206,8 @@ def error_findings(pred: Predicted, obs: ErrorObservation, *, ideal: bool) -> Fi
                 )
             )
     elif fit is None:
-        reasons.append(Reason(Finding.TOO_SHORT, "no fit window (too few samples)", False))
+        if not any(r.finding is Finding.TOO_SHORT for r in reasons):
+            reasons.append(Reason(Finding.TOO_SHORT, "no fit window (too few samples)", False))
     elif ideal:
         reasons.append(
             Reason(
@@ -185,13 +228,18 @@ def error_findings(pred: Predicted, obs: ErrorObservation, *, ideal: bool) -> Fi
     return Findings(tuple(reasons), tuple(notes))
 
 
-def observed_findings(obs: ErrorObservation) -> Findings:
-    """A law not of the form (13) has no predicted margin: judge what the run shows."""
-    notes = ["controllers are not the law (13): no delay margin predicted; judged on the "
-             "observed behaviour"]  # fmt: skip
+USER_LAW = "controllers are not the law (13): no delay margin predicted"
+IMPAIRED = ("the scenario impairs the radio (loss, outages or jitter): the delay is not the "
+            "constant τ the margin is predicted for")  # fmt: skip
+
+
+def observed_findings(obs: ErrorObservation, why: str = USER_LAW) -> Findings:
+    """No prediction applies (why: a user law, an impaired radio): judge what the run shows."""
+    notes = [f"{why}; judged on the observed behaviour"]
     reasons: list[Reason] = []
     if obs.diverged or obs.stable is False:
-        reasons.append(Reason(Finding.STABILITY, "the observed error grows (user law)"))
+        what = "user law" if why == USER_LAW else "impaired radio"
+        reasons.append(Reason(Finding.STABILITY, f"the observed error grows ({what})"))
     elif obs.stable is None and not obs.landed:
         reasons.append(
             Reason(Finding.TOO_SHORT, "too little error signal to call stability", False)

@@ -20,10 +20,10 @@ from tandem.analysis.trend import STEADY_RATE_PER_S, classify_tail, classify_tre
         (-1.0, True, "diverged"),
         (2 * STEADY_RATE_PER_S, False, "diverging"),
         (-2 * STEADY_RATE_PER_S, False, "converging"),
-        (0.5 * STEADY_RATE_PER_S, False, "steady"),
-        (-0.5 * STEADY_RATE_PER_S, False, "steady"),
-        (STEADY_RATE_PER_S, False, "steady"),  # the band's edges are steady
-        (-STEADY_RATE_PER_S, False, "steady"),
+        (0.5 * STEADY_RATE_PER_S, False, "bounded"),
+        (-0.5 * STEADY_RATE_PER_S, False, "bounded"),
+        (STEADY_RATE_PER_S, False, "bounded"),  # the band's edges are steady
+        (-STEADY_RATE_PER_S, False, "bounded"),
     ],
 )
 def test_classify_trend(rate, diverged, trend):

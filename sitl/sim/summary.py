@@ -28,10 +28,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from tandem.analysis.envelope import envelope_rate
 from tandem.analysis.logformat.reader import column
 from tandem.analysis.logformat.schema import EVENT_BELOW_DECK, EVENT_TOUCHDOWN
-from tandem.analysis.trend import classify_trend
+from tandem.analysis.trend import classify_tail
 
 if TYPE_CHECKING:
     from tandem.sitl.sim.engine import RunRecord
@@ -98,10 +97,13 @@ def summarize(
     t_free = rec.touchdown_time_s if rec.touchdown_time_s is not None else t[-1]
     free = t <= t_free
     window = max(20.0, 5.0 * sc.delay_s)
-    fit = envelope_rate(t[free], exy[free], window, t_start_s=0.5 * t_free)
-    rate = None if fit is None else fit.rate_per_s
-    # (`tandem.analysis.trend`); no rate: the run landed, or is too short to tell
-    trend = classify_trend(rate, diverged=rec.diverged)
+    # (`tandem.analysis.trend.classify_tail`); none: the run landed, or is too short to tell
+    tail = None
+    if free.sum() >= 2:
+        tail = classify_tail(t[free], exy[free], window, t_start_s=0.5 * t_free,
+                             diverged=rec.diverged)  # fmt: skip
+    rate = None if tail is None else tail.rate_per_s
+    trend = None if tail is None else tail.trend
     if trend is None:
         trend = "landed" if rec.touchdown_time_s is not None else "too short to tell"
     end = rec.end_time_s
@@ -128,6 +130,7 @@ def summarize(
         "rms_xy_error_second_half_m": None if empty else float(np.sqrt(np.mean(exy[half] ** 2))),
         "error_envelope_rate_per_s": rate,
         "trend": trend,
+        "tail_amplitude_m": None if tail is None else tail.amplitude_m,
         "diverged": rec.diverged,
         "diverged_time_s": rec.diverged_time_s,
         "landed": rec.touchdown_time_s is not None,
