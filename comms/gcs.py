@@ -13,8 +13,12 @@ Time: the sim calls `update(t_s, tel)` at every physics step with the sim
 time; messages are due in **sim time** (HEARTBEAT every `heartbeat_period_s`,
 the telemetry burst every `telemetry_period_s`), so a faster-than-real-time
 sim sends faster in wall time, and a paused lockstep sim sends nothing.
-MAVLink 2 signing is not used (its timestamps are wall-clock, DESIGN, Known
-traps).
+
+Signing (optional, `signing=`; `tandem.comms.signing`): with a key every frame sent is
+signed (wall-clock timestamps, a link id of its own) and only frames signed with the same
+key and newer than their stream's last are accepted; unsigned, wrongly signed and
+replayed frames are counted (``rx_unsigned``, ``rx_bad_signature``, ``rx_replayed``)
+and dropped. Without a key nothing is signed and everything well-formed is accepted.
 
 Wire: MAVLink 2 framing from ``pymavlink.dialects.v20.common`` on a plain
 non-blocking UDP socket (no mavutil), standard ``common.xml`` messages only,
@@ -49,6 +53,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from tandem.comms.errors import CommsError
 from tandem.comms.frames import ned_to_global
+from tandem.comms.signing import SignedLink, Signing
 
 __all__ = [
     "DEFAULT_HOME",
@@ -77,6 +82,7 @@ MAX_DATAGRAM_BYTES = 2048  # larger ones are dropped unparsed (a MAVLink 2 frame
 _STX_BYTES = (0xFD, 0xFE)  # MAVLink 2, MAVLink 1
 _SCHEDULE_EPS_S = 1e-9  # s, so that t = k·period computed in floats is on time, not one step late
 _UDP_MAX_BYTES = 65535
+_SIG_REJECTED = "Invalid signature"  # pymavlink's BAD_DATA reason for a refused frame
 
 _MAV_TYPE = {"quadrotor": mavlink2.MAV_TYPE_QUADROTOR, "rover": mavlink2.MAV_TYPE_GROUND_ROVER}
 
@@ -176,9 +182,10 @@ def _resolve(addr: tuple[str, int], what: str) -> tuple[str, int]:
 
 class GcsLinkCounters(NamedTuple):
     """A GCS port's counters as a vehicle link's: tx messages sent, rx messages accepted,
-    rx_bad datagrams or frames that are not MAVLink or do not parse, rx_stale always 0 (a
-    ground station has no steps), rx_foreign messages ignored (for another system or
-    component, claiming our own system id, or of a message id we do not know)."""
+    rx_bad datagrams or frames that are not MAVLink or do not parse (with signing: also
+    unsigned or wrongly signed frames), rx_stale replayed signed frames (0 without
+    signing: a ground station has no steps), rx_foreign messages ignored (for another
+    system or component, claiming our own system id, or of a message id we do not know)."""
 
     tx: int
     rx: int
@@ -220,6 +227,7 @@ class GcsEndpoint:
         params: Mapping[str, float] = MappingProxyType({}),
         heartbeat_period_s: float = 1.0,
         telemetry_period_s: float = 0.1,
+        signing: Signing | None = None,
     ) -> None:
         if not isinstance(sysid, int) or not 1 <= sysid <= 255:
             raise ValueError(f"sysid must be an int in 1..255, got {sysid!r}")
@@ -276,6 +284,8 @@ class GcsEndpoint:
         self._tx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=COMPONENT_ID)
         self._rx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=COMPONENT_ID)
         self._rx.robust_parsing = True
+        self._signed = None if signing is None else SignedLink(signing, self._tx, self._rx,
+                                                                 self.counters)  # fmt: skip
 
         self._mav_type = _MAV_TYPE[kind]
         self._sensors = _SENSORS[kind]
@@ -312,8 +322,9 @@ class GcsEndpoint:
     def link_counters(self) -> GcsLinkCounters:
         """The counters in the shape of a vehicle link's (the /mavlink row's columns)."""
         c = self.counters
-        return GcsLinkCounters(c["tx_messages"], c["rx_messages"], c["rx_bad"], 0,
-                               c["rx_ignored"])  # fmt: skip
+        return GcsLinkCounters(c["tx_messages"], c["rx_messages"],
+                               c["rx_bad"] + c["rx_unsigned"] + c["rx_bad_signature"],
+                               c["rx_replayed"], c["rx_ignored"])  # fmt: skip
 
     def update(self, t_s: float, tel: Telemetry) -> None:
         """Send whatever is due at sim time `t_s` (s, non-decreasing).
@@ -395,6 +406,8 @@ class GcsEndpoint:
 
     def _send(self, msg: mavlink2.MAVLink_message, to: tuple[tuple[str, int], ...]) -> None:
         tx = self._tx
+        if self._signed is not None:
+            self._signed.before_send()
         buf = msg.pack(tx)
         tx.seq = (tx.seq + 1) & 0xFF
         sendto = self._sock.sendto
@@ -511,6 +524,8 @@ class GcsEndpoint:
         for msg in msgs:
             name = msg.get_type()
             if name == "BAD_DATA":
+                if self._signed is not None and getattr(msg, "reason", "") == _SIG_REJECTED:
+                    continue  # counted by reason (rx_unsigned, ...) by the signing
                 self.counters["rx_bad"] += 1
                 logger.debug("sysid %d: bad data: %s", self.sysid, getattr(msg, "reason", ""))
             elif name.startswith("UNKNOWN_"):

@@ -1,0 +1,151 @@
+"""MAVLink 2 message signing for the ground-station links (MAVLink's "Message signing").
+
+The secret key is the SHA-256 of a passphrase (surrounding white space stripped), as
+MAVProxy's `signing setup PASSPHRASE` and QGroundControl derive it, so a user types the
+same passphrase into their ground station. With a key, an endpoint signs everything it
+sends and accepts only frames signed with the same key whose timestamp is newer than the
+last one seen on that stream (link id, system id, component id); the rest is rejected
+and counted by reason: `unsigned`, `bad_signature`, `replayed` (a timestamp not newer
+than the stream's last, or a new stream more than a minute behind the wall clock).
+
+Timestamps are the wall clock (units of 10 µs since 2015-01-01 00:00:00 UTC, as the
+spec asks), never sim time: a lockstep run faster or slower than real time keeps valid
+timestamps; each signed frame sent takes max(last + 1, now).
+
+pymavlink checks the replay rule before the signature (a forged frame with a future
+timestamp would make every later genuine frame a "replay"); `SignedLink.check` verifies
+the signature first and only then moves the stream's timestamp.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import os
+import struct
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+from tandem.comms.errors import CommsError
+
+__all__ = [
+    "REJECT_REASONS",
+    "SIGNING_KEY_ENV",
+    "SignedLink",
+    "Signing",
+    "key_from_passphrase",
+    "read_key_file",
+    "signing_from",
+    "wall_timestamp",
+]
+
+SIGNING_KEY_ENV = "TANDEM_SIGNING_KEY_FILE"
+EPOCH_2015_S = 1_420_070_400  # 2015-01-01 00:00:00 UTC, the signing timestamps' origin
+NEW_STREAM_SLACK = 60 * 100_000  # a new stream may be up to a minute behind (10 µs units)
+REJECT_REASONS = ("unsigned", "bad_signature", "replayed")
+_TS = struct.Struct("<IH")  # the signature block's 48-bit timestamp, as pymavlink reads it
+
+
+def key_from_passphrase(passphrase: str) -> bytes:
+    """The 32-byte secret key of a passphrase: SHA-256 of its UTF-8 bytes, stripped."""
+    text = passphrase.strip()
+    if not text:
+        raise CommsError("signing passphrase is empty")
+    return hashlib.sha256(text.encode("utf-8")).digest()
+
+
+def read_key_file(path: str | Path) -> bytes:
+    """The secret key of the passphrase held in a file (CommsError, one line, if unusable)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise CommsError(f"signing key file {p}: cannot read it: {reason}") from None
+    if not text.strip():
+        raise CommsError(f"signing key file {p}: holds no passphrase")
+    return key_from_passphrase(text)
+
+
+def wall_timestamp() -> int:
+    """Now, in signing units: 10 µs since 2015-01-01 00:00:00 UTC."""
+    return int((time.time() - EPOCH_2015_S) * 100_000)
+
+
+@dataclass(frozen=True)
+class Signing:
+    """A link's signing: the secret key and this end's link id (0–255, one per link)."""
+
+    key: bytes
+    link_id: int
+
+    def __post_init__(self) -> None:
+        if len(self.key) != 32:
+            raise ValueError("a MAVLink signing key is 32 bytes")
+        if not 0 <= self.link_id <= 255:
+            raise ValueError(f"signing link id must be in 0..255, got {self.link_id}")
+
+
+def signing_from(key_file: str | Path | None, link_id: int) -> Signing | None:
+    """The signing of a link from --signing-key FILE, else $TANDEM_SIGNING_KEY_FILE (None:
+    neither given, no signing)."""
+    path = key_file or os.environ.get(SIGNING_KEY_ENV) or None
+    return None if path is None else Signing(read_key_file(path), link_id)
+
+
+class SignedLink:
+    """Signing on a pair of pymavlink `MAVLink` objects (one sending, one parsing).
+
+    `counters` gets `rx_<reason>` for every rejected frame; `rejected` is set during a
+    parse when the frame at hand was rejected for its signature (the endpoint then does
+    not count it as malformed).
+    """
+
+    def __init__(self, signing: Signing, tx, rx, counters: Counter) -> None:
+        self.signing = signing
+        self.counters = counters
+        self.streams: dict[tuple[int, int, int], int] = {}
+        self._reason: str | None = None
+        s = tx.signing
+        s.secret_key, s.link_id, s.sign_outgoing = signing.key, signing.link_id, True
+        s.timestamp = wall_timestamp()
+        self._tx = tx
+        rx.signing.secret_key = signing.key
+        rx.signing.allow_unsigned_callback = self._reject
+        rx.check_signature = self.check  # the instance's, instead of pymavlink's
+        for reason in REJECT_REASONS:
+            counters["rx_" + reason] += 0
+
+    def before_send(self) -> None:
+        """Keep the outgoing timestamp at or after the wall clock."""
+        s = self._tx.signing
+        now = wall_timestamp()
+        s.timestamp = max(s.timestamp, now)
+
+    def check(self, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+        """pymavlink's hook: whether a signed frame is genuine and new (see module doc)."""
+        link_id = msgbuf[-13]
+        lo, hi = _TS.unpack(bytes(msgbuf[-12:-6]))
+        timestamp = lo + (hi << 32)
+        digest = hashlib.sha256(self.signing.key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+            self._reason = "bad_signature"
+            return False
+        stream = (link_id, src_system, src_component)
+        last = self.streams.get(stream)
+        if (last is not None and timestamp <= last) or (
+            last is None and timestamp + NEW_STREAM_SLACK < wall_timestamp()
+        ):
+            self._reason = "replayed"
+            return False
+        self.streams[stream] = timestamp
+        return True
+
+    def _reject(self, mav, msg_id: int) -> bool:
+        """pymavlink's unsigned callback, called for every frame refused: count why."""
+        reason = self._reason or "unsigned"
+        self._reason = None
+        self.counters["rx_" + reason] += 1
+        return False
