@@ -10,6 +10,8 @@ and are usable by name; any other path to a `.toml` file works too.
     [run]          delay_s, duration_s, physics_rate_hz, control_rate_hz, seed
     [environment]  noise, wind, drag (booleans)
     [design]       method = "lqr" (q_diag, r_diag) | "place" (poles) | "given" (K)
+                   | "delay-aware" (delay_s, robustness, objective; start: q_diag/r_diag
+                   or poles), see below
     [quadrotor]    position_m, attitude_deg, + QuadParams fields
     [ugv]          position_m, heading_deg, + UgvParams fields
     [landing]      LandingParams fields     [deck]   DeckParams fields
@@ -22,6 +24,19 @@ and are usable by name; any other path to a `.toml` file works too.
                    (impairments, every engine, seeded by run.seed: `tandem.comms.radio`)
     [controller]   quad, ugv ("pkg.module:Class" or "path/file.py:Class"; default the
                    built-in halves of (13)), quad_params, ugv_params (tables passed to them)
+
+A delay-aware design (`tandem.analysis.delay_design`, what `tandem design` computes) is
+resolved on load: K optimized for delay_s (default: run.delay_s), with a delay margin of
+at least robustness × delay_s (default 1.5) and the objective "balanced" (default),
+"decay" or "wander", starting from the LQR of q_diag/r_diag (default the default LQR) or
+the placement of poles; its wander term uses the scenario's own noise, gusts and drag
+(environment flags and [noise], [wind], [quadrotor] drag, control rate, [estimator]),
+so "balanced" and "wander" need noise, or wind with drag. Without delay_s in the table
+the design follows the run's delay: `with_overrides(delay_s=...)` (tandem run --delay)
+designs again for the new τ; with delay_s given the design is pinned to it whatever the
+run's delay (a design for one τ tried at another). Results are cached per machine
+(`tandem.sitl.design_cache`): the first load costs the optimization, later ones a file
+read.
 
 A controller reference is resolved on load (module importable with the current folder
 and the scenario file's folder on the import path, class with the interface of
@@ -46,7 +61,15 @@ from tandem.vehicles.controllers import (
     FailsafeParams,
     YawGains,
 )
-from tandem.vehicles.design import DesignError, GainDesign, from_gains, lqr_design, place_design
+from tandem.vehicles.design import (
+    DelayAwareSpec,
+    DesignError,
+    GainDesign,
+    delay_aware_gains,
+    from_gains,
+    lqr_design,
+    place_design,
+)
 from tandem.vehicles.landing import DeckParams, LandingParams
 from tandem.vehicles.quadrotor import QuadParams
 from tandem.vehicles.sensors import NoiseParams
@@ -272,17 +295,34 @@ def _section(where: str, cls, table: dict, extra: dict | None):
         raise ScenarioError(f"{where}: {exc}") from None
 
 
-def _design(where: str, table: dict) -> GainDesign:
+_DESIGN_KEYS = {
+    "lqr": {"q_diag", "r_diag"},
+    "place": {"poles"},
+    "given": {"K"},
+    "delay-aware": {"delay_s", "robustness", "objective", "q_diag", "r_diag", "poles"},
+}
+_OBJECTIVES = ("balanced", "decay", "wander")  # tandem.analysis.delay_design.OBJECTIVES
+
+
+def _design(where: str, table: dict) -> GainDesign | DelayAwareSpec:
+    """The [design] table: a design, or for "delay-aware" its spec, resolved later
+    (`_delay_aware`: it needs the run's delay and the wander model of the whole scenario)."""
     if not isinstance(table, dict):
         raise ScenarioError(f"{where}: expected a table")
     method = table.get("method", "lqr")
-    allowed = {"lqr": {"q_diag", "r_diag"}, "place": {"poles"}, "given": {"K"}}
-    if not isinstance(method, str) or method not in allowed:
-        raise ScenarioError(f"{where}.method: must be lqr, place or given, got {method!r}")
+    if not isinstance(method, str) or method not in _DESIGN_KEYS:
+        raise ScenarioError(
+            f"{where}.method: must be lqr, place, given or delay-aware, got {method!r}"
+        )
     for key in table:
-        if key != "method" and key not in allowed[method]:
-            raise ScenarioError(f"{where}.{key}: unknown key for method {method!r}")
+        if key != "method" and key not in _DESIGN_KEYS[method]:
+            allowed = ", ".join(sorted(_DESIGN_KEYS[method]))
+            raise ScenarioError(
+                f"{where}.{key}: unknown key for method {method!r} (allowed: {allowed})"
+            )
     try:
+        if method == "delay-aware":
+            return _delay_aware_spec(where, table)
         if method == "lqr":
             kw = {}
             if "q_diag" in table:
@@ -297,6 +337,91 @@ def _design(where: str, table: dict) -> GainDesign:
         if "K" not in table or not isinstance(table["K"], list) or len(table["K"]) != 2:
             raise ScenarioError(f"{where}.K: expected two rows of 4 numbers")
         return from_gains([_vector(f"{where}.K[{i}]", r, 4) for i, r in enumerate(table["K"])])
+    except DesignError as exc:
+        raise ScenarioError(f"{where}: {exc}") from None
+
+
+def _delay_aware_spec(where: str, table: dict) -> DelayAwareSpec:
+    """Options of a delay-aware design, checked (delay_s 0 here: taken from the run)."""
+    kw: dict = {}
+    if "delay_s" in table:
+        tau = _number(f"{where}.delay_s", table["delay_s"])
+        if not tau > 0.0:
+            raise ScenarioError(f"{where}.delay_s: must be positive, got {tau:g}")
+        kw.update(delay_s=tau, delay_from="design")
+    else:
+        kw.update(delay_s=0.0, delay_from="run")
+    if "robustness" in table:
+        r = _number(f"{where}.robustness", table["robustness"])
+        if not r >= 1.0:
+            raise ScenarioError(f"{where}.robustness: must be at least 1, got {r:g}")
+        kw["robustness"] = r
+    if "objective" in table:
+        obj = table["objective"]
+        if obj not in _OBJECTIVES:
+            raise ScenarioError(
+                f"{where}.objective: must be one of {', '.join(_OBJECTIVES)}, got {obj!r}"
+            )
+        kw["objective"] = obj
+    if "poles" in table:
+        if "q_diag" in table or "r_diag" in table:
+            raise ScenarioError(
+                f"{where}.poles: the start is either poles or q_diag/r_diag, not both"
+            )
+        poles = _vector(f"{where}.poles", table["poles"], 4)
+        if any(p >= 0.0 for p in poles):
+            raise ScenarioError(f"{where}.poles: must be negative, got {list(poles)}")
+        kw.update(start_method="place", start_poles=tuple(complex(p) for p in poles))
+    else:
+        lqr_kw = {}
+        for key, n in (("q_diag", 4), ("r_diag", 2)):
+            if key in table:
+                lqr_kw[key] = _vector(f"{where}.{key}", table[key], n)
+        try:
+            lqr_design(**lqr_kw)  # the start must exist (cheap: NumPy only)
+        except DesignError as exc:
+            raise ScenarioError(f"{where}.{'/'.join(lqr_kw) or 'start'}: {exc}") from None
+        kw.update(start_method="lqr", start_q_diag=lqr_kw.get("q_diag"),
+                  start_r_diag=lqr_kw.get("r_diag"))  # fmt: skip
+    return DelayAwareSpec(**kw)
+
+
+def _delay_aware(s: Scenario, spec: DelayAwareSpec, where: str = "design") -> GainDesign:
+    """The design of spec for scenario s (its run delay unless pinned, its wander model),
+    from the design cache or optimized; ScenarioError naming the field when impossible."""
+    from tandem.analysis.errors import AnalysisError
+    from tandem.analysis.wander import WanderModel
+    from tandem.sitl.design_cache import resolve_design
+
+    if spec.delay_from == "run":
+        spec = dataclasses.replace(spec, delay_s=s.delay_s)
+    model = WanderModel.from_scenario(s)
+    gusts = model.wind is not None and model.drag_per_mass_1pm > 0.0
+    if spec.objective != "decay" and model.noise is None and not gusts:
+        raise ScenarioError(
+            f"{where}.objective: {spec.objective!r} weighs the predicted wander, but the "
+            "scenario has no noise and no gusts acting through drag (environment): "
+            'use objective = "decay"'
+        )
+    try:
+        d = resolve_design(spec, model)
+    except AnalysisError as exc:
+        raise ScenarioError(
+            f"{where}: delay-aware design at τ = {spec.delay_s:g} s: {exc}"
+        ) from None
+    except DesignError as exc:
+        raise ScenarioError(f"{where}: start: {exc}") from None
+    spec = dataclasses.replace(
+        spec,
+        margin_s=d.margin_s,
+        rightmost_per_s=d.rightmost_per_s,
+        predicted_wander_m=d.predicted_wander_m,
+        objective_value=d.objective_value,
+        wall_time_s=d.wall_time_s,
+        cache_key=d.key,
+    )
+    try:
+        return delay_aware_gains(d.K, spec)
     except DesignError as exc:
         raise ScenarioError(f"{where}: {exc}") from None
 
@@ -371,6 +496,9 @@ def _resolve(raw: dict, source: str, default_name: str) -> Scenario:
             raise ScenarioError(f"environment.{key}: expected true or false, got {v!r}")
         env[key] = v
     design = _design("design", raw.get("design", {}))
+    pending = design if isinstance(design, DelayAwareSpec) else None
+    if pending is not None:
+        design = lqr_design()  # a stand-in until the scenario is checked (see below)
     kwargs: dict = {}
     for sec, cls in _SECTIONS.items():
         obj, extras = _section(sec, cls, raw.get(sec, {}), _EXTRA.get(sec))
@@ -396,6 +524,8 @@ def _resolve(raw: dict, source: str, default_name: str) -> Scenario:
         **kwargs,
     )
     validate(scenario)
+    if pending is not None:
+        scenario = dataclasses.replace(scenario, design=_delay_aware(scenario, pending))
     return scenario
 
 
@@ -464,10 +594,16 @@ def with_overrides(
     quad_controller: str | None = None,
     ugv_controller: str | None = None,
     radio: Impairments | None = None,
+    *,
+    redesign: bool = True,
 ) -> Scenario:
     """The scenario with command-line overrides applied and checked.
 
     radio: impairments replacing the scenario's `[radio]` table.
+
+    A delay-aware design that follows the run's delay (no `delay_s` in its table) is
+    designed again for a new delay_s (from the design cache when it has been before);
+    redesign=False keeps its K (e.g. a sweep of one K over delays). A pinned one stays.
 
     A controller given here replaces the scenario's (its params table is dropped, since it
     was written for the other class); references resolve from the current folder.
@@ -500,4 +636,8 @@ def with_overrides(
         changes["radio"] = radio
     out = dataclasses.replace(s, **changes)
     validate(out)
+    spec = out.design.delay_aware
+    if (redesign and spec is not None and spec.delay_from == "run"
+            and out.delay_s != spec.delay_s):  # fmt: skip
+        out = dataclasses.replace(out, design=_delay_aware(out, spec))
     return out

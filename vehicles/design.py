@@ -1,7 +1,10 @@
 """Gain design for the joint system (9): pole placement (python-control) and LQR.
 
-A `GainDesign` keeps the method, its inputs (poles, or Q and R) and the resulting
-K together, so a log can say exactly which design it ran.
+A `GainDesign` keeps the method, its inputs (poles, or Q and R; for a delay-aware
+design its `DelayAwareSpec`) and the resulting K together, so a log can say exactly
+which design it ran. The delay-aware optimization itself lives in
+`tandem.analysis.delay_design` (it needs the delay analysis); scenarios resolve it
+(`tandem.sitl.scenario`, `tandem.sitl.design_cache`) and record it here.
 """
 
 from __future__ import annotations
@@ -16,8 +19,10 @@ from tandem.vehicles.joint import JOINT_A, JOINT_B, rfde_matrices, validate_gain
 __all__ = [
     "DEFAULT_LQR_Q_DIAG",
     "DEFAULT_LQR_R_DIAG",
+    "DelayAwareSpec",
     "DesignError",
     "GainDesign",
+    "delay_aware_gains",
     "design_from_dict",
     "from_gains",
     "lqr_design",
@@ -37,18 +42,107 @@ class DesignError(ValueError):
 
 
 @dataclass(frozen=True)
+class DelayAwareSpec:
+    """What a "delay-aware" design was asked for, and what it achieved.
+
+    Asked: delay_s, the τ designed for (s); delay_from "run" (the scenario's run.delay_s,
+    so a --delay override re-designs) or "design" (given in the [design] table: pinned);
+    robustness R (margin ≥ R·τ); objective ("decay", "wander", "balanced"); the start:
+    start_method "lqr" (start_q_diag, start_r_diag) or "place" (start_poles).
+    Achieved (not compared): margin_s, rightmost_per_s (at delay_s), predicted_wander_m
+    (the scenario's noise, gusts and drag; None if not computed), objective_value,
+    wall_time_s of the optimization (the run that filled the cache), cache_key (the
+    hash of every input, `tandem.sitl.design_cache`).
+    """
+
+    delay_s: float
+    robustness: float = 1.5
+    objective: str = "balanced"
+    delay_from: Literal["run", "design"] = "run"
+    start_method: Literal["lqr", "place"] = "lqr"
+    start_q_diag: tuple[float, ...] | None = None
+    start_r_diag: tuple[float, ...] | None = None
+    start_poles: tuple[complex, ...] | None = None
+    margin_s: float | None = field(default=None, compare=False)
+    rightmost_per_s: float | None = field(default=None, compare=False)
+    predicted_wander_m: float | None = field(default=None, compare=False)
+    objective_value: float | None = field(default=None, compare=False)
+    wall_time_s: float | None = field(default=None, compare=False)
+    cache_key: str | None = field(default=None, compare=False)
+
+    def start_dict(self) -> dict:
+        """The start as a design table: {"method": "lqr", "q_diag", "r_diag"} or poles."""
+        if self.start_method == "place":
+            return {"method": "place", "poles": [[p.real, p.imag] for p in self.start_poles or ()]}
+        out: dict = {"method": "lqr"}
+        if self.start_q_diag is not None:
+            out["q_diag"] = list(self.start_q_diag)
+        if self.start_r_diag is not None:
+            out["r_diag"] = list(self.start_r_diag)
+        return out
+
+    def to_dict(self) -> dict:
+        """JSON-ready: the options, the start and the figures."""
+        return {
+            "delay_s": self.delay_s,
+            "delay_from": self.delay_from,
+            "robustness": self.robustness,
+            "objective": self.objective,
+            "start": self.start_dict(),
+            "margin_s": self.margin_s,
+            "rightmost_per_s": self.rightmost_per_s,
+            "predicted_wander_m": self.predicted_wander_m,
+            "objective_value": self.objective_value,
+            "wall_time_s": self.wall_time_s,
+            "cache_key": self.cache_key,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> DelayAwareSpec:
+        """Inverse of `to_dict` (DesignError if malformed)."""
+        try:
+            start = d.get("start") or {"method": "lqr"}
+            poles = start.get("poles")
+
+            def opt(key):
+                v = d.get(key)
+                return None if v is None else float(v)
+
+            return cls(
+                delay_s=float(d["delay_s"]),
+                robustness=float(d.get("robustness", 1.5)),
+                objective=str(d.get("objective", "balanced")),
+                delay_from=d.get("delay_from", "run"),
+                start_method=start.get("method", "lqr"),
+                start_q_diag=None if start.get("q_diag") is None else tuple(start["q_diag"]),
+                start_r_diag=None if start.get("r_diag") is None else tuple(start["r_diag"]),
+                start_poles=None if poles is None else tuple(complex(a, b) for a, b in poles),
+                margin_s=opt("margin_s"),
+                rightmost_per_s=opt("rightmost_per_s"),
+                predicted_wander_m=opt("predicted_wander_m"),
+                objective_value=opt("objective_value"),
+                wall_time_s=opt("wall_time_s"),
+                cache_key=d.get("cache_key"),
+            )
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise DesignError(f"delay-aware design record is malformed: {exc}") from None
+
+
+@dataclass(frozen=True)
 class GainDesign:
     """One gain matrix K (2×4) of (10) and how it was obtained.
 
-    method: "lqr", "place" or "given"; poles for "place"; q_diag, r_diag for "lqr".
+    method: "lqr", "place", "given" or "delay-aware"; poles for "place"; q_diag, r_diag
+    for "lqr"; delay_aware (the options, start and figures) for "delay-aware".
     """
 
-    method: Literal["lqr", "place", "given"]
+    method: Literal["lqr", "place", "given", "delay-aware"]
     K: tuple[tuple[float, ...], ...]
     poles: tuple[complex, ...] | None = None
     q_diag: tuple[float, ...] | None = None
     r_diag: tuple[float, ...] | None = None
     closed_loop_poles: tuple[complex, ...] = field(default=(), compare=False)
+    delay_aware: DelayAwareSpec | None = None
 
     @property
     def gain(self) -> np.ndarray:
@@ -68,6 +162,8 @@ class GainDesign:
             out["q_diag"] = list(self.q_diag)
         if self.r_diag is not None:
             out["r_diag"] = list(self.r_diag)
+        if self.delay_aware is not None:
+            out["delay_aware"] = self.delay_aware.to_dict()
         out["closed_loop_poles"] = [[p.real, p.imag] for p in self.closed_loop_poles]
         return out
 
@@ -186,6 +282,16 @@ def from_gains(K) -> GainDesign:
     return _checked("given", K)
 
 
+def delay_aware_gains(K, spec: DelayAwareSpec) -> GainDesign:
+    """The record of a delay-aware design: K (2×4, from `tandem.analysis.delay_design`),
+    checked to stabilize (9) without delay, with its options and figures."""
+    try:
+        K = validate_gain(K)
+    except ValueError as exc:
+        raise DesignError(str(exc)) from None
+    return _checked("delay-aware", K, delay_aware=spec)
+
+
 def design_from_dict(d: dict) -> GainDesign:
     """Rebuild a design from `GainDesign.to_dict()` output (e.g. read from a log).
 
@@ -198,6 +304,7 @@ def design_from_dict(d: dict) -> GainDesign:
         raise DesignError(f"design record is malformed: {exc}") from None
     design = from_gains(K)
     poles = d.get("poles")
+    spec = d.get("delay_aware")
     return GainDesign(
         method=method,
         K=design.K,
@@ -205,4 +312,5 @@ def design_from_dict(d: dict) -> GainDesign:
         q_diag=None if d.get("q_diag") is None else tuple(d["q_diag"]),
         r_diag=None if d.get("r_diag") is None else tuple(d["r_diag"]),
         closed_loop_poles=design.closed_loop_poles,
+        delay_aware=None if spec is None else DelayAwareSpec.from_dict(spec),
     )
