@@ -70,6 +70,8 @@ _MSGID = {"quad": MSG_TANDEM_QUAD_STATE, "ugv": MSG_TANDEM_UGV_STATE}  # what ea
 _SYSID = {"quad": QUAD_SYSID, "ugv": UGV_SYSID}
 _SENDER = ("quad", "ugv")  # by direction
 SLOT_COMPID = 68  # MAV_COMP_ID_TELEMETRY_RADIO: the radio's own TANDEM_RADIO_SLOT frames
+_CONTROLLER = {"quad-ctrl": "quad", "ugv-ctrl": "ugv"}
+DRAIN_S = 1.0  # how long the radio waits for a controller's last frames after its done
 _STATUS_NAME = {DELIVERED: "delivered", LATE: "late", DROPPED: "dropped"}  # else "outage"
 _EPOCH_LEAD_S = 0.5  # the epoch is set this far after the first query
 # Real time: a sample is passed on this much before its due wall time, so that it is
@@ -98,7 +100,8 @@ def radio_main(opts: SitlOptions, listen: str | None, impairments: Impairments |
         for me in RADIO_TX
     ]
     done_sub = session.declare_subscriber(
-        keys.done("*"), lambda s: inbox.put(("done", str(s.key_expr).rsplit("/", 1)[-1], b""))
+        keys.done("*"),
+        lambda s: inbox.put(("done", str(s.key_expr).rsplit("/", 1)[-1], s.payload.to_bytes())),
     )
     pubs = {
         me: session.declare_publisher(
@@ -137,7 +140,11 @@ def radio_main(opts: SitlOptions, listen: str | None, impairments: Impairments |
     if fates is not None and not opts.realtime:
         lock = _Impaired(sc.delay_steps, sc.control_dt_s, fates, rx, buf.counts)
     t_start = time.monotonic()
-    ctrl_done: set[str] = set()
+    # a controller's done message may overtake its last tx message (other subscriber
+    # callbacks, other threads): the radio's counts wait until every frame it says it sent
+    # is in, for at most DRAIN_S
+    sent: dict[str, int | None] = {}
+    drain_until: float | None = None
     try:
         say_ready("radio")
         while not stop.requested:
@@ -171,13 +178,19 @@ def radio_main(opts: SitlOptions, listen: str | None, impairments: Impairments |
                         if status > LATE:  # lost: logged now (the others when passed on)
                             logs.add("/radio/link", (item[0], d, due, wall, status))
             elif kind == "done":
-                if who in ("quad-ctrl", "ugv-ctrl"):
-                    ctrl_done.add(who)
-                    if len(ctrl_done) == 2:
-                        info = {"counts": buf.counts, "frames": rx.as_dict()}
-                        publish_done(session, "radio", info, [logs])
+                if who in _CONTROLLER:
+                    sent[_CONTROLLER[who]] = _sent_frames(data)
+                    if len(sent) == 2:
+                        drain_until = time.monotonic() + DRAIN_S
                 elif who == "recorder":
                     break
+            if drain_until is not None and (
+                time.monotonic() >= drain_until
+                or all(n is None or rx.stats[me].frames >= n for me, n in sent.items())
+            ):
+                drain_until = None
+                info = {"counts": buf.counts, "frames": rx.as_dict()}
+                publish_done(session, "radio", info, [logs])
             if opts.realtime and epoch:
                 _deliver(buf, rx, pubs, logs, epoch[0], t_start, sc.delay_s)
         return 0
@@ -298,6 +311,15 @@ class _Frames:
         out["repacked_messages"] = self.repacked
         out["slot_frames"] = self.slots
         return out
+
+
+def _sent_frames(payload: bytes) -> int | None:
+    """The radio frames a controller's done message says it sent (None: not said)."""
+    try:
+        n = json.loads(payload).get("radio_tx_frames")
+    except (ValueError, AttributeError):
+        return None
+    return n if isinstance(n, int) else None
 
 
 def _rejected(st: StateStats) -> int:
