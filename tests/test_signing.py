@@ -143,3 +143,91 @@ def test_without_a_key_nothing_is_signed_and_unsigned_requests_are_answered():
         assert _types(got, None) == ["COMMAND_ACK", "AUTOPILOT_VERSION"]
         assert not any(d[2] & 0x01 for d in got)
     sock.close()
+
+
+# --- a signed vehicle in a lockstep run at full speed --------------------------------------
+
+
+def test_a_signed_vehicle_in_a_lockstep_run_answers_only_signed_new_requests(tmp_path):
+    """`tandem run --signing-key FILE`: the quadrotor's GCS port, heard by pymavlink signed
+    with the same passphrase, answers a signed REQUEST_MESSAGE(AUTOPILOT_VERSION) with
+    COMMAND_ACK and AUTOPILOT_VERSION and ignores it unsigned, wrongly signed and replayed;
+    the rejections are in /mavlink and in the summary's port table."""
+    import json
+    import subprocess
+    import sys
+
+    from tandem.analysis.logformat.reader import read_log
+    from tandem.analysis.logformat.schema import TOPICS
+
+    key_file = tmp_path / "passphrase.txt"
+    key_file.write_text(PASSPHRASE + "\n")
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(0.2)
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "tandem.sitl.cli", "run", "seed-delay-1s", "--duration", "60",
+           "--out", str(out), "--quiet", "--gcs", f"127.0.0.1:{sock.getsockname()[1]}",
+           "--signing-key", str(key_file)]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    rx = _ground_station(KEY)
+    rx.robust_parsing = True
+    gs = _ground_station(KEY)
+    sent: dict[str, bytes] = {}
+    answers: dict[str, list[str]] = {}
+    phase, phase_t = None, 0.0
+    plan = ["signed", "replayed", "unsigned", "wrong"]
+    quad = None
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                data, addr = sock.recvfrom(4096)
+            except TimeoutError:
+                data, addr = b"", None
+            for m in rx.parse_buffer(data) or []:
+                if m.get_type() == "BAD_DATA":
+                    raise AssertionError(f"telemetry not signed with the key: {m}")
+                if m.get_srcSystem() != 1:
+                    continue
+                quad = addr
+                if phase and m.get_type() in ("COMMAND_ACK", "AUTOPILOT_VERSION"):
+                    answers[phase].append(m.get_type())
+            if quad is None:
+                continue
+            if phase is None or time.monotonic() - phase_t > 1.0:  # next request
+                if not plan:
+                    break
+                phase, phase_t = plan.pop(0), time.monotonic()
+                answers[phase] = []
+                if phase == "signed":
+                    sent["signed"] = _request_version(gs).pack(gs)
+                    datagram = sent["signed"]
+                elif phase == "replayed":
+                    datagram = sent["signed"]
+                elif phase == "unsigned":
+                    plain = _ground_station(None)
+                    datagram = _request_version(plain).pack(plain)
+                else:
+                    wrong = _ground_station(key_from_passphrase("not it"))
+                    datagram = _request_version(wrong).pack(wrong)
+                sock.sendto(datagram, quad)
+        _, stderr = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        sock.close()
+    assert proc.returncode == 0, stderr[-2000:]
+    assert answers == {"signed": ["COMMAND_ACK", "AUTOPILOT_VERSION"], "replayed": [],
+                       "unsigned": [], "wrong": []}, answers  # fmt: skip
+    summary = json.loads((out / "summary.json").read_text())
+    detail = summary["port_drops"]["quad-sim/gcs"]
+    assert detail["source"] == "done", detail  # the sim's final counts, with the reasons
+    assert (detail["rx_bad"], detail["rx_stale"]) == (2, 1)
+    why = {**detail.get("detail", {}), **detail.get("reasons", {})}
+    assert (why["rx_unsigned"], why["rx_bad_signature"], why["rx_replayed"]) == (1, 1, 1)
+    rows = read_log(out / "run.mcap").rows["/mavlink"]
+    cols = TOPICS["/mavlink"].columns
+    gcs = rows[rows[:, cols.index("process")] == 5]  # quad-gcs
+    assert gcs[-1, cols.index("rx_bad")] >= 2 and gcs[-1, cols.index("rx_stale")] == 1

@@ -99,6 +99,7 @@ class _Parser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every subcommand registered."""
     from tandem.sitl.cli import analysis as analysis_cli
+    from tandem.sitl.cli import design as design_cli
     from tandem.sitl.cli import log as log_cli
     from tandem.sitl.cli import procs as proc_cli
     from tandem.sitl.cli import run as run_cli
@@ -112,6 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     run_cli.register(sub)
     analysis_cli.register(sub)
+    design_cli.register(sub)
     log_cli.register(sub)
     proc_cli.register(sub)
     return parser

@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import dataclasses
 import json
+import os
 import secrets
 import signal
 import socket
@@ -14,8 +15,10 @@ import time
 from pathlib import Path
 
 from tandem.analysis.textfmt import fmt_value
+from tandem.comms.signing import SIGNING_KEY_ENV, read_key_file
 from tandem.sitl.cli.main import CliError, writable_folder
 from tandem.sitl.cli.radio_args import add_radio_arguments, radio_override
+from tandem.sitl.procs.options import add_signing_argument
 from tandem.sitl.scenario import ScenarioError, builtin_scenarios, load_scenario, with_overrides
 from tandem.sitl.sim.control_step import add_controller_arguments
 
@@ -68,6 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="ID",
         help="SITL: the run's Zenoh key prefix tandem/ID/ (default: a random hex id)",
     )
+    add_signing_argument(p)
     p.set_defaults(func=run_main)
 
     s = sub.add_parser("scenarios", help="list the built-in scenarios")
@@ -335,6 +339,10 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
     if args.gcs:
         _check_destination("--gcs", args.gcs)
         extra["gcs"] = args.gcs
+    key_file = args.signing_key or os.environ.get(SIGNING_KEY_ENV) or None
+    if key_file is not None:
+        read_key_file(key_file)  # a key that cannot be used: one line, before anything runs
+        extra["signing_key"] = str(Path(key_file).resolve())
     if args.zenoh:
         _check_endpoint(args.zenoh)
         extra["endpoint"] = args.zenoh

@@ -80,6 +80,9 @@ class SitlOptions:
     loss: float | None = None
     jitter_s: float | None = None
     outages: tuple[tuple[float, float], ...] | None = None
+    # sims: sign the ground-station links with the passphrase in this file
+    # (`tandem.comms.signing`; else $TANDEM_SIGNING_KEY_FILE; neither: unsigned)
+    signing_key: str | None = None
 
     def resolve(self) -> Scenario:
         """The scenario with the overrides, validated (ScenarioError if bad)."""
@@ -134,6 +137,8 @@ class SitlOptions:
             out += ["--jitter", repr(self.jitter_s)]
         for start, length in self.outages or ():
             out += ["--outage", f"{start!r}:{length!r}"]
+        if self.signing_key is not None:
+            out += ["--signing-key", self.signing_key]
         if self.realtime:
             out.append("--realtime")
         return out
@@ -189,6 +194,15 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
                    "default: none, plain tandem/)")  # fmt: skip
     add_controller_arguments(p)
     add_radio_arguments(p)  # every process: they all resolve the same [radio]
+    add_signing_argument(p)
+
+
+def add_signing_argument(p: argparse.ArgumentParser) -> None:
+    """--signing-key FILE (`tandem run` and the process subcommands)."""
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="sign the ground-station links (MAVLink 2) with the passphrase in FILE, "
+                   "as MAVProxy's 'signing setup PASSPHRASE' (default: "
+                   "$TANDEM_SIGNING_KEY_FILE; neither: unsigned)")  # fmt: skip
 
 
 def check_peer_link(opts: SitlOptions) -> None:
@@ -251,6 +265,7 @@ def options_from_args(a: argparse.Namespace) -> SitlOptions:
         loss=a.loss,
         jitter_s=a.jitter,
         outages=tuple(a.outage) if a.outage else None,
+        signing_key=a.signing_key,
     )
     check_peer_link(opts)
     _check_gcs(opts.gcs, resolve=getattr(a, "process", None) in ("quad-sim", "ugv-sim"))

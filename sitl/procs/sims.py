@@ -33,6 +33,7 @@ from tandem.comms import frames, keys
 from tandem.comms.bus import RowSubscriber
 from tandem.comms.errors import CommsError
 from tandem.comms.gcs import GcsEndpoint, Telemetry
+from tandem.comms.signing import signing_from
 from tandem.comms.simlink import SimLink, StateMsg, mavlink
 from tandem.sitl.procs.common import (
     EXIT_PEER_SILENT,
@@ -115,13 +116,10 @@ def quad_sim_main(opts: SitlOptions) -> int:
     """The quadrotor simulator: model (1), wind, drag, sensors, deck contact, MAVLink."""
     sc = opts.resolve()
     stop = Stop()
-    link = SimLink(QUAD_SYSID, (opts.host, opts.quad_port), opts.peer_timeout_s)
-    session = open_bus(opts.endpoint)
+    link, gcs, session = _open(opts, QUAD_SYSID, "quadrotor", opts.quad_port)
     batch = batch_rows(sc) * sc.physics_per_control
     logs = LogStreams(session, ["/quad/state", "/environment", "/contact", "/mavlink"], batch)
     truth = RowSubscriber(session, keys.log("/ugv/state"), len(TOPICS["/ugv/state"].columns))
-    gcs = GcsEndpoint(QUAD_SYSID, "quadrotor", remote=opts.gcs_address,
-                      bind=(opts.host, 0))  # fmt: skip
     plant = QuadPlant(sc)
     ugv_rows: dict[int, list] = {}
     t = 0.0
@@ -200,6 +198,22 @@ def quad_sim_main(opts: SitlOptions) -> int:
         session.close()
 
 
+def _open(opts: SitlOptions, sysid: int, kind: str, port: int):
+    """A sim's controller link, GCS endpoint (signed with --signing-key, link id = its
+    system id) and Zenoh session; what was opened is closed again if a later one fails."""
+    link = SimLink(sysid, (opts.host, port), opts.peer_timeout_s)
+    gcs = None
+    try:
+        gcs = GcsEndpoint(sysid, kind, remote=opts.gcs_address, bind=(opts.host, 0),
+                          signing=signing_from(opts.signing_key, sysid))  # fmt: skip
+        return link, gcs, open_bus(opts.endpoint)
+    except BaseException:
+        if gcs is not None:
+            gcs.close()
+        link.close()
+        raise
+
+
 def _quad_telemetry(qs: list[float], landed: bool) -> Telemetry:
     n, e, d = frames.paper_to_ned_position(qs[0], qs[2], qs[4])
     vn, ve, vd = frames.paper_to_ned_velocity(qs[1], qs[3], qs[5])
@@ -236,16 +250,13 @@ def ugv_sim_main(opts: SitlOptions) -> int:
     """The UGV simulator: model (6), pose sensor, MAVLink."""
     sc = opts.resolve()
     stop = Stop()
-    link = SimLink(UGV_SYSID, (opts.host, opts.ugv_port), opts.peer_timeout_s)
-    session = open_bus(opts.endpoint)
+    link, gcs, session = _open(opts, UGV_SYSID, "rover", opts.ugv_port)
     batch = batch_rows(sc) * sc.physics_per_control
     logs = LogStreams(session, ["/ugv/state", "/mavlink"], batch)
     # the quad-sim reads our true pose for the deck contact until its very end: keep the
     # session open until it is done (a session closed at once can lose its last batch)
     quad_done = threading.Event()
     done_sub = session.declare_subscriber(keys.done("quad-sim"), lambda _s: quad_done.set())
-    gcs = GcsEndpoint(UGV_SYSID, "rover", remote=opts.gcs_address,
-                      bind=(opts.host, 0))  # fmt: skip
     plant = UgvPlant(sc)
     t = 0.0
 
