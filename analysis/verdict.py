@@ -1,9 +1,10 @@
 """The verdict on a checked run: findings with their numbers, and the result record.
 
 Each part of a check (the radio, the error's stability and decay rate, the RFDE
-comparison) turns into `Findings`: reasons (a failed check, or one that leaves the run
-undetermined) and notes (said, not judged). The verdict is "inconsistent" when a reason
-fails, "undetermined" when reasons only leave it open, "consistent" without reasons.
+comparison, the stationary wander of a noisy run) turns into `Findings`: reasons (a
+failed check, or one that leaves the run undetermined) and notes (said, not judged). The
+verdict is "inconsistent" when a reason fails, "undetermined" when reasons only leave it
+open, "consistent" without reasons.
 """
 
 from __future__ import annotations
@@ -26,16 +27,20 @@ __all__ = [
     "LATE_STEPS_MAX",
     "RATE_ABS_TOL_PER_S",
     "RATE_REL_TOL",
+    "WANDER_MIN_PERIODS",
+    "WANDER_REL_TOL",
     "CheckResult",
     "Finding",
     "Findings",
     "Reason",
+    "WanderCheck",
     "error_findings",
     "observed_findings",
     "radio_findings",
     "rate_tolerance",
     "rfde_findings",
     "verdict_of",
+    "wander_findings",
 ]
 
 RATE_REL_TOL = 0.10  # observed σ within 10 % of the rightmost root's real part ...
@@ -44,6 +49,12 @@ RATE_ABS_TOL_PER_S = 0.002  # ... or within 0.002 /s, whichever is larger (near 
 # either bound; below both they are reported (real time on a loaded machine: a few ms)
 LATE_STEPS_MAX = 0.01  # fraction of the control steps after τ
 LATE_MAX_TAU = 0.10  # worst lateness, as a fraction of τ
+# Stationary wander (noise or wind on): the observed RMS of the horizontal error over the
+# settled window within 25 % of the predicted (issue 12's acceptance figure), widened by
+# twice the observed RMS's own standard error (batch means) on a short window; judged
+# only on a window of at least 5 periods of the dominant mode
+WANDER_REL_TOL = 0.25
+WANDER_MIN_PERIODS = 5.0
 
 
 class Finding(Enum):
@@ -55,6 +66,7 @@ class Finding(Enum):
     DECAY_RATE = "observed decay rate differs from the rightmost root's real part"
     FIT = "the error is not a damped oscillation"
     RFDE = "the error deviates from the delay equation (11)"
+    WANDER = "observed stationary wander differs from the predicted"
     TOO_SHORT = "the log is too short to decide"
     CUT_SHORT = "the run was cut short (judged on what was recorded)"
 
@@ -228,6 +240,56 @@ def error_findings(pred: Predicted, obs: ErrorObservation, *, ideal: bool) -> Fi
     return Findings(tuple(reasons), tuple(notes))
 
 
+@dataclass(frozen=True)
+class WanderCheck:
+    """Predicted and observed stationary wander of a noisy run (see `check_run`).
+
+    predicted_m: √(E e1x² + E e1y²) from `tandem.analysis.wander` (abs_error_m: its
+    quadrature error); window_s: the settled window (None: the run has none); observed_m:
+    the RMS of the horizontal error over it (None without a window); periods: its length
+    in period_s, the dominant mode's period; standard_error: the observed RMS's relative
+    standard error from batch means (one batch a period); tolerance: WANDER_REL_TOL + 2 ×
+    standard_error; judged: the window holds WANDER_MIN_PERIODS periods (else why says
+    what is missing).
+    """
+
+    predicted_m: float
+    abs_error_m: float
+    period_s: float
+    window_s: tuple[float, float] | None
+    observed_m: float | None
+    periods: float
+    standard_error: float | None
+    tolerance: float | None
+    judged: bool
+    why: str = ""
+
+    @property
+    def difference(self) -> float | None:
+        """observed / predicted − 1 (None without an observed RMS)."""
+        if self.observed_m is None or self.predicted_m <= 0.0:
+            return None
+        return self.observed_m / self.predicted_m - 1.0
+
+
+def wander_findings(w: WanderCheck | None) -> Findings:
+    """The wander: a reason when the judged difference exceeds the tolerance, else a note
+    with the numbers (or why it was not judged)."""
+    if w is None:
+        return Findings()
+    if not w.judged:
+        note = f"wander not judged: {w.why} (predicted RMS {w.predicted_m:.4g} m)"
+        return Findings(notes=(note,))
+    a, b = w.window_s
+    text = (f"stationary wander: observed RMS {w.observed_m:.4g} m over {a:.1f}–{b:.1f} s "
+            f"({w.periods:.1f} periods) against the predicted {w.predicted_m:.4g} m "
+            f"(difference {w.difference:+.1%}, tolerance ±{w.tolerance:.1%}: "
+            f"{WANDER_REL_TOL:.0%} + 2 × standard error {w.standard_error:.1%})")  # fmt: skip
+    if abs(w.difference) > w.tolerance:
+        return Findings((Reason(Finding.WANDER, text),))
+    return Findings(notes=(text,))
+
+
 USER_LAW = "controllers are not the law (13): no delay margin predicted"
 IMPAIRED = ("the scenario impairs the radio (loss, outages or jitter): the delay is not the "
             "constant τ the margin is predicted for")  # fmt: skip
@@ -280,6 +342,17 @@ class CheckResult:
     # the log's outcome record: False and how for a run cut short; None: no record
     completed: bool | None = None
     ended_by: str | None = None
+    wander: WanderCheck | None = None  # noisy runs of the law (13) (None: not predicted)
+
+    @property
+    def predicted_wander_m(self) -> float | None:
+        """The predicted stationary RMS of the horizontal error (None: not predicted)."""
+        return None if self.wander is None else self.wander.predicted_m
+
+    @property
+    def observed_wander_m(self) -> float | None:
+        """Its observed RMS over the settled window (None: no window)."""
+        return None if self.wander is None else self.wander.observed_m
 
     def to_dict(self) -> dict:
         """JSON-ready (complex numbers as [re, im], infinities as None)."""
@@ -333,6 +406,11 @@ class CheckResult:
                 },
                 "rfde": None if self.rfde is None else asdict(self.rfde),
                 "rate_tolerance_per_s": self.rate_tolerance_per_s,
+                "predicted_wander_m": self.predicted_wander_m,
+                "observed_wander_m": self.observed_wander_m,
+                "wander": None
+                if self.wander is None
+                else {**asdict(self.wander), "difference": self.wander.difference},
             }
         )
 
