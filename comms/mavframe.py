@@ -120,9 +120,10 @@ class Framer:
                 break
             plen, incompat = data[i + 1], data[i + 2]
             end = i + 10 + plen + 2 + (13 if incompat & _SIGNED else 0)
-            if end > n:
+            if end > n:  # truncated, or a stray 0xFD: resynchronize (a frame may follow)
                 st.bad += 1
-                break
+                i += 1
+                continue
             msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
             spec = MESSAGES.get(msgid)
             body_end = i + 10 + plen

@@ -133,6 +133,9 @@ class StateMsg:
 
 def _decode(framer: Framer, c: Counters, data: bytes) -> list:
     """framer.decode(data), never raising; malformed frames counted in c.rx_bad."""
+    if not data:  # an empty datagram holds no frame: counted, not silently dropped
+        c.rx_bad += 1
+        return []
     stats = framer.stats
     bad = stats.bad + stats.unknown
     try:
