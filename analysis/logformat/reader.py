@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import struct
 import zlib
 from collections import defaultdict
@@ -71,7 +72,11 @@ _MSG_FIXED = 22  # channel (2) + sequence (4) + log time (8) + publish time (8)
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 _NULL_FIELD = b"null".rjust(NUMBER_WIDTH)
 _NAN_FIELD = b"nan".rjust(NUMBER_WIDTH)
+_FLOAT_MAX_INT = int(np.finfo(np.float64).max)  # larger JSON integers overflow float()
 _PARSE_BLOCK = 16384  # rows per vectorized parse (keeps the temporaries in cache)
+# The largest chunk read (uncompressed): the writer's are 256 KiB, the mcap library's
+# 1 MiB by default; a length field claiming more is refused, never allocated.
+MAX_CHUNK_BYTES = 1 << 30
 
 
 @dataclass(frozen=True)
@@ -226,14 +231,34 @@ def _walk(data: memoryview, path: str) -> _Walk:
 
 
 def _decompress(data: memoryview, ch: _Chunk) -> bytes:
+    """A chunk's records. Nothing is allocated on the word of a length field alone: a
+    chunk claiming more than MAX_CHUNK_BYTES, or a compressed frame whose header claims
+    another size than the chunk's, is refused (ValueError) before decompressing."""
     raw = data[ch.start : ch.start + ch.length]
+    if ch.uncompressed_size > MAX_CHUNK_BYTES:
+        raise ValueError(f"chunk claims {ch.uncompressed_size} bytes uncompressed "
+                         f"(more than {MAX_CHUNK_BYTES})")  # fmt: skip
     if ch.compression == "":
         out = bytes(raw)
     elif ch.compression == "zstd":
+        try:
+            claimed = zstandard.frame_content_size(raw)
+        except zstandard.ZstdError:
+            claimed = -1  # no frame header: decompress() says what is wrong
+        if claimed >= 0 and claimed != ch.uncompressed_size:
+            raise ValueError(f"zstd frame claims {claimed} bytes, the chunk header "
+                             f"{ch.uncompressed_size}")  # fmt: skip
         out = zstandard.ZstdDecompressor().decompress(raw, max_output_size=ch.uncompressed_size)
     elif ch.compression == "lz4":
-        import lz4.frame
-
+        try:
+            import lz4.frame
+        except ImportError:
+            raise ValueError("lz4 chunk, and the lz4 package is not installed") from None
+        claimed = lz4.frame.get_frame_info(bytes(raw[:32]))["content_size"] if len(raw) >= 7 \
+            else 0  # fmt: skip
+        if claimed and claimed != ch.uncompressed_size:
+            raise ValueError(f"lz4 frame claims {claimed} bytes, the chunk header "
+                             f"{ch.uncompressed_size}")  # fmt: skip
         out = lz4.frame.decompress(bytes(raw))
     else:
         raise ValueError(f"unsupported chunk compression {ch.compression!r}")
@@ -328,14 +353,18 @@ def _layout(columns: tuple[str, ...]) -> tuple[int, np.ndarray, np.ndarray, np.n
 def _json_row(payload: bytes, columns: tuple[str, ...], log_time_ns: int) -> list[float]:
     try:
         obj = json.loads(payload)
-    except (ValueError, UnicodeDecodeError):
+    except (ValueError, UnicodeDecodeError, RecursionError):  # deep nesting: not a row
         obj = None
     if not isinstance(obj, dict):
         return [log_time_ns * 1e-9] + [np.nan] * (len(columns) - 1)
     row = []
     for c in columns:
         v = obj.get(c)
-        row.append(float(v) if isinstance(v, int | float) and not isinstance(v, bool) else np.nan)
+        if isinstance(v, int) and not isinstance(v, bool) and abs(v) > _FLOAT_MAX_INT:
+            row.append(math.inf if v > 0 else -math.inf)  # as json reads 1e999: not an error
+        else:
+            row.append(float(v) if isinstance(v, int | float) and not isinstance(v, bool)
+                       else np.nan)  # fmt: skip
     if not np.isfinite(row[0]):
         row[0] = log_time_ns * 1e-9
     return row
@@ -419,7 +448,7 @@ def _metadata_json(w: _Walk, name: str, path: str, required: bool) -> dict:
         return {}
     try:
         value = json.loads(rec["json"])
-    except (KeyError, ValueError):
+    except (KeyError, ValueError, RecursionError):
         raise AnalysisError(f"{path}: metadata {name!r} holds no JSON under key 'json'") from None
     if not isinstance(value, dict):
         raise AnalysisError(f"{path}: metadata {name!r} is not a JSON object")
