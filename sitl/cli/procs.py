@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from tandem.sitl.cli.radio_args import add_radio_arguments, radio_override
 from tandem.sitl.procs.options import add_common_arguments, options_from_args
 
 __all__ = ["register"]
@@ -31,7 +30,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                 metavar="ENDPOINT",
                 help="host the Zenoh endpoint here (router mode; embedded default)",
             )
-            add_radio_arguments(p)
         if name == "recorder":
             p.add_argument("--out", type=Path, required=True, help="output folder")
             p.add_argument("--force", action="store_true", help="overwrite an existing log")
@@ -59,7 +57,7 @@ def _run(args: argparse.Namespace) -> int:
     if name == "radio":
         from tandem.sitl.procs.radio import radio_main
 
-        return radio_main(opts, args.listen, radio_override(args, opts.resolve().radio))
+        return radio_main(opts, args.listen, None)  # impairments: opts (common arguments)
     if name == "recorder":
         from tandem.sitl.procs.recorder import recorder_main
 

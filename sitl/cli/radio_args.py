@@ -21,13 +21,7 @@ def _outage(text: str) -> tuple[float, float]:
 
 
 def add_radio_arguments(p: argparse.ArgumentParser) -> None:
-    """--loss, --jitter and --outage (sim time; every engine, seeded by the run's seed).
-
-    Once per parser: a second call (the radio subcommand, whose common arguments already
-    have them) adds nothing.
-    """
-    if "--loss" in p._option_string_actions:
-        return
+    """--loss, --jitter and --outage (sim time; every engine, seeded by the run's seed)."""
     g = p.add_argument_group("radio impairments (replace the scenario's [radio] values)")
     g.add_argument("--loss", type=float, metavar="P",
                    help="probability that a sample is dropped, in [0, 1)")  # fmt: skip

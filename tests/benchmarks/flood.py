@@ -14,7 +14,11 @@ message (link counters: foreign address/ids, bad, stale, duplicates, future; GCS
 endpoint: bad, foreign, ignored, and how many it read at all), the last /mavlink row
 of the log, the kernel's drops of each socket (/proc/net/udp, sampled while it is
 open), and summary.json's radio counts and per-port drops; and whether /quad/state and
-/ugv/state are identical. Exit 0 if identical and N were sent, 1 otherwise. Not collected by pytest.
+/ugv/state are identical. Exit 0 if identical and N were sent, 1 otherwise. Not collected
+by pytest.
+
+`--realtime`: the same flood on a real-time run (no quiet run: real-time trajectories are
+not reproducible); exit 0 if the run completed (summary `completed`) and N were sent.
 """
 
 from __future__ import annotations
@@ -87,16 +91,21 @@ def main() -> int:
     ap.add_argument("--datagrams", type=int, default=100_000)
     ap.add_argument("--duration", type=float, default=None, help="sim seconds (default 120)")
     ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--realtime", action="store_true", help="flood a real-time run")
     args = ap.parse_args()
     extra = [] if args.seed is None else ["--seed", str(args.seed)]
+    if args.realtime:
+        extra.append("--realtime")
     duration = 120.0 if args.duration is None else args.duration
     tmp = Path(tempfile.mkdtemp(prefix="tandem-flood-"))
 
     t0 = time.monotonic()
-    with started(tmp / "quiet", *extra, duration_s=duration) as quiet:
-        if quiet.finish(600) != 0:
-            print(quiet.stderr()[-3000:], file=sys.stderr)
-            return 1
+    quiet = None
+    if not args.realtime:
+        with started(tmp / "quiet", *extra, duration_s=duration) as quiet:
+            if quiet.finish(600) != 0:
+                print(quiet.stderr()[-3000:], file=sys.stderr)
+                return 1
     quiet_wall = time.monotonic() - t0
 
     net = Net.free()
@@ -118,9 +127,13 @@ def main() -> int:
         print(run.stderr()[-3000:], file=sys.stderr)
         return 1
 
-    a, b = quiet.rows(), run.rows()
-    same = {t: a[t].shape == b[t].shape and a[t].tobytes() == b[t].tobytes()
-            for t in ("/quad/state", "/ugv/state")}  # fmt: skip
+    b = run.rows()
+    if quiet is not None:
+        a = quiet.rows()
+        same = {t: a[t].shape == b[t].shape and a[t].tobytes() == b[t].tobytes()
+                for t in ("/quad/state", "/ugv/state")}  # fmt: skip
+    else:  # real time: the run must complete; steps are not reproducible
+        same = {"completed": run.summary().get("completed") is True}
     total = sum(sender.sent.values())
     span = sender.t_last - sender.t_first
     print(f"scenario {run.summary()['scenario']} {duration:g} s, seed {run.summary()['seed']}: "
@@ -153,7 +166,12 @@ def main() -> int:
         if key in run.summary():
             print(f"  summary.json {key} {json.dumps(run.summary()[key])}")
     for topic, ok in same.items():
-        print(f"{topic}: {'identical' if ok else 'DIFFERENT'} ({b[topic].shape[0]} rows)")
+        if topic == "completed":
+            s = run.summary()
+            print(f"real-time run completed: {ok} (ended_by {s.get('ended_by')}, "
+                  f"{b['/quad/state'].shape[0]} /quad/state rows)")  # fmt: skip
+        else:
+            print(f"{topic}: {'identical' if ok else 'DIFFERENT'} ({b[topic].shape[0]} rows)")
     print(f"logs in {tmp}")
     return 0 if all(same.values()) and total >= args.datagrams else 1
 
