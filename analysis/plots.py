@@ -21,7 +21,7 @@ import numpy as np
 from tandem.analysis.logformat.reader import column
 from tandem.analysis.trend import STEADY_RATE_PER_S
 
-__all__ = ["plot_run", "plot_sweep", "save_figure"]
+__all__ = ["plot_run", "plot_sweep", "plot_sweep_summary", "save_figure"]
 
 DPI = 110
 
@@ -141,4 +141,99 @@ def plot_sweep(
     )
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
+    return save_figure(fig, path)
+
+
+_CLASS_STYLE = {  # tail class → (marker, colour)
+    "converging": ("o", "C2"),
+    "bounded": ("s", "C1"),
+    "undetermined": ("x", "0.5"),
+    "diverging": ("^", "C3"),
+    "diverged": ("v", "k"),
+}
+
+
+def plot_sweep_summary(
+    summary: Sequence[dict], limits: Sequence[dict], path: Path, title: str
+) -> Path:
+    """A sweep's aggregate over the delay, one line per (design, wind level); write path.
+
+    summary: rows of `tandem.sitl.sim.sweep.SUMMARY_FIELDS`; limits: dicts of its
+    `Limits` fields. Panels: landing success rate; time to land (median, bar to the max)
+    and RMS wander of the settled tail; the tail class (marker) at the bounded amplitude
+    or the RMS wander, with the predicted margin and the empirical limits marked.
+    """
+    fig, axes = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
+    groups: dict[tuple, list[dict]] = {}
+    for s in summary:
+        groups.setdefault((s["design"], s["wind_w20_mps"]), []).append(s)
+    for i, ((design, wind), group) in enumerate(groups.items()):
+        ss = sorted(group, key=lambda s: s["delay_s"])
+        color = f"C{i % 10}"
+        label = design if len(groups) == 1 else f"{design}, w20 {wind:g} m/s"
+        d = np.array([s["delay_s"] for s in ss])
+
+        def val(key: str, ss: list[dict] = ss) -> np.ndarray:
+            return np.array([math.nan if s[key] is None else s[key] for s in ss], dtype=float)
+
+        axes[0].plot(d, val("landing_success_rate"), "o-", color=color, label=label)
+        med, top = val("time_to_land_median_s"), val("time_to_land_max_s")
+        axes[1].errorbar(
+            d,
+            med,
+            yerr=[np.zeros_like(med), top - med],
+            fmt="o-",
+            color=color,
+            capsize=3,
+            label=f"time to land (median, max): {label}",
+        )
+        axes[1].plot(
+            d,
+            val("rms_wander_m") * 10.0,
+            "d--",
+            color=color,
+            alpha=0.6,
+            label=f"RMS wander × 10 (m): {label}",
+        )
+        amp = val("bounded_amplitude_m")
+        y = np.where(np.isfinite(amp), amp, val("rms_wander_m"))
+        axes[2].plot(d, y, "-", color=color, lw=0.8, alpha=0.6)
+        for cls, (marker, c) in _CLASS_STYLE.items():
+            sel = np.array([s["tail_class"] == cls for s in ss])
+            if sel.any():
+                axes[2].plot(
+                    d[sel],
+                    np.nan_to_num(y[sel]),
+                    marker,
+                    color=c,
+                    ms=7,
+                    label=cls if i == 0 else None,
+                )
+        margin = ss[0]["predicted_margin_s"]
+        if margin is not None and math.isfinite(margin):
+            for ax in axes:
+                ax.axvline(margin, color=color, lw=1.0, ls=":")
+    for lim in limits:
+        for key, ls, text in (
+            ("converging_s", "--", "converging up to"),
+            ("bounded_s", "-.", "bounded up to"),
+        ):
+            if lim[key] is not None:
+                axes[2].axvline(
+                    lim[key],
+                    color="C2" if key == "converging_s" else "C1",
+                    ls=ls,
+                    lw=1.0,
+                    label=f"{text} {lim[key]:g} s ({lim['design']})",
+                )
+    axes[0].set(
+        ylabel="landing success rate",
+        ylim=(-0.05, 1.05),
+        title=f"{title}: sweep over seeds (dotted: predicted margin)",
+    )
+    axes[1].set(ylabel="time to land (s)")
+    axes[2].set(xlabel="delay τ (s)", ylabel="bounded amplitude / RMS wander (m)")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
     return save_figure(fig, path)

@@ -63,11 +63,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     s = sub.add_parser(
         "sweep",
-        help="run the in-process engine over delays (and seeds): observed vs predicted decay",
+        help="empirical limits over delays × seeds × designs × wind levels (Dask)",
         description=(
-            "Run SCENARIO with landing disabled at each delay (and seed 1..N) with the "
-            "in-process engine, fit the error's decay rate and compare it with the rightmost "
-            "characteristic root. Writes DIR/sweep.csv and DIR/sweep.png."
+            "Run SCENARIO at each delay, seed 1..N, design and wind level with the in-process "
+            "engine, two runs a job (landing disabled: the class of the tail — converging, "
+            "bounded with its amplitude, diverging — and the RMS wander; the scenario's "
+            "landing rule: success and time to land), on Dask distributed (a LocalCluster of "
+            "--jobs workers, or --scheduler). Writes DIR/sweep.csv (a row a job, appended as "
+            "jobs finish; a rerun with the same --out runs only the jobs missing), "
+            "DIR/sweep_summary.csv (per delay over seeds, beside the predicted margin), "
+            "DIR/sweep_summary.png and DIR/sweep.png. Exit 0 done, 2 bad input, 130 "
+            "interrupted (the table is valid: rerun to resume)."
         ),
     )
     s.add_argument("scenario", help="built-in scenario name or .toml path")
@@ -79,8 +85,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     s.add_argument("--seeds", type=int, default=1, metavar="N", help="seeds 1..N (default 1)")
     s.add_argument("--duration", type=float, metavar="S", help="override the duration (s)")
+    s.add_argument(
+        "--gains",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help='another design: JSON {"K": [[4], [4]]} (tandem design --out); repeatable; '
+        "the scenario's own design is always swept first",
+    )
+    s.add_argument(
+        "--wind",
+        metavar="W20[,W20…]",
+        help="Dryden w20 levels (m/s); > 0 turns wind on at that level, 0 off "
+        "(default: the scenario's wind)",
+    )
     s.add_argument("--out", type=Path, metavar="DIR", help="output folder (default runs/sweep-…)")
-    s.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    s.add_argument("--jobs", type=int, default=2, help="LocalCluster worker processes (default 2)")
+    s.add_argument(
+        "--scheduler",
+        metavar="tcp://HOST:PORT",
+        help="an existing Dask scheduler (`dask scheduler`; workers: `dask worker ADDRESS`)",
+    )
+    s.add_argument("--serial", action="store_true", help="run in this process, no Dask")
     s.add_argument("--json", action="store_true", help="print the result as JSON")
     s.add_argument("--quiet", action="store_true", help="no progress on stderr")
     s.set_defaults(func=sweep_main)
@@ -381,39 +407,93 @@ def parse_delays(text: str) -> list[float]:
 
 
 class _SweepProgress:
-    """One stderr line per finished run (when enabled)."""
+    """A progress line on stderr per finished job: a bar, done / total, elapsed, ETA."""
 
-    def __init__(self, total: int, enabled: bool) -> None:
-        self.total, self.enabled, self.done = total, enabled, 0
+    WIDTH = 24
+
+    def __init__(self, total: int, resumed: int, enabled: bool) -> None:
+        self.total, self.resumed, self.enabled = total, resumed, enabled
         self.t0 = time.perf_counter()
 
-    def __call__(self, row: dict) -> None:
-        self.done += 1
+    def __call__(self, row: dict, done: int, total: int) -> None:
         if not self.enabled:
             return
-        rate = row["observed_decay_rate_per_s"]
-        rate_s = "—" if rate is None else f"{rate:+.5f} /s"
+        elapsed = time.perf_counter() - self.t0
+        ran = done - self.resumed
+        eta = elapsed / ran * (total - done) if ran else math.nan
+        fill = round(self.WIDTH * done / total)
+        amp = row["tail_amplitude_m"]
+        cls = row["tail_class"] + ("" if amp is None or row["tail_class"] != "bounded"
+                                   else f" {amp:.3g} m")  # fmt: skip
         sys.stderr.write(
-            f"sweep {self.done}/{self.total}  τ = {row['delay_s']:g} s  seed {row['seed']}  "
-            f"{rate_s} ({row['observed_trend']})  [{time.perf_counter() - self.t0:.1f} s]\n"
+            f"[{'#' * fill}{'.' * (self.WIDTH - fill)}] {done}/{total}  "
+            f"τ = {row['delay_s']:g} s seed {row['seed']} {row['design']}: {cls}, "
+            f"{'landed' if row['landing_success'] else 'no landing'}  "
+            f"elapsed {elapsed:.0f} s  ETA {eta:.0f} s\n"
         )
         sys.stderr.flush()
 
 
+def _winds(text: str | None) -> list[float | None]:
+    if text is None:
+        return [None]
+    try:
+        levels = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise CliError(f"--wind {text!r}: expected comma-separated numbers (m/s)") from None
+    if not levels or not all(math.isfinite(v) and v >= 0.0 for v in levels):
+        raise CliError(f"--wind {text!r}: levels must be finite and ≥ 0")
+    return levels
+
+
+def _designs(files: list[str]):
+    from tandem.analysis.errors import AnalysisError
+    from tandem.sitl.cli.analysis import _read_gains
+    from tandem.sitl.sim.sweep import Design
+    from tandem.vehicles.design import DesignError
+
+    out = [Design("scenario")]
+    for f in files:
+        try:
+            K = _read_gains(f).gain
+        except (AnalysisError, DesignError) as exc:
+            raise CliError(str(exc)) from None
+        out.append(Design(Path(f).stem, tuple(tuple(float(v) for v in r) for r in K)))
+    return out
+
+
+def _limit_text(lim) -> list[str]:
+    def one(last, bad, word):
+        if last is None:
+            return f"below {bad:g} s (not every seed {word} at the smallest delay)"
+        if bad is None:
+            return f"≥ {last:g} s (every swept delay {word})"
+        return f"{last:g} s (every seed {word} up to it; not at {bad:g} s)"
+
+    return [
+        f"empirical limit   {one(lim.converging_s, lim.first_not_converging_s, 'converging')}",
+        f"bounded up to     {one(lim.bounded_s, lim.first_unbounded_s, 'converging or bounded')}",
+    ]
+
+
 def sweep_main(args: argparse.Namespace) -> int:
-    """`tandem sweep SCENARIO --delays A:B:S`: runs, sweep.csv, sweep.png."""
+    """`tandem sweep SCENARIO --delays A:B:S`: jobs on Dask, the tables and figures."""
     from tandem.sitl.scenario import ScenarioError, load_scenario
-    from tandem.sitl.sim.sweep import plan_sweep, run_sweep
+    from tandem.sitl.sim.sweep import JobTable, SweepError, plan_sweep, run_sweep
 
     delays = parse_delays(args.delays)
     if args.seeds < 1:
         raise CliError(f"--seeds must be at least 1, got {args.seeds}")
     if args.jobs < 1:
         raise CliError(f"--jobs must be at least 1, got {args.jobs}")
+    if args.scheduler is not None and "://" not in args.scheduler:
+        raise CliError(f"--scheduler {args.scheduler!r}: expected an address like tcp://HOST:8786")
+    winds, designs = _winds(args.wind), _designs(args.gains)
     try:
         base = load_scenario(args.scenario)
-        plan = plan_sweep(base, delays, args.seeds, args.duration)
-    except ScenarioError as exc:
+        plan = plan_sweep(base, delays, args.seeds, args.duration, designs=designs,
+                          winds_mps=winds)  # fmt: skip
+    except (ScenarioError, SweepError) as exc:
         raise CliError(f"scenario {args.scenario}: {exc}") from None
     if len(plan.seeds) < args.seeds and not args.quiet:
         print(
@@ -422,27 +502,43 @@ def sweep_main(args: argparse.Namespace) -> int:
         )
     out = args.out or Path("runs") / f"sweep-{base.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     writable_folder(out, "--out")
-    progress = _SweepProgress(len(plan.scenarios), not args.quiet)
-    result = run_sweep(plan, out, workers=args.jobs, on_run=progress)
+    try:
+        resumed = sum(j.key in JobTable(out / "sweep.csv").rows for j in plan.jobs)
+        progress = _SweepProgress(len(plan.jobs), resumed, not args.quiet)
+        if resumed and not args.quiet:
+            print(f"sweep: {resumed} of {len(plan.jobs)} jobs already in {out / 'sweep.csv'}",
+                  file=sys.stderr)  # fmt: skip
+        result = run_sweep(plan, out, workers=args.jobs, scheduler=args.scheduler,
+                           serial=args.serial, on_row=progress)  # fmt: skip
+    except SweepError as exc:
+        raise CliError(str(exc)) from None
+    except KeyboardInterrupt:
+        print(f"tandem sweep: interrupted; the jobs finished are in {out / 'sweep.csv'} "
+              "(rerun with the same --out to resume)", file=sys.stderr)  # fmt: skip
+        return 130
     if args.json:
         print(json.dumps(result.to_dict(), indent=2, default=lambda v: None))
         return EXIT_OK
-    print(f"{'delay (s)':>9} {'seed':>4} {'predicted σ':>12} {'observed σ':>12}  trend")
-    for r in result.runs:
+    print(f"{'design':<10} {'w20':>4} {'τ (s)':>6} {'σ pred':>9} {'success':>7} "
+          f"{'land med/max (s)':>17} {'RMS (m)':>8}  class")  # fmt: skip
+    for s in result.summary:
+        land = (f"{s['time_to_land_median_s']:.1f}/{s['time_to_land_max_s']:.1f}"
+                if s["landings"] else "—")  # fmt: skip
+        cls = s["tail_class"]
+        if cls == "bounded" and s["bounded_amplitude_m"] is not None:
+            cls += f" ({s['bounded_amplitude_m']:.3g} m)"
         print(
-            f"{r['delay_s']:>9g} {r['seed']:>4} {r['predicted_real_part_per_s']:>12.5f} "
-            f"{fmt_value(r['observed_decay_rate_per_s']):>12}  {r['observed_trend']}"
+            f"{s['design']:<10} {s['wind_w20_mps']:>4.3g} {s['delay_s']:>6g} "
+            f"{s['predicted_real_part_per_s']:>+9.5f} {s['landing_success_rate']:>7.0%} "
+            f"{land:>17} {fmt_value(s['rms_wander_m']):>8}  {cls}"
         )
-    last, bad = result.empirical_limit_s, result.first_unstable_delay_s
-    print(f"predicted margin  {fmt_value(result.predicted_margin_s)} s")
-    if last is None:
-        print(f"empirical limit   below {delays[0]:g} s (not every run converging/steady there)")
-    elif bad is None:
-        print(f"empirical limit   ≥ {last:g} s (every swept delay converging/steady)")
-    else:
-        print(
-            f"empirical limit   {last:g} s (every seed converging/steady up to it; "
-            f"not at {bad:g} s)"
-        )
-    print(f"wrote             {result.csv_path}, {result.png_path}")
+    for lim in result.limits:
+        print(f"-- design {lim.design}, w20 {lim.wind_w20_mps:g} m/s")
+        print(f"predicted margin  {fmt_value(lim.predicted_margin_s)} s")
+        for line in _limit_text(lim):
+            print(line)
+    print(f"jobs              {result.jobs_run} run, {result.jobs_resumed} from the table, "
+          f"{result.wall_s:.1f} s")  # fmt: skip
+    print(f"wrote             {result.csv_path}, {result.summary_csv_path},")
+    print(f"                  {result.summary_png_path}, {result.png_path}")
     return EXIT_OK
