@@ -525,15 +525,30 @@ def run_jobs_serial(jobs: Iterable[Job]) -> Iterable[dict]:
         yield run_job(job)
 
 
+def _reachable(address: str) -> None:
+    """SweepError at once when nothing listens at a tcp:// address (Client would retry)."""
+    if not address.startswith("tcp://"):
+        return
+    import socket
+
+    host, _, port = address[len("tcp://") :].rpartition(":")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=3.0):
+            pass
+    except (OSError, ValueError) as exc:
+        raise SweepError(f"no Dask scheduler at {address}: {exc}") from None
+
+
 def run_jobs_dask(
     jobs: Sequence[Job], *, workers: int = 2, scheduler: str | None = None
 ) -> Iterable[dict]:
     """The jobs' rows as they finish, on Dask distributed.
 
     scheduler None: a LocalCluster of `workers` processes (one thread each, on loopback,
-    its dashboard on a free loopback port), closed when the iteration ends or is interrupted (Ctrl-C); else the
-    address of a running scheduler (`dask scheduler`, workers started with `dask worker
-    ADDRESS` on machines where tandem is installed): SweepError when none answers there.
+    its dashboard on a free loopback port), closed when the iteration ends or is
+    interrupted (Ctrl-C), the jobs not finished cancelled; else the address of a running
+    scheduler (`dask scheduler`, workers started with `dask worker ADDRESS` on machines
+    where tandem is installed): SweepError when none answers there within 5 s.
     """
     if not jobs:
         return
@@ -549,8 +564,9 @@ def run_jobs_dask(
                                silence_logs=logging.WARNING)  # fmt: skip
         client_of = lambda: Client(cluster)  # noqa: E731
     else:
+        _reachable(scheduler)
         cluster = None
-        client_of = lambda: Client(scheduler, timeout="10s")  # noqa: E731
+        client_of = lambda: Client(scheduler, timeout="5s")  # noqa: E731
     try:
         try:
             client = client_of()
