@@ -24,6 +24,9 @@ class EnvelopeFit:
     t_start_s: float
     t_end_s: float
     windows: int
+    # the rate's standard error (1/s) from the fit's residuals; 0 for three windows or
+    # fewer (no residual degree of freedom left to estimate it from)
+    rate_se_per_s: float = 0.0
 
 
 def envelope_rate(
@@ -48,5 +51,10 @@ def envelope_rate(
     np.maximum.at(peaks, idx, e)
     centers = t[0] + (np.arange(n_win) + 0.5) * window_s
     y = np.log(np.maximum(peaks, floor))
-    slope = float(np.polyfit(centers, y, 1)[0])
-    return EnvelopeFit(slope, window_s, float(t[0]), float(t[-1]), n_win)
+    (slope, intercept) = np.polyfit(centers, y, 1)
+    se = 0.0
+    if n_win > 3:
+        resid = y - (slope * centers + intercept)
+        sxx = float(np.sum((centers - centers.mean()) ** 2))
+        se = float(np.sqrt(np.sum(resid**2) / (n_win - 2) / sxx)) if sxx > 0 else 0.0
+    return EnvelopeFit(float(slope), window_s, float(t[0]), float(t[-1]), n_win, se)

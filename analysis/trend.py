@@ -53,7 +53,8 @@ def classify_trend(rate_per_s: float | None, *, diverged: bool = False) -> Trend
 
 
 TailClass = Trend
-MIN_TAIL_WINDOWS = 3  # envelope windows the rate is fitted on, at least
+MIN_TAIL_WINDOWS = 3  # whole envelope windows a tail must hold to be classified
+FIT_WINDOWS = 4  # the rate is fitted on the last half of them, at least this many (if there)
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,7 @@ class TailTrend:
     t_start_s: float  # the fitted windows span [t_start_s, t_end_s]
     t_end_s: float
     windows: int
+    rate_se_per_s: float = 0.0  # the rate's standard error (see `classify_tail`)
 
 
 def classify_tail(
@@ -82,9 +84,12 @@ def classify_tail(
     The tail is t ≥ t_start_s (default: the second half of the span). Its envelope is
     the largest |err| in consecutive windows of window_s (at least a period of the
     slowest oscillation); the exponential rate r is fitted (`envelope_rate`) over the
-    last half of the tail's windows, at least `MIN_TAIL_WINDOWS`. r > +STEADY_RATE_PER_S:
-    diverging; r < −STEADY_RATE_PER_S: converging; otherwise bounded (a limit cycle or a
-    noise floor), with its amplitude (the envelope over the last window).
+    last half of the tail's windows (at least `FIT_WINDOWS` when the tail has them, all
+    of a tail of `MIN_TAIL_WINDOWS`), with its standard error s (from the fit's
+    residuals; 0 with three windows). r − 2s > +STEADY_RATE_PER_S:
+    diverging; r + 2s < −STEADY_RATE_PER_S: converging; otherwise bounded (a limit cycle
+    or a noise floor: a noise-driven envelope scatters, and its rate is not told from
+    zero), with its amplitude (the envelope over the last window).
     None: the tail holds fewer than `MIN_TAIL_WINDOWS` whole windows (too short to tell),
     unless diverged (the run was stopped because the error blew up).
     """
@@ -98,13 +103,19 @@ def classify_tail(
     n = int((t[-1] - start) // window_s)
     if n < MIN_TAIL_WINDOWS:
         return None
-    k = max(MIN_TAIL_WINDOWS, n // 2)
+    k = min(n, max(FIT_WINDOWS, n // 2))
     fit_start = t[-1] - k * window_s  # the last k whole windows, ending at the last sample
     fit = envelope_rate(t, e, window_s, t_start_s=fit_start)
     if fit is None:
         return None
     last = np.abs(e[t >= t[-1] - window_s])
     amplitude = float(np.max(last[np.isfinite(last)])) if np.isfinite(last).any() else None
-    rate = fit.rate_per_s
-    return TailTrend(classify_trend(rate), rate, amplitude, window_s, fit.t_start_s,
-                     fit.t_end_s, fit.windows)  # fmt: skip
+    rate, se = fit.rate_per_s, fit.rate_se_per_s
+    if rate - 2.0 * se > STEADY_RATE_PER_S:
+        trend: TailClass = "diverging"
+    elif rate + 2.0 * se < -STEADY_RATE_PER_S:
+        trend = "converging"
+    else:
+        trend = "bounded"
+    return TailTrend(trend, rate, amplitude, window_s, fit.t_start_s, fit.t_end_s,
+                     fit.windows, se)  # fmt: skip

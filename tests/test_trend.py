@@ -123,3 +123,15 @@ def test_runs_around_the_margin_are_classified_from_their_tail(tau, drag, trend)
         last = exy[t >= t[-1] - tail.window_s]
         assert tail.amplitude_m == pytest.approx(last.max(), rel=0.2)
         assert 1.0 < tail.amplitude_m < 4.0
+
+
+def test_a_noise_floor_is_bounded_even_when_its_envelope_scatters():
+    """A stationary noise-driven error: the envelope's fitted rate is noise (here above
+    +STEADY_RATE_PER_S), its standard error says so, and the tail is bounded."""
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 400.0, 0.1)
+    e = np.abs(np.convolve(rng.standard_normal(t.size), np.ones(50) / 50, mode="same"))
+    e[t > 330] *= 1.6  # the last windows happen to be larger
+    tail = classify_tail(t, e, 31.0)
+    assert tail.rate_per_s > STEADY_RATE_PER_S
+    assert tail.rate_se_per_s > 0 and tail.trend == "bounded"
