@@ -83,6 +83,12 @@ def test_commands_with_the_defaults_parse_and_resolve():
         if "--sim-host" in cmd:  # not an option yet (see test below)
             i = cmd.index("--sim-host")
             del cmd[i : i + 2]
+        if "--gcs" in cmd:  # the default host.docker.internal resolves only in a container
+            i = cmd.index("--gcs")
+            assert cmd[i + 1] == "host.docker.internal:14550"
+            if name.endswith("-sim"):  # (compose maps it to the host for the sims)
+                assert "host.docker.internal:host-gateway" in svc["extra_hosts"]
+            cmd[i + 1] = "127.0.0.1:14550"
         opts = options_from_args(build_parser().parse_args(cmd))
         assert opts.realtime
         assert opts.delay_s is None and opts.resolve().delay_s == 1.0
