@@ -83,6 +83,7 @@ __all__ = [
     "ScenarioError",
     "builtin_scenarios",
     "load_scenario",
+    "read_gains",
     "with_overrides",
 ]
 
@@ -586,6 +587,46 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     return _resolve(raw, str(path), path.stem)
 
 
+# keys of a gains file: {"K": ...} (what `tandem design --out` writes) or a design record
+GAINS_KEYS = frozenset(
+    {"K", "method", "poles", "q_diag", "r_diag", "closed_loop_poles", "delay_aware"}
+)
+
+
+def read_gains(path: str | Path, option: str = "--gains") -> GainDesign:
+    """The design of a gains file, `{"K": [[4 numbers], [4 numbers]]}` (a design record's
+    other keys are allowed and ignored): "given" with that K. ScenarioError (one line)
+    for a file that cannot be read or is not such an object; DesignError for a K that is
+    not a stabilizing 2×4 gain."""
+    import json
+
+    p = Path(path)
+    try:
+        raw = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise ScenarioError(f"{option} {p}: cannot read it: {reason}") from None
+    except json.JSONDecodeError as exc:
+        raise ScenarioError(
+            f"{option} {p}: invalid JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})"
+        ) from None
+    if not isinstance(raw, dict) or "K" not in raw:
+        raise ScenarioError(
+            f'{option} {p}: expected a JSON object {{"K": [[4 numbers], [4 numbers]]}}'
+        )
+    unknown = sorted(set(raw) - GAINS_KEYS)
+    if unknown:
+        raise ScenarioError(f"{option} {p}: unknown keys {', '.join(unknown)} "
+                            f"(allowed: {', '.join(sorted(GAINS_KEYS))})")  # fmt: skip
+    import numpy as np
+
+    try:
+        K = np.asarray(raw["K"], dtype=float)
+    except (TypeError, ValueError):
+        raise ScenarioError(f"{option} {p}: K is not a numeric 2×4 matrix") from None
+    return from_gains(K)  # DesignError (shape, NaN, not stabilizing): one line, exit 2
+
+
 def with_overrides(
     s: Scenario,
     delay_s: float | None = None,
@@ -596,10 +637,12 @@ def with_overrides(
     radio: Impairments | None = None,
     *,
     redesign: bool = True,
+    gains: GainDesign | None = None,
 ) -> Scenario:
     """The scenario with command-line overrides applied and checked.
 
     radio: impairments replacing the scenario's `[radio]` table.
+    gains: a design replacing the scenario's (`tandem run --gains FILE`, `read_gains`).
 
     A delay-aware design that follows the run's delay (no `delay_s` in its table) is
     designed again for a new delay_s (from the design cache when it has been before);
@@ -634,6 +677,8 @@ def with_overrides(
         changes["seed"] = seed
     if radio is not None:
         changes["radio"] = radio
+    if gains is not None:
+        changes["design"] = gains
     out = dataclasses.replace(s, **changes)
     validate(out)
     spec = out.design.delay_aware

@@ -37,14 +37,11 @@ from tandem.vehicles.design import (
     DEFAULT_LQR_Q_DIAG,
     DEFAULT_LQR_R_DIAG,
     GainDesign,
-    from_gains,
     lqr_design,
     place_design,
 )
 
 __all__ = ["Subject", "margin_to_dict", "register", "resolve_subject"]
-
-_GAINS_KEYS = {"K", "method", "poles", "q_diag", "r_diag", "closed_loop_poles"}
 
 
 @dataclass(frozen=True)
@@ -106,23 +103,10 @@ def _read_matrix(path_text: str, option: str) -> np.ndarray:
 
 
 def _read_gains(path_text: str) -> GainDesign:
-    path = Path(path_text)
-    raw = _read_json(path, "--gains")
-    if not isinstance(raw, dict) or "K" not in raw:
-        raise AnalysisError(
-            f'--gains {path}: expected a JSON object {{"K": [[4 numbers], [4 numbers]]}}'
-        )
-    unknown = sorted(set(raw) - _GAINS_KEYS)
-    if unknown:
-        raise AnalysisError(
-            f"--gains {path}: unknown keys {', '.join(unknown)} "
-            f"(allowed: {', '.join(sorted(_GAINS_KEYS))})"
-        )
-    try:
-        K = np.asarray(raw["K"], dtype=float)
-    except (TypeError, ValueError):
-        raise AnalysisError(f"--gains {path}: K is not a numeric 2×4 matrix") from None
-    return from_gains(K)  # DesignError (shape, NaN, not stabilizing) → exit 2
+    """A --gains file (`tandem.sitl.scenario.read_gains`, shared with `tandem run --gains`)."""
+    from tandem.sitl.scenario import read_gains
+
+    return read_gains(path_text)
 
 
 def _scenario_design(name: str) -> GainDesign:

@@ -18,8 +18,14 @@ from tandem.analysis.textfmt import fmt_value
 from tandem.comms.signing import SIGNING_KEY_ENV, read_key_file
 from tandem.sitl.cli.main import CliError, writable_folder
 from tandem.sitl.cli.radio_args import add_radio_arguments, radio_override
-from tandem.sitl.procs.options import add_signing_argument
-from tandem.sitl.scenario import ScenarioError, builtin_scenarios, load_scenario, with_overrides
+from tandem.sitl.procs.options import add_gains_argument, add_signing_argument
+from tandem.sitl.scenario import (
+    ScenarioError,
+    builtin_scenarios,
+    load_scenario,
+    read_gains,
+    with_overrides,
+)
 from tandem.sitl.sim.control_step import add_controller_arguments
 
 __all__ = ["register", "run_main"]
@@ -72,6 +78,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="SITL: the run's Zenoh key prefix tandem/ID/ (default: a random hex id)",
     )
     add_signing_argument(p)
+    add_gains_argument(p)
     p.set_defaults(func=run_main)
 
     s = sub.add_parser("scenarios", help="list the built-in scenarios")
@@ -155,8 +162,9 @@ def run_main(args: argparse.Namespace) -> int:
     try:
         base = load_scenario(args.scenario)
         radio = radio_override(args, base.radio)
-        sc = with_overrides(base, args.delay, args.duration, args.seed,
-                            args.quad_controller, args.ugv_controller, radio=radio)  # fmt: skip
+        gains = read_gains(args.gains) if args.gains else None
+        sc = with_overrides(base, args.delay, args.duration, args.seed, args.quad_controller,
+                            args.ugv_controller, radio=radio, gains=gains)  # fmt: skip
     except ScenarioError as exc:
         raise CliError(f"scenario {args.scenario}: {exc}") from None
     if not args.inprocess:
@@ -343,6 +351,8 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
     if key_file is not None:
         read_key_file(key_file)  # a key that cannot be used: one line, before anything runs
         extra["signing_key"] = str(Path(key_file).resolve())
+    if args.gains:
+        extra["gains"] = str(Path(args.gains).resolve())  # every process reads the same K
     if args.zenoh:
         _check_endpoint(args.zenoh)
         extra["endpoint"] = args.zenoh

@@ -12,7 +12,13 @@ from dataclasses import dataclass
 
 from tandem.comms.bus import DEFAULT_ENDPOINT
 from tandem.sitl.cli.radio_args import add_radio_arguments
-from tandem.sitl.scenario import Scenario, ScenarioError, load_scenario, with_overrides
+from tandem.sitl.scenario import (
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    read_gains,
+    with_overrides,
+)
 from tandem.sitl.sim.control_step import add_controller_arguments
 from tandem.vehicles.controller_api import QuadSample, UgvSample
 
@@ -83,6 +89,8 @@ class SitlOptions:
     # sims: sign the ground-station links with the passphrase in this file
     # (`tandem.comms.signing`; else $TANDEM_SIGNING_KEY_FILE; neither: unsigned)
     signing_key: str | None = None
+    # a gains file ({"K": ...}, `tandem design --out`) replacing the scenario's design
+    gains: str | None = None
 
     def resolve(self) -> Scenario:
         """The scenario with the overrides, validated (ScenarioError if bad)."""
@@ -95,8 +103,9 @@ class SitlOptions:
                 radio = dataclasses.replace(base.radio, **changes)
             except ValueError as exc:
                 raise ScenarioError(f"--loss/--jitter/--outage: {exc}") from None
-        sc = with_overrides(base, self.delay_s, self.duration_s, self.seed,
-                            self.quad_controller, self.ugv_controller, radio=radio)  # fmt: skip
+        gains = read_gains(self.gains) if self.gains is not None else None
+        sc = with_overrides(base, self.delay_s, self.duration_s, self.seed, self.quad_controller,
+                            self.ugv_controller, radio=radio, gains=gains)  # fmt: skip
         if sc.control_rate_hz > 1000:
             raise ScenarioError(
                 "run.control_rate_hz: the SITL carries sim time in MAVLink time_boot_ms, "
@@ -139,6 +148,8 @@ class SitlOptions:
             out += ["--outage", f"{start!r}:{length!r}"]
         if self.signing_key is not None:
             out += ["--signing-key", self.signing_key]
+        if self.gains is not None:
+            out += ["--gains", self.gains]
         if self.realtime:
             out.append("--realtime")
         return out
@@ -195,6 +206,14 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
     add_controller_arguments(p)
     add_radio_arguments(p)  # every process: they all resolve the same [radio]
     add_signing_argument(p)
+    add_gains_argument(p)
+
+
+def add_gains_argument(p: argparse.ArgumentParser) -> None:
+    """--gains FILE (`tandem run` and the process subcommands)."""
+    p.add_argument("--gains", default=None, metavar="FILE",
+                   help='the design K from FILE ({"K": [[4], [4]]}, as tandem design --out '
+                   "writes) instead of the scenario's")  # fmt: skip
 
 
 def add_signing_argument(p: argparse.ArgumentParser) -> None:
@@ -266,6 +285,7 @@ def options_from_args(a: argparse.Namespace) -> SitlOptions:
         jitter_s=a.jitter,
         outages=tuple(a.outage) if a.outage else None,
         signing_key=a.signing_key,
+        gains=a.gains,
     )
     check_peer_link(opts)
     _check_gcs(opts.gcs, resolve=getattr(a, "process", None) in ("quad-sim", "ugv-sim"))
