@@ -196,6 +196,23 @@ def test_scenario_huge_delay_is_a_scenario_error():
     targets.target_scenario_toml(b"[run]\ndelay_s = 1e306\n")
 
 
+@pytest.mark.xfail(strict=True, raises=OverflowError, reason=(
+    "the same overflow, as atheris found it (scenario_struct): [failsafe], [ugv] x0_m = "
+    "4.6e-214, [run] delay_s = 1.7e308"))
+def test_scenario_structured_input_found_by_atheris():
+    targets.target_scenario_struct(bytes.fromhex(
+        "8087ff6d9c8e95ffffffffffffffa3132e1a21322f353d444b52c7cec2c9d5d0"))
+
+
+def test_scenario_target_leaves_imports_and_logging_alone():
+    """The targets' guards (no controller imports, reader warnings counted) hold only
+    during a call: tests sharing the process import controllers and capture logs."""
+    targets.target_scenario_toml(b'[controller]\nquad = "no_such_mod:X"\n')
+    targets.target_logread(b"junk")
+    assert targets._GUARD not in sys.meta_path
+    assert reader.log.propagate and targets._HANDLER not in reader.log.handlers
+
+
 @pytest.mark.xfail(strict=True, raises=targets.Finding, reason=(
     "comms/gcs.py _parse_datagram: counters['rx.' + name] for UNKNOWN_<msgid> adds one "
     "Counter key per distinct unknown message id (2^24 possible): a stranger grows the "

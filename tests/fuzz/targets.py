@@ -164,6 +164,7 @@ def _link_seeds() -> list[bytes]:
 # ------------------------------------------------------------------ Framer (sim link)
 
 _FRAMER = Framer(1, 191)
+_MAX_FRAME = 10 + 255 + 2 + 13  # the longest MAVLink 2 frame (signed), bytes
 _GOOD_ATT = Framer(7, 1).encode(MSG_ATTITUDE, 123, 0.5, -0.25, 1.0, 0.0, 0.125, -2.0)
 _GOOD_ATT_VALUES = (MSG_ATTITUDE, 7, 1, (123, 0.5, -0.25, 1.0, 0.0, 0.125, -2.0))
 _ARITY = {i: len(spec[1].unpack(bytes(spec[3]))) for i, spec in mavframe.MESSAGES.items()}
@@ -184,11 +185,11 @@ def target_mavframe_framer(data: bytes) -> None:
         _require(len(values) == _ARITY[msgid], f"message {msgid}: wrong field count")
     if data and not out:
         _require(st.bad + st.unknown > b0 + u0, "a datagram decoded to nothing, uncounted")
-    # A frame that completes only with the next one's bytes (its CRC checks by chance)
-    # takes them: then one more frame comes out. Otherwise the valid frame must.
-    tail = _FRAMER.decode(data + _GOOD_ATT)
-    _require((bool(tail) and tail[-1] == _GOOD_ATT_VALUES) or len(tail) > len(out),
-             "junk before a valid frame hides it (no resynchronization)")  # fmt: skip
+    # A frame of the junk may take the bytes of valid frames after it (when its CRC
+    # checks); none reaches past _MAX_FRAME bytes, so the last of enough copies must come.
+    tail = _FRAMER.decode(data + _GOOD_ATT * (_MAX_FRAME // len(_GOOD_ATT) + 2))
+    _require(bool(tail) and tail[-1] == _GOOD_ATT_VALUES,
+             "junk before valid frames hides them (no resynchronization)")  # fmt: skip
     head = _FRAMER.decode(_GOOD_ATT + data)
     _require(bool(head) and head[0] == _GOOD_ATT_VALUES, "a leading valid frame is lost")
 
@@ -244,9 +245,9 @@ def target_mavframe_states(data: bytes) -> None:
         _require([(m, sy, c, _bits(s)) for m, sy, c, s in again]
                  == [(m, sy, c, _bits(s)) for m, sy, c, s in out],
                  "re-packed frames parse to other values")  # fmt: skip
-    tail = parse_states(data + _GOOD_UGV, st)
-    _require((bool(tail) and tail[-1] == _GOOD_UGV_ITEM) or len(tail) > len(out),
-             "junk hides a following valid frame")  # fmt: skip
+    tail = parse_states(data + _GOOD_UGV * (_MAX_FRAME // len(_GOOD_UGV) + 2), st)
+    _require(bool(tail) and tail[-1] == _GOOD_UGV_ITEM,
+             "junk hides the valid frames after it")  # fmt: skip
     head = parse_states(_GOOD_UGV + data, st)
     _require(bool(head) and head[0] == _GOOD_UGV_ITEM, "a leading valid frame is lost")
 
@@ -791,8 +792,7 @@ def _reason(msg: str, path: str) -> str:
 def _load(text: bytes, counts: Counter) -> None:
     path = _SCEN_DIR / "s.toml"
     path.write_bytes(text)
-    if _GUARD not in sys.meta_path:
-        sys.meta_path.insert(0, _GUARD)
+    sys.meta_path.insert(0, _GUARD)  # for this call only: other tests import controllers
     cwd = os.getcwd()
     os.chdir(_SCEN_DIR)  # relative controller files resolve in an empty folder
     try:
@@ -802,6 +802,7 @@ def _load(text: bytes, counts: Counter) -> None:
         return
     finally:
         os.chdir(cwd)
+        sys.meta_path.remove(_GUARD)
     counts["<loaded>"] += 1
     _require(sc.delay_steps >= 1 and sc.physics_rate_hz % sc.control_rate_hz == 0,
              "a loaded scenario breaks the run checks")  # fmt: skip
@@ -960,17 +961,20 @@ def target_logread(data: bytes) -> None:
     """`read_log` on a file holding `data` (mutated real MCAP logs): only AnalysisError
     (the CLI's exit 2) may come out; rows have their topic's column count; skipped
     chunks and malformed records are counted (RunLog.skipped_chunks, the warnings)."""
-    if _HANDLER not in logreader.log.handlers:
-        logreader.log.addHandler(_HANDLER)
-        logreader.log.propagate = False
     path = _LOG_DIR / "run.mcap"
     path.write_bytes(data)
+    log, propagate = logreader.log, logreader.log.propagate
+    log.addHandler(_HANDLER)  # counted here, not printed (for this call only)
+    log.propagate = False
     try:
         run = logreader.read_log(path)
     except AnalysisError as exc:
         text = str(exc).split(": ", 1)[-1]
         _LOG_OUTCOMES["AnalysisError: " + " ".join(text.split()[:3])] += 1
         return
+    finally:
+        log.removeHandler(_HANDLER)
+        log.propagate = propagate
     _LOG_OUTCOMES["read"] += 1
     _LOG_OUTCOMES["truncated"] += run.truncated
     _LOG_OUTCOMES["skipped_chunks"] += run.skipped_chunks
