@@ -343,9 +343,8 @@ def _gcs_seeds() -> list[bytes]:
     ]  # fmt: skip
     out = [msg.pack(mv) for msg in msgs]
     out.append(out[0] + out[1] + out[2])
-    mv1 = gcs.mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
-    mv1.WIRE_PROTOCOL_VERSION = "1.0"
-    return [*out, b"", b"\xfd", b"hello"]
+    heartbeat_v1 = b"\xfe\x09\x00\xff\xbe\x00" + bytes((0, 0, 0, 0, 6, 8, 0, 0, 3)) + b"\x00\x00"
+    return [*out, heartbeat_v1, b"", b"\xfd", b"hello"]
 
 
 def target_gcs_datagram(data: bytes) -> None:
