@@ -61,7 +61,7 @@ import numpy as np
 from tandem.analysis.error_observation import observe_error
 from tandem.analysis.logformat.schema import EVENT_TOUCHDOWN, TOPICS
 from tandem.analysis.prediction import Predicted, predict
-from tandem.analysis.trend import classify_tail, classify_trend
+from tandem.analysis.trend import classify_tail
 from tandem.sitl.scenario import Scenario, ScenarioError, with_overrides
 from tandem.sitl.sim.engine import run_inprocess
 
@@ -318,7 +318,6 @@ def tail_class(
     *,
     period_s: float,
     transient_s: float,
-    dt_s: float,
     diverged: bool = False,
     noisy: bool = False,
     predicted_stable: bool = False,
@@ -328,10 +327,8 @@ def tail_class(
     tail_class, noise_floor, tail_rate_per_s, tail_amplitude_m, tail_window_s,
     tail_start_s (the fitted windows' start) and rms_wander_m (the RMS of |e| over them).
 
-    t_s, exy_m: (n,) at the physics step dt_s. The times are handed to `classify_tail`
-    as whole step counts, so the fitted windows start exactly on a sample (with times in
-    seconds the last-k-windows cut falls a fraction of a step before the first sample
-    and the envelope then counts one window fewer than it should).
+    t_s, exy_m: (n,). The trend is `classify_tail`'s (windows of period_s from
+    transient_s), a noise floor aside.
     """
     out = {"tail_class": "undetermined", "noise_floor": False, "tail_rate_per_s": None,
            "tail_amplitude_m": None, "tail_window_s": period_s, "tail_start_s": None,
@@ -339,20 +336,18 @@ def tail_class(
     if diverged:
         out["tail_class"] = "diverged"
         return out
-    steps = np.round(np.asarray(t_s) / dt_s)
-    window = max(1.0, round(period_s / dt_s))
-    tail = classify_tail(steps, exy_m, window, t_start_s=round(transient_s / dt_s))
+    t = np.asarray(t_s, dtype=float)
+    e = np.asarray(exy_m, dtype=float)
+    tail = classify_tail(t, e, period_s, t_start_s=transient_s)
     if tail is None:
         return out
-    start_s = tail.t_start_s * dt_s
-    settled = np.asarray(exy_m)[steps >= tail.t_start_s]
+    settled = e[t >= tail.t_start_s]
     rms = float(np.sqrt(np.mean(settled**2)))
-    rate = tail.rate_per_s / dt_s  # per step → per second
     floor = (noisy and predicted_stable and predicted_wander_m is not None
              and rms <= NOISE_FLOOR_FACTOR * predicted_wander_m)  # fmt: skip
-    out.update(tail_class="converging" if floor else classify_trend(rate), noise_floor=floor,
-               tail_rate_per_s=rate, tail_amplitude_m=tail.amplitude_m,
-               tail_window_s=window * dt_s, tail_start_s=start_s, rms_wander_m=rms)  # fmt: skip
+    out.update(tail_class="converging" if floor else tail.trend, noise_floor=floor,
+               tail_rate_per_s=tail.rate_per_s, tail_amplitude_m=tail.amplitude_m,
+               tail_start_s=tail.t_start_s, rms_wander_m=rms)  # fmt: skip
     return out
 
 
@@ -406,7 +401,7 @@ def run_job(job: Job) -> dict:
     noisy = sc.noise_on or sc.wind_on
     obs = observe_error(rows, transient_s=job.transient_s, noisy=noisy, period_s=job.period_s)
     cls = tail_class(rel[:, 0], rel[:, 3], period_s=job.period_s, transient_s=job.transient_s,
-                     dt_s=sc.dt_s, diverged=rec.diverged, noisy=noisy,
+                     diverged=rec.diverged, noisy=noisy,
                      predicted_stable=job.predicted["predicted_stable"],
                      predicted_wander_m=job.predicted["predicted_wander_m"])  # fmt: skip
     del rows, rel
