@@ -447,16 +447,15 @@ def _winds(text: str | None) -> list[float | None]:
 
 
 def _designs(files: list[str]):
-    from tandem.analysis.errors import AnalysisError
-    from tandem.sitl.cli.analysis import _read_gains
+    from tandem.sitl.scenario import ScenarioError, read_gains
     from tandem.sitl.sim.sweep import Design
     from tandem.vehicles.design import DesignError
 
     out = [Design("scenario")]
     for f in files:
         try:
-            K = _read_gains(f).gain
-        except (AnalysisError, DesignError) as exc:
+            K = read_gains(f).gain
+        except (ScenarioError, DesignError) as exc:
             raise CliError(str(exc)) from None
         out.append(Design(Path(f).stem, tuple(tuple(float(v) for v in r) for r in K)))
     return out
