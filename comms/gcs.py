@@ -528,9 +528,9 @@ class GcsEndpoint:
                     continue  # counted by reason (rx_unsigned, ...) by the signing
                 self.counters["rx_bad"] += 1
                 logger.debug("sysid %d: bad data: %s", self.sysid, getattr(msg, "reason", ""))
-            elif name.startswith("UNKNOWN_"):
+            elif name.startswith("UNKNOWN_"):  # one key: ids are 24 bits (bounded memory)
                 self.counters["rx_ignored"] += 1
-                self.counters["rx." + name] += 1
+                self.counters["rx.UNKNOWN"] += 1
             else:
                 good.append(msg)
         return good

@@ -117,6 +117,7 @@ class ControllerSpec:
 
 # The longest run accepted (s): a day of sim time (86.4 M physics steps at 1 kHz).
 MAX_DURATION_S = 86_400.0
+MAX_RATE_HZ = 1_000_000  # the fastest physics rate accepted (a 1 µs step)
 
 
 @dataclass(frozen=True)
@@ -536,6 +537,10 @@ def validate(s: Scenario) -> None:
         raise ScenarioError(f"run.physics_rate_hz: must be positive, got {s.physics_rate_hz}")
     if s.control_rate_hz <= 0:
         raise ScenarioError(f"run.control_rate_hz: must be positive, got {s.control_rate_hz}")
+    if s.physics_rate_hz > MAX_RATE_HZ:
+        raise ScenarioError(
+            f"run.physics_rate_hz: at most {MAX_RATE_HZ:g} Hz, got {s.physics_rate_hz:g}"
+        )
     if s.physics_rate_hz % s.control_rate_hz:
         raise ScenarioError(
             f"run.control_rate_hz: {s.control_rate_hz} Hz does not divide "
@@ -552,6 +557,10 @@ def validate(s: Scenario) -> None:
         raise ScenarioError(f"run.duration_s: {s.duration_s} s is not a whole number of steps")
     if s.delay_s < 0.0:
         raise ScenarioError(f"run.delay_s: must be non-negative, got {s.delay_s}")
+    if s.delay_s > MAX_DURATION_S:
+        raise ScenarioError(
+            f"run.delay_s: {s.delay_s:g} s is longer than the longest run, {MAX_DURATION_S:g} s"
+        )
     steps = s.delay_s * s.control_rate_hz
     if abs(steps - round(steps)) > 1e-6:
         raise ScenarioError(

@@ -60,8 +60,11 @@ def _mutant(draw, name: str) -> bytes:
     """A seed of `name` with a few overwrites, inserts and cuts drawn by hypothesis."""
     t = targets.TARGETS[name]
     data = bytearray(draw(st.sampled_from(t.seeds())))
-    for op, pos, chunk in draw(st.lists(st.tuples(st.integers(0, 2), st.integers(0, 4096),
-                                                  st.binary(max_size=9)), max_size=4)):
+    for op, pos, chunk in draw(
+        st.lists(
+            st.tuples(st.integers(0, 2), st.integers(0, 4096), st.binary(max_size=9)), max_size=4
+        )
+    ):
         i = pos % (len(data) + 1)
         if op == 0:
             data[i : i + len(chunk)] = chunk
@@ -87,6 +90,7 @@ def test_hypothesis_structured_scenario(data):
 
 
 # --- regressions: inputs the fuzzers found -----------------------------------------------
+
 
 def test_framer_resynchronizes_after_a_stray_start_marker():
     """Found by the mutation loop (input fd): a 0xFD whose length byte ran past the end of
@@ -157,8 +161,11 @@ def _log_with(payloads: list[bytes], metadata_json: str | None = None) -> bytes:
         w = Writer(out, compression=CompressionType.NONE)
         w.start()
         for m in make_reader(f).iter_metadata():
-            meta = m.metadata if metadata_json is None or m.name != "engine" else {
-                "json": metadata_json}
+            meta = (
+                m.metadata
+                if metadata_json is None or m.name != "engine"
+                else {"json": metadata_json}
+            )
             w.add_metadata(m.name, meta)
         cid = w.register_channel("/quad/state", "json", 0)
         for i, p in enumerate(payloads):
@@ -187,21 +194,21 @@ def test_logread_deep_metadata_is_the_documented_error():
         reader.read_log(path)
 
 
-# --- found in files others are editing: strict xfail until fixed there -------------------
+# --- found in sitl/scenario.py and comms/gcs.py -------------------------------------------
 
-@pytest.mark.xfail(strict=True, raises=OverflowError, reason=(
-    "sitl/scenario.py validate(): delay_s * control_rate_hz overflows to inf for "
-    "delay_s = 1e306 and round(inf) raises OverflowError instead of ScenarioError"))
+
 def test_scenario_huge_delay_is_a_scenario_error():
+    """validate(): delay_s * control_rate_hz overflowed to inf for delay_s = 1e306 and
+    round(inf) raised OverflowError; now delay_s is at most a day (ScenarioError)."""
     targets.target_scenario_toml(b"[run]\ndelay_s = 1e306\n")
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError, reason=(
-    "the same overflow, as atheris found it (scenario_struct): [failsafe], [ugv] x0_m = "
-    "4.6e-214, [run] delay_s = 1.7e308"))
 def test_scenario_structured_input_found_by_atheris():
-    targets.target_scenario_struct(bytes.fromhex(
-        "8087ff6d9c8e95ffffffffffffffa3132e1a21322f353d444b52c7cec2c9d5d0"))
+    """The same overflow, as atheris found it (scenario_struct): [failsafe], [ugv] x0_m =
+    4.6e-214, [run] delay_s = 1.7e308."""
+    targets.target_scenario_struct(
+        bytes.fromhex("8087ff6d9c8e95ffffffffffffffa3132e1a21322f353d444b52c7cec2c9d5d0")
+    )
 
 
 def test_scenario_target_leaves_imports_and_logging_alone():
@@ -213,11 +220,10 @@ def test_scenario_target_leaves_imports_and_logging_alone():
     assert reader.log.propagate and targets._HANDLER not in reader.log.handlers
 
 
-@pytest.mark.xfail(strict=True, raises=targets.Finding, reason=(
-    "comms/gcs.py _parse_datagram: counters['rx.' + name] for UNKNOWN_<msgid> adds one "
-    "Counter key per distinct unknown message id (2^24 possible): a stranger grows the "
-    "endpoint's memory with one 12-byte datagram per key"))
 def test_gcs_counters_stay_bounded_under_unknown_ids():
+    """_parse_datagram counted counters['rx.' + name] for UNKNOWN_<msgid>: one Counter key
+    per distinct unknown message id (2^24 possible), a stranger grew the endpoint's memory
+    with one 12-byte datagram per key; now one rx.UNKNOWN key."""
     for msgid in range(100_000, 100_000 + targets._GCS_KEYS_MAX + 1):
         head = bytes((1, 0, 0, 0, 255, 190, msgid & 0xFF, (msgid >> 8) & 0xFF, msgid >> 16))
         targets.target_gcs_datagram(b"\xfd" + head + b"\x00\x00\x00")
