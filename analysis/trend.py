@@ -104,7 +104,9 @@ def classify_tail(
     if n < MIN_TAIL_WINDOWS:
         return None
     k = min(n, max(FIT_WINDOWS, n // 2))
-    fit_start = t[-1] - k * window_s  # the last k whole windows, ending at the last sample
+    # the last k whole windows, ending at the last sample; one sample period earlier, so
+    # that the first sample kept is not after the cut (else one window too few)
+    fit_start = t[-1] - k * window_s - float(np.median(np.diff(t[-16:])))
     fit = envelope_rate(t, e, window_s, t_start_s=fit_start)
     if fit is None:
         return None
