@@ -23,25 +23,10 @@ from tandem.analysis.roots import rightmost_roots
 from tandem.vehicles.design import lqr_design
 from tandem.vehicles.joint import rfde_matrices
 
-# `tandem` with the design command registered even before sitl/cli/main.py lists it
-_RUNNER = """
-import sys
-from tandem.sitl.cli import design, main
-build = main.build_parser
-def build_parser():
-    parser = build()
-    sub = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
-    if "design" not in sub.choices:
-        design.register(sub)
-    return parser
-main.build_parser = build_parser
-sys.exit(main.main(sys.argv[1:]))
-"""
-
 
 def tandem(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-c", _RUNNER, *args],
+        [sys.executable, "-m", "tandem.sitl.cli", *args],
         capture_output=True,
         text=True,
         timeout=timeout,

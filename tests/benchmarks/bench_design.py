@@ -16,21 +16,6 @@ import subprocess
 import sys
 import time
 
-# `tandem` with the design command registered even before sitl/cli/main.py lists it
-_RUNNER = """
-import sys
-from tandem.sitl.cli import design, main
-build = main.build_parser
-def build_parser():
-    parser = build()
-    sub = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
-    if "design" not in sub.choices:
-        design.register(sub)
-    return parser
-main.build_parser = build_parser
-sys.exit(main.main(sys.argv[1:]))
-"""
-
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -41,7 +26,7 @@ def main() -> None:
         for _ in range(args.runs):
             t0 = time.perf_counter()
             proc = subprocess.run(
-                [sys.executable, "-c", _RUNNER, "design", "--delay", delay, "--json"],
+                [sys.executable, "-m", "tandem.sitl.cli", "design", "--delay", delay, "--json"],
                 capture_output=True, text=True, check=True,
             )  # fmt: skip
             walls.append(time.perf_counter() - t0)
