@@ -169,6 +169,7 @@ def mutation_run(name: str, inputs: int, seed: int = 0, limit_s: float = LIMIT_S
 
 # ---------------------------------------------------------------------- atheris child
 
+
 def _child(name: str, inputs: int, seconds: float | None, work: Path, limit_s: float) -> None:
     """One target under atheris; writes work/stats.json as it goes (libFuzzer exits)."""
     resource.setrlimit(resource.RLIMIT_AS, (AS_LIMIT_BYTES, AS_LIMIT_BYTES))
@@ -182,10 +183,15 @@ def _child(name: str, inputs: int, seconds: float | None, work: Path, limit_s: f
     state = {"n": 0, "t0": time.perf_counter()}
 
     def dump() -> None:
-        stats = {"target": name, "engine": "atheris", "inputs": state["n"],
-                 "wall_s": time.perf_counter() - state["t0"], "rejections": t.counters(),
-                 "findings": findings.kinds,
-                 "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+        stats = {
+            "target": name,
+            "engine": "atheris",
+            "inputs": state["n"],
+            "wall_s": time.perf_counter() - state["t0"],
+            "rejections": t.counters(),
+            "findings": findings.kinds,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        }
         tmp = work / "stats.json.tmp"
         tmp.write_text(json.dumps(stats, default=str))
         tmp.replace(work / "stats.json")
@@ -238,12 +244,14 @@ def atheris_run(name: str, inputs: int, seconds: float | None, out: Path,
     if m:
         stats["peak_rss_mb"] = max(stats.get("peak_rss_mb", 0), int(m.group(1)))
     if proc.returncode not in (0,) and not stats.get("findings"):
-        stats["findings"] = {f"child exited {proc.returncode}": {"count": 1,
-                                                                 "message": text[-2000:]}}
+        stats["findings"] = {
+            f"child exited {proc.returncode}": {"count": 1, "message": text[-2000:]}
+        }
     return stats
 
 
 # ---------------------------------------------------------------------- coverage replay
+
 
 def coverage_replay(name: str, inputs: list[bytes], limit_s: float = LIMIT_S) -> dict:
     """Line and branch coverage of the target's files over `inputs`, and the largest
@@ -284,6 +292,7 @@ def coverage_replay(name: str, inputs: list[bytes], limit_s: float = LIMIT_S) ->
 
 
 # ---------------------------------------------------------------------- report
+
 
 def _print(stats: dict) -> None:
     print(f"== {stats['target']} ({stats.get('engine', '?')}): {stats['inputs']} inputs "
@@ -351,7 +360,8 @@ def main(argv: list[str] | None = None) -> int:
         if engine == "atheris":
             stats = atheris_run(name, a.inputs, a.seconds, out, a.limit_s)
             corpus = sorted((out / name / "corpus").iterdir()) + sorted(
-                (out / name / "seeds").iterdir())
+                (out / name / "seeds").iterdir()
+            )
             replay = [f.read_bytes() for f in corpus]
         else:
             stats = mutation_run(name, a.inputs, a.seed, a.limit_s, a.seconds,

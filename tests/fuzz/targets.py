@@ -286,6 +286,7 @@ def target_mavframe_pack(data: bytes) -> None:
 
 # -------------------------------------------------------------------------- GCS
 
+
 @dataclass
 class _Gcs:
     ep: gcs.GcsEndpoint
@@ -367,8 +368,10 @@ def target_gcs_datagram(data: bytes) -> None:
         _GCS_TOTALS["counter_keys_exceeded"] += 1
         _GCS_TOTALS.update({k: v for k, v in c.items() if not k.startswith(("rx.", "tx."))})
         _close_gcs()
-        raise Finding(f"GCS counters grew past {_GCS_KEYS_MAX} keys (one per unknown "
-                      f"message id: 'rx.UNKNOWN_<id>')")
+        raise Finding(
+            f"GCS counters grew past {_GCS_KEYS_MAX} keys (one per unknown "
+            f"message id: 'rx.UNKNOWN_<id>')"
+        )
 
 
 def _gcs_counters() -> dict[str, int]:
@@ -385,6 +388,7 @@ def _gcs_counters() -> dict[str, int]:
 
 
 # ------------------------------------------------------------------------ sim link
+
 
 @dataclass
 class _SimSide:
@@ -686,6 +690,7 @@ def _rows_counters() -> dict[str, int]:
 
 # ------------------------------------------------------------------ peer link
 
+
 @dataclass
 class _Peer:
     link: peerlink.PeerLink
@@ -770,16 +775,30 @@ _GUARD = _NoImports()
 def _scenario_seeds() -> list[bytes]:
     out = [p.read_bytes() for p in scenario_mod.builtin_scenarios().values()]
     out.append((ROOT / "examples" / "predictive-delay-1s.toml").read_bytes())
-    out += [b"", b"[run]\ndelay_s = 2.0\n[radio]\nloss = 0.1\noutages = [[3.0, 1.0]]\n",
-            b'[design]\nmethod = "place"\npoles = [-1, -2, -3, -4]\n',
-            b'[design]\nmethod = "given"\nK = [[1, 2, 3, 4], [5, 6, 7, 8]]\n',
-            b'[controller]\nquad = "tandem.vehicles.controllers:QuadController"\n'
-            b"quad_params = {}\n"]
+    out += [
+        b"",
+        b"[run]\ndelay_s = 2.0\n[radio]\nloss = 0.1\noutages = [[3.0, 1.0]]\n",
+        b'[design]\nmethod = "place"\npoles = [-1, -2, -3, -4]\n',
+        b'[design]\nmethod = "given"\nK = [[1, 2, 3, 4], [5, 6, 7, 8]]\n',
+        b'[controller]\nquad = "tandem.vehicles.controllers:QuadController"\nquad_params = {}\n',
+    ]
     return out
 
 
-_REASONS = ("not valid TOML", "cannot read", "unknown key", "expected", "must", "whole number",
-            "does not", "failed", "no module", "no such file", "required", "longer than")
+_REASONS = (
+    "not valid TOML",
+    "cannot read",
+    "unknown key",
+    "expected",
+    "must",
+    "whole number",
+    "does not",
+    "failed",
+    "no module",
+    "no such file",
+    "required",
+    "longer than",
+)
 
 
 def _reason(msg: str, path: str) -> str:
@@ -816,6 +835,7 @@ def target_scenario_toml(data: bytes) -> None:
 
 # structured: tables and values built from the bytes (a tiny FuzzedDataProvider)
 
+
 class _Draw:
     def __init__(self, data: bytes) -> None:
         self.data, self.i = data, 0
@@ -835,12 +855,45 @@ class _Draw:
         return out.ljust(n, b"\0")
 
 
-_FLOATS = (0.0, -0.0, 1.0, -1.0, 0.5, 1e-320, 5e-324, 1e-9, 1e9, 1e300, 1e306, 1.7e308,
-           -1e308, math.inf, -math.inf, math.nan, 0.001, 1000.0, 6.2, 86_400.0, 86_400.001)
+_FLOATS = (
+    0.0,
+    -0.0,
+    1.0,
+    -1.0,
+    0.5,
+    1e-320,
+    5e-324,
+    1e-9,
+    1e9,
+    1e300,
+    1e306,
+    1.7e308,
+    -1e308,
+    math.inf,
+    -math.inf,
+    math.nan,
+    0.001,
+    1000.0,
+    6.2,
+    86_400.0,
+    86_400.001,
+)
 _INTS = (0, 1, -1, 2, 3, 7, 100, 1000, 999, 1001, 2**31, 2**53 + 1, 2**63 - 1, -(2**63))
-_STRINGS = ("", "lqr", "place", "given", "x", "tandem.vehicles.controllers:QuadController",
-            "tandem.vehicles.controllers:UgvController",
-            "predictive_quad.py:PredictiveQuadController", "a:b", ":", "é\u2028", "\x00", "1e3")
+_STRINGS = (
+    "",
+    "lqr",
+    "place",
+    "given",
+    "x",
+    "tandem.vehicles.controllers:QuadController",
+    "tandem.vehicles.controllers:UgvController",
+    "predictive_quad.py:PredictiveQuadController",
+    "a:b",
+    ":",
+    "é\u2028",
+    "\x00",
+    "1e3",
+)
 
 
 def _known_keys() -> dict[str, list[str]]:
