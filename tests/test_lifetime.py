@@ -122,12 +122,18 @@ def _assert_next_run_starts(run: _Run) -> None:
     """A run on the same ports (TCP of the Zenoh endpoint, UDP of the links) starts at
     once and completes."""
     t0 = time.monotonic()
-    proc, out = run.start("next", "--duration", "2")
-    try:
-        code = proc.wait(timeout=60)
-    except subprocess.TimeoutExpired:
-        pytest.fail("the next run on the same ports did not end within 60 s")
-    assert code == 0, run.stderr("next")
+    for attempt in ("next", "next-again"):
+        proc, out = run.start(attempt, "--duration", "2")
+        try:
+            code = proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            pytest.fail("the next run on the same ports did not end within 60 s")
+        # A port this run released is free for anyone: under pytest -n 2 the other
+        # worker's free-port probes (bind to port 0, read, close) can hold it for a
+        # moment. Our processes are gone (asserted before): try once more.
+        if code == 0 or "Address already in use" not in run.stderr(attempt):
+            break
+    assert code == 0, run.stderr(attempt)
     assert (out / "summary.json").exists()
     assert time.monotonic() - t0 < 30
 

@@ -12,7 +12,7 @@ import pytest
 from tandem.analysis.logformat.schema import TOPICS
 from tandem.sitl.cli.log import parse_delays
 from tandem.sitl.cli.main import main
-from tandem.sitl.sim.sweep import empirical_limit
+from tandem.sitl.sim.sweep import JOB_FIELDS, empirical_limit
 from tests.test_logread import forged_log, ideal_log, truncated_log
 
 
@@ -140,25 +140,26 @@ def test_sweep_writes_csv_and_png(capsys, tmp_path):
         "--delays",
         "1:1.5:0.5",
         "--duration",
-        "40",
+        "120",
         "--out",
         str(tmp_path),
         "--json",
+        "--serial",
     )
     assert code == 0, err
     d = json.loads(out)
     assert d["delays_s"] == [1.0, 1.5]
     with open(tmp_path / "sweep.csv") as f:
-        rows = list(csv.DictReader(f))
-    assert [float(r["delay_s"]) for r in rows] == [1.0, 1.5]
+        rows = list(csv.DictReader(f))  # in the order the jobs finished
+    assert sorted(float(r["delay_s"]) for r in rows) == [1.0, 1.5]
     for r in rows:
-        assert r["predicted_stable"] == "True" and r["observed_stable"] == "True"
-        assert r["landed"] == "False"  # landing disabled for sweeps
+        assert r["predicted_stable"] == "True" and r["tail_class"] == "converging"
         obs, pred = float(r["observed_decay_rate_per_s"]), float(r["predicted_real_part_per_s"])
         assert abs(obs - pred) <= 0.1 * abs(pred)
     assert (tmp_path / "sweep.png").stat().st_size > 0
-    assert d["empirical_limit_s"] == 1.5
-    assert "sweep 2/2" in err  # progress on stderr
+    assert (tmp_path / "sweep_summary.png").stat().st_size > 0
+    assert d["limits"][0]["converging_s"] == 1.5
+    assert "2/2" in err  # progress on stderr
 
 
 @pytest.mark.parametrize("bad", ["1:2", "a:2:1", "2:1:0.5", "1:2:0", "1:2:-1", "0.0005:1:1"])
@@ -171,14 +172,16 @@ def test_sweep_bad_delays_exit_2(capsys, tmp_path, bad):
 def test_parse_delays_and_empirical_limit():
     assert parse_delays("5:6:0.25") == [5.0, 5.25, 5.5, 5.75, 6.0]
     assert parse_delays("1:1:1") == [1.0]
-    rows = [
-        {"delay_s": 1.0, "observed_stable": True},
-        {"delay_s": 2.0, "observed_stable": True},
-        {"delay_s": 2.0, "observed_stable": True},
-        {"delay_s": 3.0, "observed_stable": False},
-        {"delay_s": 3.0, "observed_stable": True},
-        {"delay_s": 4.0, "observed_stable": True},
-    ]
+
+    def row(delay_s: float, tail_class: str) -> dict:
+        r = dict.fromkeys(JOB_FIELDS)
+        r.update(scenario="s", design="scenario", design_id="k", wind_w20_mps=0.0,
+                 duration_s=10.0, delay_s=delay_s, seed=1, tail_class=tail_class,
+                 landed=False, landing_success=False, predicted_margin_s=5.0)  # fmt: skip
+        return r
+
+    rows = [row(1.0, "converging"), row(2.0, "converging"), row(2.0, "converging"),
+            row(3.0, "bounded"), row(3.0, "converging"), row(4.0, "converging")]  # fmt: skip
     assert empirical_limit(rows) == (2.0, 3.0)
     assert empirical_limit(rows[:3]) == (2.0, None)
     assert empirical_limit(rows[3:4]) == (None, 3.0)
