@@ -39,6 +39,7 @@ __all__ = [
     "RowSubscriber",
     "decode_rows",
     "open_session",
+    "read_auth_file",
 ]
 
 log = logging.getLogger(__name__)
@@ -73,6 +74,9 @@ class BusConfig:
     endpoint: str = DEFAULT_ENDPOINT  # the router's endpoint
     router: bool = False  # True: this process hosts the endpoint (listens)
     connect_timeout_s: float = field(default_factory=_default_connect_timeout)
+    # Zenoh user/password authentication (`read_auth_file`): the router admits only the
+    # users of this file; a client logs in with its first entry. None: no authentication
+    auth_file: str | None = None
 
     def zenoh_config(self, attempt_s: float = CONNECT_ATTEMPT_S) -> zenoh.Config:
         """The session's configuration; a client's connection attempt lasts attempt_s."""
@@ -91,7 +95,40 @@ class BusConfig:
             # its first retry, and every process of a run starts at once with the router)
             conf.insert_json5("connect/retry", '{"period_init_ms": 20, "period_max_ms": 500, '
                                                '"period_increase_factor": 1.5}')  # fmt: skip
+        if self.auth_file is not None:
+            user, password = read_auth_file(self.auth_file)
+            auth = "transport/auth/usrpwd"
+            if self.router:
+                conf.insert_json5(f"{auth}/dictionary_file", json.dumps(self.auth_file))
+            conf.insert_json5(f"{auth}/user", json.dumps(user))
+            conf.insert_json5(f"{auth}/password", json.dumps(password))
         return conf
+
+
+def read_auth_file(path: str) -> tuple[str, str]:
+    """(user, password) of a Zenoh dictionary file's first `user:password` line.
+
+    The file must be readable by its owner only (mode 0600 or stricter): it holds the
+    run's secret. CommsError (one line) if it is unreadable, readable by others, or holds
+    no such line.
+    """
+    import stat
+    from pathlib import Path
+
+    try:
+        mode = Path(path).stat().st_mode
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise CommsError(f"Zenoh auth file {path}: cannot read it: {reason}") from None
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise CommsError(f"Zenoh auth file {path}: readable by others (mode "
+                         f"{stat.S_IMODE(mode):o}); chmod 600 it")  # fmt: skip
+    for line in text.splitlines():
+        user, sep, password = line.strip().partition(":")
+        if sep and user and password:
+            return user, password
+    raise CommsError(f"Zenoh auth file {path}: no 'user:password' line")
 
 
 def open_session(cfg: BusConfig) -> zenoh.Session:

@@ -18,7 +18,12 @@ from tandem.analysis.textfmt import fmt_value
 from tandem.comms.signing import SIGNING_KEY_ENV, read_key_file
 from tandem.sitl.cli.main import CliError, writable_folder
 from tandem.sitl.cli.radio_args import add_radio_arguments, radio_override
-from tandem.sitl.procs.options import add_gains_argument, add_signing_argument
+from tandem.sitl.procs.options import (
+    add_gains_argument,
+    add_signing_argument,
+    add_zenoh_auth_argument,
+    zenoh_auth_file,
+)
 from tandem.sitl.scenario import (
     ScenarioError,
     builtin_scenarios,
@@ -79,6 +84,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_signing_argument(p)
     add_gains_argument(p)
+    add_zenoh_auth_argument(p)
     p.set_defaults(func=run_main)
 
     s = sub.add_parser("scenarios", help="list the built-in scenarios")
@@ -353,6 +359,9 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
         extra["signing_key"] = str(Path(key_file).resolve())
     if args.gains:
         extra["gains"] = str(Path(args.gains).resolve())  # every process reads the same K
+    auth = zenoh_auth_file(args.zenoh_auth)  # checked before anything runs
+    if auth is not None:
+        extra["zenoh_auth"] = auth
     if args.zenoh:
         _check_endpoint(args.zenoh)
         extra["endpoint"] = args.zenoh

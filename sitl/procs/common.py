@@ -32,6 +32,7 @@ __all__ = [
     "ask_yes",
     "bind_to_launcher",
     "say_ready",
+    "set_bus_auth",
     "wait_for",
     "wait_recorder",
     "watch_launcher_word",
@@ -264,9 +265,19 @@ def publish_done(
     return True
 
 
+_AUTH: dict[str, str | None] = {"file": None}
+
+
+def set_bus_auth(path: str | None) -> None:
+    """The Zenoh auth file every `open_bus` of this process uses (`--zenoh-auth`); set
+    once at the process's start (`options_from_args`), like the run id."""
+    _AUTH["file"] = path
+
+
 def open_bus(endpoint: str, router: bool = False) -> zenoh.Session:
-    """The process's Zenoh session (`say_ready` declares the liveliness token on it)."""
-    session = open_session(BusConfig(endpoint=endpoint, router=router))
+    """The process's Zenoh session (`say_ready` declares the liveliness token on it), with
+    the process's auth file (`set_bus_auth`) if any."""
+    session = open_session(BusConfig(endpoint=endpoint, router=router, auth_file=_AUTH["file"]))
     _bus["session"] = session
     return session
 

@@ -40,6 +40,7 @@ __all__ = [
 QUAD_SYSID, UGV_SYSID = 1, 2
 QUAD_SIM_PORT, UGV_SIM_PORT = 14580, 14581  # onboard-controller links (UDP)
 GCS_PORT = 14550  # where QGroundControl / MAVProxy listen (PX4 SITL sends there)
+ZENOH_AUTH_ENV = "TANDEM_ZENOH_AUTH_FILE"
 
 # internal streams (not log topics): name → columns
 RADIO_TX = {"quad": QuadSample._fields, "ugv": UgvSample._fields}  # float64 row columns
@@ -91,6 +92,9 @@ class SitlOptions:
     signing_key: str | None = None
     # a gains file ({"K": ...}, `tandem design --out`) replacing the scenario's design
     gains: str | None = None
+    # Zenoh user/password authentication: a `user:password` file, mode 0600
+    # (`tandem.comms.bus.read_auth_file`; else $TANDEM_ZENOH_AUTH_FILE; neither: none)
+    zenoh_auth: str | None = None
 
     def resolve(self) -> Scenario:
         """The scenario with the overrides, validated (ScenarioError if bad)."""
@@ -150,6 +154,8 @@ class SitlOptions:
             out += ["--signing-key", self.signing_key]
         if self.gains is not None:
             out += ["--gains", self.gains]
+        if self.zenoh_auth is not None:
+            out += ["--zenoh-auth", self.zenoh_auth]
         if self.realtime:
             out.append("--realtime")
         return out
@@ -207,6 +213,31 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
     add_radio_arguments(p)  # every process: they all resolve the same [radio]
     add_signing_argument(p)
     add_gains_argument(p)
+    add_zenoh_auth_argument(p)
+
+
+def add_zenoh_auth_argument(p: argparse.ArgumentParser) -> None:
+    """--zenoh-auth FILE (`tandem run` and the process subcommands)."""
+    p.add_argument("--zenoh-auth", default=None, metavar="FILE",
+                   help="Zenoh user/password authentication: FILE holds user:password lines "
+                   "(mode 0600); the router admits only them, a client logs in with the "
+                   "first (default: $TANDEM_ZENOH_AUTH_FILE; neither: none)")  # fmt: skip
+
+
+def zenoh_auth_file(given: str | None) -> str | None:
+    """--zenoh-auth, else $TANDEM_ZENOH_AUTH_FILE, as an absolute path, checked (CommsError,
+    one line, if it cannot be used); None: no authentication."""
+    import os
+    from pathlib import Path
+
+    from tandem.comms.bus import read_auth_file
+
+    path = given or os.environ.get(ZENOH_AUTH_ENV) or None
+    if path is None:
+        return None
+    path = str(Path(path).resolve())
+    read_auth_file(path)
+    return path
 
 
 def add_gains_argument(p: argparse.ArgumentParser) -> None:
@@ -286,7 +317,11 @@ def options_from_args(a: argparse.Namespace) -> SitlOptions:
         outages=tuple(a.outage) if a.outage else None,
         signing_key=a.signing_key,
         gains=a.gains,
+        zenoh_auth=zenoh_auth_file(a.zenoh_auth),
     )
+    from tandem.sitl.procs.common import set_bus_auth
+
+    set_bus_auth(opts.zenoh_auth)
     check_peer_link(opts)
     _check_gcs(opts.gcs, resolve=getattr(a, "process", None) in ("quad-sim", "ugv-sim"))
     try:  # once, at the process's start, before any key is spelled
