@@ -31,7 +31,7 @@ from tandem.comms.mavframe import (
     Framer,
 )
 from tandem.comms.simlink import ControllerLink, SimLink, StateMsg
-from tests.conftest import free_tcp_port, free_udp_ports
+from tests.conftest import free_tcp_port, free_udp_ports, run_processes, udp_ports
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -342,39 +342,8 @@ ROLES = ("quad-sim", "ugv-sim", "quad-ctrl", "ugv-ctrl")
 
 def _run_ports(root: int) -> set[int]:
     """Every UDP port bound by a vehicle process descending from pid root (the launcher)."""
-    parent, cmdline = {}, {}
-    for pid in filter(str.isdigit, os.listdir("/proc")):
-        try:
-            stat = Path(f"/proc/{pid}/stat").read_text()
-            parent[int(pid)] = int(stat.rsplit(")", 1)[1].split()[1])
-            cmdline[int(pid)] = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-        except (OSError, ValueError, IndexError):
-            continue
-
-    def descends(pid: int) -> bool:
-        for _ in range(10):
-            pid = parent.get(pid, 0)
-            if pid == root:
-                return True
-        return False
-
-    inodes = set()
-    for pid, cmd in cmdline.items():
-        if not (descends(pid) and any(r.encode() in cmd for r in ROLES)):
-            continue
-        try:
-            for fd in os.listdir(f"/proc/{pid}/fd"):
-                link = os.readlink(f"/proc/{pid}/fd/{fd}")
-                if link.startswith("socket:["):
-                    inodes.add(int(link[8:-1]))
-        except OSError:
-            continue
-    ports = set()
-    for line in Path("/proc/net/udp").read_text().splitlines()[1:]:
-        f = line.split()
-        if int(f[9]) in inodes:
-            ports.add(int(f[1].split(":")[1], 16))
-    return ports
+    pids = [pid for pid, (_, cmd) in run_processes(root).items() if any(r in cmd for r in ROLES)]
+    return set(udp_ports(pids))
 
 
 def _junk(rng: random.Random) -> list[bytes]:
