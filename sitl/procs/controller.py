@@ -264,8 +264,8 @@ class RadioIn:
                 continue
             rows[seq] = row
 
-    def _pop(self, seq: int):
-        """Deliver the sample of `seq`: remembered (for _DELIVERED_WINDOW steps) as done."""
+    def _done(self, seq: int) -> None:
+        """Remember `seq` as delivered (for _DELIVERED_WINDOW steps: bounded memory)."""
         delivered = self._delivered
         delivered.add(seq)
         if seq > self._newest:
@@ -273,6 +273,10 @@ class RadioIn:
             if len(delivered) > 2 * _DELIVERED_WINDOW:
                 floor = seq - _DELIVERED_WINDOW
                 self._delivered = {s for s in delivered if s >= floor}
+
+    def _pop(self, seq: int):
+        """Deliver the sample of `seq`, remembered as done."""
+        self._done(seq)
         return self.decode(self.rows.pop(seq))
 
     def exact(self, j: int, n: int) -> tuple:
@@ -292,13 +296,11 @@ class RadioIn:
             self._take(item[1])
         if j in slots:
             out = []
-            delivered = self._delivered
             for sample in slots.pop(j):
-                s = sample[0]
-                if s in delivered:
+                if sample[0] in self._delivered:
                     self.duplicates += 1
                     continue
-                delivered.add(s)
+                self._done(sample[0])
                 out.append(sample)
             return tuple(out)
         rows = self.rows
