@@ -9,7 +9,7 @@ import dataclasses
 from tandem.comms.radio import Impairments
 from tandem.sitl.scenario import ScenarioError
 
-__all__ = ["add_radio_arguments", "radio_override"]
+__all__ = ["add_radio_arguments", "radio_override", "radio_with"]
 
 
 def _outage(text: str) -> tuple[float, float]:
@@ -37,13 +37,23 @@ def radio_override(args: argparse.Namespace, base: Impairments) -> Impairments |
 
     Raises ScenarioError naming the bad value (exit 2, one line).
     """
-    changes = {}
-    if getattr(args, "loss", None) is not None:
-        changes["loss"] = args.loss
-    if getattr(args, "jitter", None) is not None:
-        changes["jitter_s"] = args.jitter
-    if getattr(args, "outage", None):
-        changes["outages"] = tuple(args.outage)
+    outages = getattr(args, "outage", None)
+    return radio_with(base, getattr(args, "loss", None), getattr(args, "jitter", None),
+                      tuple(outages) if outages else None)  # fmt: skip
+
+
+def radio_with(
+    base: Impairments,
+    loss: float | None,
+    jitter_s: float | None,
+    outages: tuple[tuple[float, float], ...] | None,
+) -> Impairments | None:
+    """`base` with the values given (None: kept); None when none is given.
+
+    Raises ScenarioError naming the bad value (exit 2, one line).
+    """
+    changes = {k: v for k, v in (("loss", loss), ("jitter_s", jitter_s), ("outages", outages))
+               if v is not None}  # fmt: skip
     if not changes:
         return None
     try:

@@ -7,11 +7,10 @@ on τ, the rates and the seed without talking. Addresses default to loopback.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from dataclasses import dataclass
 
 from tandem.comms.bus import DEFAULT_ENDPOINT
-from tandem.sitl.cli.radio_args import add_radio_arguments
+from tandem.sitl.cli.radio_args import add_radio_arguments, radio_with
 from tandem.sitl.scenario import (
     Scenario,
     ScenarioError,
@@ -99,14 +98,7 @@ class SitlOptions:
     def resolve(self) -> Scenario:
         """The scenario with the overrides, validated (ScenarioError if bad)."""
         base = load_scenario(self.scenario)
-        changes = {k: v for k, v in (("loss", self.loss), ("jitter_s", self.jitter_s),
-                                     ("outages", self.outages)) if v is not None}  # fmt: skip
-        radio = None
-        if changes:
-            try:
-                radio = dataclasses.replace(base.radio, **changes)
-            except ValueError as exc:
-                raise ScenarioError(f"--loss/--jitter/--outage: {exc}") from None
+        radio = radio_with(base.radio, self.loss, self.jitter_s, self.outages)
         gains = read_gains(self.gains) if self.gains is not None else None
         sc = with_overrides(base, self.delay_s, self.duration_s, self.seed, self.quad_controller,
                             self.ugv_controller, radio=radio, gains=gains)  # fmt: skip
