@@ -16,6 +16,7 @@ whole wire protocol is docs/wire-protocol.md.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import logging
@@ -78,6 +79,11 @@ class BusConfig:
     # users of this file; a client logs in with its first entry. None: no authentication
     auth_file: str | None = None
 
+    @functools.cached_property
+    def _credentials(self) -> tuple[str, str]:
+        """The auth file's (user, password), read once (not at every connection attempt)."""
+        return read_auth_file(self.auth_file)
+
     def zenoh_config(self, attempt_s: float = CONNECT_ATTEMPT_S) -> zenoh.Config:
         """The session's configuration; a client's connection attempt lasts attempt_s."""
         conf = zenoh.Config()
@@ -96,7 +102,7 @@ class BusConfig:
             conf.insert_json5("connect/retry", '{"period_init_ms": 20, "period_max_ms": 500, '
                                                '"period_increase_factor": 1.5}')  # fmt: skip
         if self.auth_file is not None:
-            user, password = read_auth_file(self.auth_file)
+            user, password = self._credentials
             auth = "transport/auth/usrpwd"
             if self.router:
                 conf.insert_json5(f"{auth}/dictionary_file", json.dumps(self.auth_file))
