@@ -252,16 +252,23 @@ def _wait_exit(group: list[_Child], signals: _Signals, timeout_s: float) -> None
         time.sleep(0.02)
 
 
-def launch(opts: SitlOptions, out_dir: Path, force: bool = False, progress=None) -> float:
+def launch(
+    opts: SitlOptions,
+    out_dir: Path,
+    force: bool = False,
+    progress=None,
+    foxglove: str | None = None,
+) -> float:
     """Run the SITL; return the wall time (s). Raises LaunchError if a process fails,
     LaunchStopped on SIGINT, SIGTERM or SIGHUP (after stopping every process).
 
     progress: called as progress(sim_time_s) while the run goes (e.g. a status line).
+    foxglove: HOST:PORT where the recorder serves the live view (`tandem run --foxglove`).
     """
     out_dir = Path(out_dir)
     log_dir = out_dir / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
-    table = process_table(opts, out_dir, embedded_router=True, force=force)
+    table = process_table(opts, out_dir, embedded_router=True, force=force, foxglove=foxglove)
     children: dict[str, _Child] = {}
     t0 = time.perf_counter()
     # The lifeline: each process holds the read end, only we hold the write end (os.pipe

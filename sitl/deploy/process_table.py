@@ -32,16 +32,24 @@ class ProcessSpec:
 
 
 def process_table(
-    opts: SitlOptions, out_dir: Path, embedded_router: bool = True, force: bool = False
+    opts: SitlOptions,
+    out_dir: Path,
+    embedded_router: bool = True,
+    force: bool = False,
+    foxglove: str | None = None,
 ) -> list[ProcessSpec]:
     """The processes of a run, in start order.
 
     embedded_router: the radio hosts the Zenoh endpoint (the default of `tandem run`);
     False when a separate Zenoh router runs (docker compose).
+    foxglove: HOST:PORT of the recorder's live view (`tandem recorder --foxglove`), if any.
     """
     common = tuple(opts.as_args())
     radio_args = common + (("--listen", opts.endpoint) if embedded_router else ())
-    rec_args = (*common, "--out", str(out_dir), *(("--force",) if force else ()))
+    rec_args = (
+        *common, "--out", str(out_dir), *(("--force",) if force else ()),
+        *(("--foxglove", foxglove) if foxglove else ()),
+    )  # fmt: skip
     return [
         ProcessSpec("radio", radio_args, (), "Zenoh radio: constant delay τ each way"),
         ProcessSpec("recorder", rec_args, ("radio",), "writes run.mcap and summary.json"),
