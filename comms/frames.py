@@ -40,6 +40,7 @@ from __future__ import annotations
 import math
 
 __all__ = [
+    "DEFAULT_HOME",
     "EARTH_RADIUS_M",
     "global_to_ned",
     "ned_to_global",
@@ -57,6 +58,9 @@ __all__ = [
 ]
 
 EARTH_RADIUS_M = 6378137.0  # m, WGS-84 equatorial radius (semi-major axis a)
+# the NED origin's (lat_deg, lon_deg, alt_m AMSL): what ground stations (HOME_POSITION,
+# GLOBAL_POSITION_INT) and Foxglove's map (LocationFix) are given
+DEFAULT_HOME: tuple[float, float, float] = (43.4723, -80.5449, 330.0)  # Waterloo
 
 
 def wrap_pi(angle_rad: float) -> float:

@@ -52,7 +52,7 @@ from typing import Literal, NamedTuple
 from pymavlink.dialects.v20 import common as mavlink2
 
 from tandem.comms.errors import CommsError
-from tandem.comms.frames import ned_to_global
+from tandem.comms.frames import DEFAULT_HOME, ned_to_global
 from tandem.comms.signing import SignedLink, Signing
 
 __all__ = [
@@ -70,7 +70,6 @@ logger = logging.getLogger(__name__)
 VehicleKind = Literal["quadrotor", "rover"]
 
 DEFAULT_REMOTE: tuple[str, int] = ("127.0.0.1", 14550)  # QGroundControl's UDP listen port
-DEFAULT_HOME: tuple[float, float, float] = (43.4723, -80.5449, 330.0)  # deg, deg, m AMSL (Waterloo)
 
 COMPONENT_ID = mavlink2.MAV_COMP_ID_AUTOPILOT1
 PARAM_ID_MAX_CHARS = 16  # PARAM_VALUE.param_id is char[16]
