@@ -22,7 +22,7 @@ from tandem.sitl.procs.options import (
     add_gains_argument,
     add_signing_argument,
     add_zenoh_auth_argument,
-    zenoh_auth_file,
+    zenoh_security_extra,
 )
 from tandem.sitl.scenario import (
     ScenarioError,
@@ -359,9 +359,7 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
         extra["signing_key"] = str(Path(key_file).resolve())
     if args.gains:
         extra["gains"] = str(Path(args.gains).resolve())  # every process reads the same K
-    auth = zenoh_auth_file(args.zenoh_auth)  # checked before anything runs
-    if auth is not None:
-        extra["zenoh_auth"] = auth
+    extra.update(zenoh_security_extra(args))  # checked before anything runs
     if args.zenoh:
         _check_endpoint(args.zenoh)
         extra["endpoint"] = args.zenoh

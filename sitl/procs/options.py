@@ -232,6 +232,13 @@ def zenoh_auth_file(given: str | None) -> str | None:
     return path
 
 
+def zenoh_security_extra(args: argparse.Namespace) -> dict:
+    """The SitlOptions fields of `tandem run`'s Zenoh security options (--zenoh-auth),
+    checked before anything runs (CommsError, one line)."""
+    auth = zenoh_auth_file(args.zenoh_auth)
+    return {} if auth is None else {"zenoh_auth": auth}
+
+
 def add_gains_argument(p: argparse.ArgumentParser) -> None:
     """--gains FILE (`tandem run` and the process subcommands)."""
     p.add_argument("--gains", default=None, metavar="FILE",
