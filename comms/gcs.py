@@ -10,9 +10,31 @@ Euler angles and body rates. Convert from the paper's frame with
 `tandem.comms.frames` before building a `Telemetry`.
 
 Time: the sim calls `update(t_s, tel)` at every physics step with the sim
-time; messages are due in **sim time** (HEARTBEAT every `heartbeat_period_s`,
-the telemetry burst every `telemetry_period_s`), so a faster-than-real-time
-sim sends faster in wall time, and a paused lockstep sim sends nothing.
+time; the telemetry burst is due in **sim time** (every `telemetry_period_s`), so a
+faster-than-real-time sim sends it faster in wall time, and a paused lockstep sim sends
+none. HEARTBEAT: in sim time too (every `heartbeat_period_s`) unless `start_wall_clock()`
+was called: then a thread of the endpoint sends it every `heartbeat_period_s` of **wall
+time** whatever the sim does (a lockstep sim blocked on a slow controller still has a
+live link), answers requests (it polls the socket; the sim no longer calls `poll`), and
+sends HOME_POSITION and GPS_GLOBAL_ORIGIN when a new ground station appears and every
+`HOME_PERIOD_S` of wall time (ArduPilot streams them at a low rate too). The thread
+touches only the socket and the parameter table, never the simulation: lockstep results
+do not depend on it.
+
+Parameters (`GcsParam`): sent as MAV_PARAM_TYPE_REAL32 (integers as exact floats: with
+MAV_AUTOPILOT_GENERIC there is no agreed integer encoding, MAVSDK reads int32 bytewise
+and MAVProxy casts). PARAM_SET of a writable parameter in range is applied to the table,
+answered with PARAM_VALUE of the new value (to every ground station) and queued for the
+sim (`take_param_changes`); a refused one (read-only, out of range, not an integer, or
+every set while `refuse_param_set` holds a reason, e.g. lockstep) is answered with
+PARAM_VALUE of the unchanged value and a STATUSTEXT (severity WARNING) giving the reason.
+
+Home: HOME_POSITION and GPS_GLOBAL_ORIGIN carry `home` (the NED origin); they are sent
+on request too (MAV_CMD_REQUEST_MESSAGE with param1 = the message id, or
+MAV_CMD_GET_HOME_POSITION, as COMMAND_LONG or COMMAND_INT), after a COMMAND_ACK ACCEPTED.
+GPS_RAW_INT (3D fix) is part of the telemetry burst, and SYS_STATUS reports the GPS
+present, enabled and healthy: what MAVSDK's `telemetry.health()` reads for
+is_global_position_ok / is_local_position_ok; HOME_POSITION sets is_home_position_ok.
 
 Signing (optional, `signing=`; `tandem.comms.signing`): with a key every frame sent is
 signed (wall-clock timestamps, a link id of its own) and only frames signed with the same
@@ -43,8 +65,10 @@ import logging
 import math
 import re
 import socket
-from collections import Counter
-from collections.abc import Mapping
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Literal, NamedTuple
@@ -61,6 +85,8 @@ __all__ = [
     "CommsError",
     "GcsEndpoint",
     "GcsLinkCounters",
+    "GcsParam",
+    "ParamChange",
     "Telemetry",
     "VehicleKind",
 ]
@@ -73,6 +99,10 @@ DEFAULT_REMOTE: tuple[str, int] = ("127.0.0.1", 14550)  # QGroundControl's UDP l
 
 COMPONENT_ID = mavlink2.MAV_COMP_ID_AUTOPILOT1
 PARAM_ID_MAX_CHARS = 16  # PARAM_VALUE.param_id is char[16]
+STATUSTEXT_CHUNK_CHARS = 50  # STATUSTEXT.text is char[50]; longer texts go in chunks
+HOME_PERIOD_S = 5.0  # s of wall time between HOME_POSITION/GPS_GLOBAL_ORIGIN (wall clock)
+WALL_POLL_S = 0.02  # s: the wall-clock thread polls the socket this often
+FLOAT32_EXACT_INT = 2**24  # integers up to this are exact in a REAL32 parameter
 # A flood cannot starve the sim loop: bounded work per poll (~0.5 ms at worst), the rest
 # waits for the next poll. pymavlink's parser costs ~0.1 µs a byte of junk, ~10 µs a frame.
 MAX_DATAGRAMS_PER_POLL = 32
@@ -111,6 +141,38 @@ _CAPABILITIES = (
     | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
     | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
 )
+_GPS_SATELLITES = 12  # a simulated GPS with a good fix (MAVSDK wants >= 8 without SYS_STATUS)
+_ID_HOME = mavlink2.MAVLINK_MSG_ID_HOME_POSITION
+_ID_ORIGIN = mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
+_ID_VERSION = mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+
+
+@dataclass(frozen=True, slots=True)
+class GcsParam:
+    """One parameter offered over the parameter protocol (sent as REAL32).
+
+    name: 1..16 ASCII characters; value: its value (finite); writable: whether PARAM_SET
+    may change it; lo_value, hi_value: the accepted range (inclusive); integer: the
+    value must be a whole number (|v| < 2**24, exact in a REAL32); why_read_only: the
+    reason a PARAM_SET is refused (a STATUSTEXT), when not writable.
+    """
+
+    name: str
+    value: float
+    writable: bool = False
+    lo_value: float = -math.inf
+    hi_value: float = math.inf
+    integer: bool = False
+    why_read_only: str = "read-only"
+
+
+class ParamChange(NamedTuple):
+    """An accepted PARAM_SET: parameter name, its index, old and new value."""
+
+    name: str
+    index: int
+    old: float
+    new: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -207,9 +269,12 @@ class GcsEndpoint:
         remote: where telemetry goes (QGroundControl listens on UDP 14550).
         bind: local address of our socket; port 0 picks a free port.
         home: (lat_deg, lon_deg, alt_m AMSL) of the NED origin.
-        params: parameters offered over the parameter protocol (REAL32),
-            in this order; names of at most 16 ASCII characters.
-        heartbeat_period_s, telemetry_period_s: sim-time periods (s, > 0).
+        params: parameters offered over the parameter protocol (REAL32), in this
+            order: `GcsParam`s, or a mapping name → value (all writable, any value).
+        heartbeat_period_s, telemetry_period_s: periods (s, > 0): sim time, and wall
+            time for the heartbeat once `start_wall_clock()` was called.
+        refuse_param_set: when a reason is given, every PARAM_SET is refused with it
+            (a lockstep sim: a set would make the run depend on wall-clock arrival).
 
     Raises:
         CommsError: the bind address is in use or cannot be bound.
@@ -223,10 +288,11 @@ class GcsEndpoint:
         remote: tuple[str, int] = DEFAULT_REMOTE,
         bind: tuple[str, int] = ("127.0.0.1", 0),
         home: tuple[float, float, float] = DEFAULT_HOME,
-        params: Mapping[str, float] = MappingProxyType({}),
+        params: Mapping[str, float] | Sequence[GcsParam] = MappingProxyType({}),
         heartbeat_period_s: float = 1.0,
         telemetry_period_s: float = 0.1,
         signing: Signing | None = None,
+        refuse_param_set: str | None = None,
     ) -> None:
         if not isinstance(sysid, int) or not 1 <= sysid <= 255:
             raise ValueError(f"sysid must be an int in 1..255, got {sysid!r}")
@@ -243,15 +309,28 @@ class GcsEndpoint:
             raise ValueError(
                 f"home must be (lat in (-90, 90), lon in [-180, 180], finite alt), got {home}"
             )
+        specs = (
+            [GcsParam(k, v, writable=True) for k, v in params.items()]
+            if isinstance(params, Mapping)
+            else list(params)
+        )
         self._params: dict[str, float] = {}
-        for pid, value in params.items():
+        self._specs: dict[str, GcsParam] = {}
+        for spec in specs:
+            pid, value = spec.name, spec.value
             if not (isinstance(pid, str) and pid.isascii() and 0 < len(pid) <= PARAM_ID_MAX_CHARS):
                 raise ValueError(f"param id must be 1..16 ASCII characters, got {pid!r}")
+            if pid in self._specs:
+                raise ValueError(f"param {pid} is given twice")
             if not math.isfinite(float(value)):
                 raise ValueError(f"param {pid} must be finite, got {value!r}")
             self._params[pid] = float(value)
+            self._specs[pid] = spec
         self._param_index = {pid: i for i, pid in enumerate(self._params)}
         self._param_names = list(self._params)
+        self.refuse_param_set = refuse_param_set
+        self._changes: deque[ParamChange] = deque()  # accepted sets, for the sim
+        self._statustext_id = 0
 
         self.sysid = sysid
         self.kind: VehicleKind = kind
@@ -289,6 +368,11 @@ class GcsEndpoint:
         self._mav_type = _MAV_TYPE[kind]
         self._sensors = _SENSORS[kind]
         self._flight_sw_version = _flight_sw_version()
+        self._send_lock = threading.Lock()  # the wall-clock thread sends too
+        self._wall: threading.Thread | None = None
+        self._wall_stop = threading.Event()
+        self._last_tel: Telemetry | None = None  # for the wall-clock heartbeat
+        self._home_due = False  # a new ground station: send the home at the next service
         # Sim-time schedule: thresholds already include the epsilon.
         self._next_hb_s = -math.inf
         self._next_tel_s = -math.inf
@@ -325,6 +409,50 @@ class GcsEndpoint:
                                c["rx_bad"] + c["rx_unsigned"] + c["rx_bad_signature"],
                                c["rx_replayed"], c["rx_ignored"])  # fmt: skip
 
+    def take_param_changes(self) -> list[ParamChange]:
+        """The PARAM_SETs accepted since the last call, oldest first (thread-safe)."""
+        out = []
+        changes = self._changes
+        while changes:
+            out.append(changes.popleft())
+        return out
+
+    def start_wall_clock(self) -> None:
+        """Heartbeats every `heartbeat_period_s` of wall time, requests answered and the
+        home sent, from a thread of this endpoint (see the module docstring); `update`
+        then sends no heartbeat, and nobody else may call `poll`. Stopped by `close`."""
+        if self._closed:
+            raise CommsError(f"GCS endpoint sysid {self.sysid} is closed")
+        if self._wall is not None:
+            return
+        self._next_hb_s = math.inf  # update() no longer sends heartbeats
+        self._next_due_s = self._next_tel_s
+        self._home_due = True
+        self._wall = threading.Thread(
+            target=self._wall_loop, name=f"gcs-{self.sysid}-wall", daemon=True
+        )
+        self._wall.start()
+
+    def _wall_loop(self) -> None:
+        next_hb = next_home = time.monotonic()
+        stop = self._wall_stop
+        while not stop.is_set():
+            now = time.monotonic()
+            try:
+                if now >= next_hb:
+                    self._send_heartbeat(self._last_tel)
+                    next_hb = max(next_hb + self.heartbeat_period_s, now)
+                if self._home_due or now >= next_home:
+                    self._home_due = False
+                    self._send_home(self._destinations)
+                    next_home = now + HOME_PERIOD_S
+                self.poll()
+            except CommsError:
+                return  # closed under us
+            except Exception:  # the thread must never die silently and leave a dead link
+                logger.exception("sysid %d: wall-clock GCS service", self.sysid)
+            stop.wait(WALL_POLL_S)
+
     def update(self, t_s: float, tel: Telemetry) -> None:
         """Send whatever is due at sim time `t_s` (s, non-decreasing).
 
@@ -334,6 +462,7 @@ class GcsEndpoint:
         """
         if t_s < self._next_due_s:
             return
+        self._last_tel = tel
         self._send_due(t_s, tel)
 
     def poll(self) -> None:
@@ -367,8 +496,12 @@ class GcsEndpoint:
     def close(self) -> None:
         """Close the socket (idempotent)."""
         if not self._closed:
-            self._closed = True
-            self._sock.close()
+            if self._wall is not None:
+                self._wall_stop.set()
+                self._wall.join(timeout=2.0)
+            with self._send_lock:
+                self._closed = True
+                self._sock.close()
             logger.info("GCS endpoint sysid %d closed; %s", self.sysid, dict(self.counters))
 
     def __enter__(self) -> GcsEndpoint:
@@ -404,6 +537,12 @@ class GcsEndpoint:
         return k * period_s - _SCHEDULE_EPS_S
 
     def _send(self, msg: mavlink2.MAVLink_message, to: tuple[tuple[str, int], ...]) -> None:
+        with self._send_lock:  # sequence numbers, signing and counters: one sender at a time
+            if self._closed:
+                raise CommsError(f"GCS endpoint sysid {self.sysid} is closed")
+            self._send_locked(msg, to)
+
+    def _send_locked(self, msg: mavlink2.MAVLink_message, to: tuple[tuple[str, int], ...]) -> None:
         tx = self._tx
         if self._signed is not None:
             self._signed.before_send()
@@ -420,11 +559,12 @@ class GcsEndpoint:
                 self.counters["tx_messages"] += 1
                 self.counters["tx." + msg.msgname] += 1
 
-    def _send_heartbeat(self, tel: Telemetry) -> None:
+    def _send_heartbeat(self, tel: Telemetry | None) -> None:
+        armed = tel is not None and tel.armed
         base_mode = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if tel.armed:
+        if armed:
             base_mode |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
-        status = mavlink2.MAV_STATE_ACTIVE if tel.armed else mavlink2.MAV_STATE_STANDBY
+        status = mavlink2.MAV_STATE_ACTIVE if armed else mavlink2.MAV_STATE_STANDBY
         msg = self._tx.heartbeat_encode(
             self._mav_type, mavlink2.MAV_AUTOPILOT_GENERIC, base_mode, 0, status
         )
@@ -473,6 +613,27 @@ class GcsEndpoint:
                 _int_clamped(tel.ve_m_s * 100.0, -32767, 32767, 0),
                 _int_clamped(tel.vd_m_s * 100.0, -32767, 32767, 0),
                 hdg_cdeg,
+            ),
+            to,
+        )
+        ground_speed_cm_s = math.hypot(tel.vn_m_s, tel.ve_m_s) * 100.0
+        cog_cdeg = (
+            round(math.degrees(math.atan2(tel.ve_m_s, tel.vn_m_s)) % 360.0 * 100.0) % 36000
+            if ground_speed_cm_s >= 1.0
+            else 0xFFFF
+        )
+        self._send(
+            tx.gps_raw_int_encode(
+                boot_ms * 1000,
+                mavlink2.GPS_FIX_TYPE_3D_FIX,
+                _int_clamped(lat_deg * 1e7, -i32, i32, 0),
+                _int_clamped(lon_deg * 1e7, -i32, i32, 0),
+                _int_clamped(alt_m * 1000.0, -i32, i32, 0),
+                100,  # eph: HDOP 1.0 (simulated GPS)
+                100,  # epv: VDOP 1.0
+                _int_clamped(ground_speed_cm_s, 0, 0xFFFE, 0xFFFF),
+                cog_cdeg,
+                _GPS_SATELLITES,
             ),
             to,
         )
@@ -551,6 +712,7 @@ class GcsEndpoint:
         if addr not in (self.gcs_address, self.local_address):
             self.gcs_address = addr
             self._destinations = (self._remote,) if addr == self._remote else (self._remote, addr)
+            self._home_due = True  # a new ground station: send it the home (wall clock)
         handler = self._HANDLERS.get(name)
         if handler is not None:
             handler(self, msg, addr)
@@ -582,6 +744,22 @@ class GcsEndpoint:
             return
         self._send(self._param_value(pid), (addr,))
 
+    def _refusal(self, spec: GcsParam, value: float) -> str | None:
+        """Why a PARAM_SET of `value` is refused (None: accepted)."""
+        if not spec.writable:
+            return f"{spec.name} is read-only: {spec.why_read_only}"
+        if self.refuse_param_set is not None:
+            return f"{spec.name} not set: {self.refuse_param_set}"
+        if not math.isfinite(value):
+            return f"{spec.name} not set: {value!r} is not a finite number"
+        if not spec.lo_value <= value <= spec.hi_value:
+            return (
+                f"{spec.name} not set: {value:g} is outside [{spec.lo_value:g}, {spec.hi_value:g}]"
+            )
+        if spec.integer and (value != round(value) or abs(value) >= FLOAT32_EXACT_INT):
+            return f"{spec.name} not set: {value:g} is not an integer"
+        return None
+
     def _on_param_set(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
         pid = msg.param_id
         if pid not in self._params:
@@ -589,12 +767,39 @@ class GcsEndpoint:
             logger.debug("sysid %d: PARAM_SET of unknown %r ignored", self.sysid, pid)
             return
         value = float(msg.param_value)
-        if math.isfinite(value):
+        to = self._destinations if addr in self._destinations else (*self._destinations, addr)
+        reason = self._refusal(self._specs[pid], value)
+        if reason is None:
+            old = self._params[pid]
             self._params[pid] = value
+            self._changes.append(ParamChange(pid, self._param_index[pid], old, value))
+            self.counters["param_set_accepted"] += 1
+            logger.info("sysid %d: PARAM_SET %s %g -> %g", self.sysid, pid, old, value)
         else:
             self.counters["param_set_rejected"] += 1  # reply with the unchanged value
-        to = self._destinations if addr in self._destinations else (*self._destinations, addr)
+            logger.info("sysid %d: PARAM_SET refused: %s", self.sysid, reason)
         self._send(self._param_value(pid), to)
+        if reason is not None:
+            self._send_statustext(reason, mavlink2.MAV_SEVERITY_WARNING, to)
+
+    def _send_statustext(self, text: str, severity: int, to: tuple[tuple[str, int], ...]) -> None:
+        """STATUSTEXT, in 50-character chunks sharing one id when longer (MAVLink 2)."""
+        data = text.encode("ascii", "replace")
+        n = STATUSTEXT_CHUNK_CHARS
+        chunks = [data[i : i + n] for i in range(0, len(data), n)] or [b""]
+        if len(chunks) == 1:
+            self._send(self._tx.statustext_encode(severity, chunks[0], 0, 0), to)
+            return
+        if len(chunks[-1]) == n:
+            chunks.append(b"")  # a message ends with a chunk shorter than 50 characters
+        self._statustext_id = self._statustext_id % 0xFFFF + 1
+        for seq, chunk in enumerate(chunks):
+            self._send(self._tx.statustext_encode(severity, chunk, self._statustext_id, seq), to)
+
+    def _send_home(self, to: tuple[tuple[str, int], ...]) -> None:
+        """HOME_POSITION and GPS_GLOBAL_ORIGIN: the NED origin, `home`."""
+        self._send(self._home_position(), to)
+        self._send(self._gps_global_origin(), to)
 
     def _ack(self, msg: mavlink2.MAVLink_message, result: int, addr: tuple[str, int]) -> None:
         ack = self._tx.command_ack_encode(
@@ -602,17 +807,42 @@ class GcsEndpoint:
         )
         self._send(ack, (addr,))
 
-    def _on_command_long(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
+    def _on_command(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
+        """COMMAND_LONG or COMMAND_INT: the requests a ground station makes on connect."""
         cmd = msg.command
-        wants_version = (
-            cmd == mavlink2.MAV_CMD_REQUEST_MESSAGE
-            and msg.param1 == mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION
-        ) or cmd == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
-        if not wants_version:
+        wanted = None
+        if cmd == mavlink2.MAV_CMD_REQUEST_MESSAGE:
+            wanted = int(msg.param1) if math.isfinite(msg.param1) else None
+        elif cmd == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            wanted = _ID_VERSION
+        elif cmd == mavlink2.MAV_CMD_GET_HOME_POSITION:
+            wanted = _ID_HOME
+        if wanted not in (_ID_VERSION, _ID_HOME, _ID_ORIGIN):
             self._ack(msg, mavlink2.MAV_RESULT_UNSUPPORTED, addr)
             return
         self._ack(msg, mavlink2.MAV_RESULT_ACCEPTED, addr)
-        version = self._tx.autopilot_version_encode(
+        if wanted == _ID_HOME:
+            self._send(self._home_position(), (addr,))
+        elif wanted == _ID_ORIGIN:
+            self._send(self._gps_global_origin(), (addr,))
+        else:
+            self._send(self._autopilot_version(), (addr,))
+
+    def _home_position(self) -> mavlink2.MAVLink_message:
+        lat0, lon0, alt0 = self.home
+        return self._tx.home_position_encode(
+            round(lat0 * 1e7), round(lon0 * 1e7), round(alt0 * 1000.0),
+            0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+        )  # fmt: skip
+
+    def _gps_global_origin(self) -> mavlink2.MAVLink_message:
+        lat0, lon0, alt0 = self.home
+        return self._tx.gps_global_origin_encode(
+            round(lat0 * 1e7), round(lon0 * 1e7), round(alt0 * 1000.0)
+        )
+
+    def _autopilot_version(self) -> mavlink2.MAVLink_message:
+        return self._tx.autopilot_version_encode(
             _CAPABILITIES,
             self._flight_sw_version,
             0,  # middleware_sw_version
@@ -625,10 +855,6 @@ class GcsEndpoint:
             0,  # product_id
             self.sysid,  # uid
         )
-        self._send(version, (addr,))
-
-    def _on_command_int(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
-        self._ack(msg, mavlink2.MAV_RESULT_UNSUPPORTED, addr)
 
     def _on_mission_request_list(
         self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]
@@ -648,7 +874,7 @@ class GcsEndpoint:
             "PARAM_REQUEST_LIST": _on_param_request_list,
             "PARAM_REQUEST_READ": _on_param_request_read,
             "PARAM_SET": _on_param_set,
-            "COMMAND_LONG": _on_command_long,
-            "COMMAND_INT": _on_command_int,
+            "COMMAND_LONG": _on_command,
+            "COMMAND_INT": _on_command,
         }
     )
