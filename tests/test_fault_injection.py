@@ -31,6 +31,7 @@ Reproductions, and where else they are tested:
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import json
 import os
@@ -42,6 +43,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -83,20 +85,37 @@ GONE_WITHIN_S = 3.0  # no process of a run is left this long after its launcher'
 # --- helpers ---------------------------------------------------------------------------------
 
 
+_AUTH_DIR = tempfile.mkdtemp(prefix="tandem-fi-auth-")  # mode 0700; gone at exit
+atexit.register(shutil.rmtree, _AUTH_DIR, True)
+
+
+def _auth_file(run_id: str) -> str:
+    """A Zenoh auth file (mode 0600) for a run: its router admits only this user, and the
+    test's own client (`Watch`) logs in with it."""
+    path = os.path.join(_AUTH_DIR, run_id)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(f"{run_id}:{secrets.token_urlsafe(16)}\n")
+    return path
+
+
 @dataclass(frozen=True)
 class Net:
-    """Explicit endpoint, ports and run id of a run: a test can reach its Zenoh keys,
-    find its processes by their command line, and start the next run on the same ports."""
+    """Explicit endpoint, ports, run id and Zenoh auth file of a run: a test can reach its
+    Zenoh keys, find its processes by their command line, and start the next run on the
+    same ports."""
 
     zport: int
     quad: int
     ugv: int
     gcs: int
     run_id: str
+    auth: str  # --zenoh-auth FILE
 
     @classmethod
     def free(cls) -> Net:
-        return cls(free_tcp_port(), *free_udp_ports(3), f"fi{secrets.token_hex(4)}")
+        run_id = f"fi{secrets.token_hex(4)}"
+        return cls(free_tcp_port(), *free_udp_ports(3), run_id, _auth_file(run_id))
 
     @property
     def endpoint(self) -> str:
@@ -104,7 +123,8 @@ class Net:
 
     def args(self) -> list[str]:
         return ["--zenoh", self.endpoint, "--ports", f"{self.quad},{self.ugv}",
-                "--gcs", f"{LO}:{self.gcs}", "--run-id", self.run_id]  # fmt: skip
+                "--gcs", f"{LO}:{self.gcs}", "--run-id", self.run_id,
+                "--zenoh-auth", self.auth]  # fmt: skip
 
     def key(self, rest: str) -> str:
         return f"tandem/{self.run_id}/{rest}"  # comms/keys.py, docs/wire-protocol.md
@@ -187,7 +207,7 @@ class Watch:
         self.done: dict[str, dict] = {}
         self.tx: dict[str, bytes] = {}
         self.lock = threading.Lock()
-        self.session = open_session(BusConfig(endpoint=net.endpoint))
+        self.session = open_session(BusConfig(endpoint=net.endpoint, auth_file=net.auth))
         ncols = len(TOPICS["/quad/state"].columns)
         self.subs = [
             self.session.declare_subscriber(net.key("log/quad/state"),

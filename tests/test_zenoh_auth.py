@@ -1,19 +1,33 @@
-"""Zenoh user/password authentication (`--zenoh-auth FILE`): the run's router admits only
-the users of the file; a client without them, or with a wrong password, cannot join."""
+"""Zenoh user/password authentication: the run's router admits only the users of its auth
+file (`--zenoh-auth FILE`, or by default a per-run secret `tandem run` writes and removes);
+a client without them, or with a wrong password, cannot join, and an isolated session sees
+none of the run's keys and reaches no one with its puts."""
 
 from __future__ import annotations
 
 import json
+import os
+import signal
+import stat
 import subprocess
 import sys
+import threading
 import time
+from pathlib import Path
 
 import pytest
 import zenoh
 
-from tests.conftest import free_tcp_port
+from tandem.analysis.logformat.reader import read_log
+from tests.conftest import free_tcp_port, run_processes
+
+pytestmark = pytest.mark.timeout(240)
 
 TANDEM = [sys.executable, "-m", "tandem.sitl.cli"]
+SCENARIO = "seed-delay-1s"
+# what a run's result is (summary.json): the same with or without an intruder
+RESULT = ("completed", "ended_by", "end_time_s", "final_xy_error_m", "max_xy_error_m",
+          "rms_xy_error_m", "landed", "descents", "aborts")  # fmt: skip
 
 
 def _client(endpoint: str, user: str | None = None, password: str | None = None):
@@ -68,6 +82,7 @@ def test_only_a_client_with_the_secret_joins_the_run(tmp_path, auth_file):
     assert proc.returncode == 0, err[-2000:]
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["completed"] is True
+    assert auth_file.read_text() == "tandem:correct-horse-battery\n"  # the user's: kept
 
 
 @pytest.mark.parametrize(
@@ -89,3 +104,159 @@ def test_a_bad_auth_file_is_one_line_and_exit_2(tmp_path, content, mode, message
     assert proc.returncode == 2, proc.stderr
     assert message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "run").exists()  # refused before anything started
+
+
+# --- the default: a per-run secret ---------------------------------------------------------
+
+
+def _run_cmd(out: Path, duration_s: float, *extra: str) -> list[str]:
+    return [*TANDEM, "run", SCENARIO, "--duration", f"{duration_s:g}", "--out", str(out),
+            "--quiet", "--json", *extra]  # fmt: skip
+
+
+def _radio_command(proc: subprocess.Popen, timeout_s: float = 60.0) -> list[str]:
+    """The command line of the run's radio (a descendant of the launcher proc), once the
+    launcher has started it."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        for _, cmd in run_processes(proc.pid).values():
+            if "tandem.sitl.cli" in cmd and cmd[cmd.index("tandem.sitl.cli") + 1] == "radio":
+                return cmd
+        time.sleep(0.02)
+    pytest.fail(f"no radio process of the run within {timeout_s:g} s (exit {proc.poll()})")
+
+
+def _option(cmd: list[str], name: str) -> str:
+    return cmd[cmd.index(name) + 1]
+
+
+def _keys(run_id: str) -> list[str]:
+    """Every key of a run (comms/keys.py, docs/wire-protocol.md), spelled with its prefix."""
+    p = f"tandem/{run_id}"
+    out = [f"{p}/radio/{d}/{v}" for d in ("tx", "rx") for v in ("quad", "ugv")]
+    out += [f"{p}/log/quad/state", f"{p}/log/ugv/state", f"{p}/log/relative",
+            f"{p}/log_internal/radio_used/quad", f"{p}/ctl/done/radio",
+            f"{p}/ctl/done/quad-sim", f"{p}/ctl/epoch", f"{p}/ctl/recorder_ready"]  # fmt: skip
+    return out
+
+
+class _Intruder(threading.Thread):
+    """A local process's Zenoh sessions without the run's secret, for as long as `stop` is
+    unset: a client of the run's endpoint (refused, or `joined` counts it in) and a peer
+    connecting to it (opens, isolated) that subscribes to everything (from other sessions:
+    its own puts are delivered to it locally), queries the run's control keys and puts
+    junk on every key of the run."""
+
+    def __init__(self, endpoint: str, run_id: str) -> None:
+        super().__init__(daemon=True)
+        self.endpoint, self.run_id = endpoint, run_id
+        self.stop = threading.Event()
+        self.refused = self.joined = self.puts = self.replies = 0
+        self.seen: list[str] = []
+        self.error: BaseException | None = None
+
+    def _conf(self, mode: str) -> zenoh.Config:
+        conf = zenoh.Config()
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("mode", json.dumps(mode))
+        conf.insert_json5("connect/endpoints", json.dumps([self.endpoint]))
+        conf.insert_json5("connect/timeout_ms", "500")
+        return conf
+
+    def run(self) -> None:
+        try:
+            peer = zenoh.open(self._conf("peer"))
+            subs = [peer.declare_subscriber("**", lambda s: self.seen.append(str(s.key_expr)),
+                                            allowed_origin=zenoh.Locality.REMOTE),
+                    peer.liveliness().declare_subscriber(
+                        "**", lambda s: self.seen.append(f"alive {s.key_expr}"))]  # fmt: skip
+            keys = _keys(self.run_id)
+            while not self.stop.is_set():
+                try:
+                    zenoh.open(self._conf("client")).close()
+                    self.joined += 1
+                except zenoh.ZError:
+                    self.refused += 1
+                for key in keys:
+                    peer.put(key, b"\x00" * 64)
+                    self.puts += 1
+                for key in keys[-2:]:
+                    self.replies += sum(1 for _ in peer.get(key, timeout=0.2))
+            for sub in subs:
+                sub.undeclare()
+            peer.close()
+        except BaseException as exc:  # reported by the test
+            self.error = exc
+
+
+def _result(out: Path) -> dict:
+    summary = json.loads((out / "summary.json").read_text())
+    return {k: summary[k] for k in RESULT}
+
+
+def test_a_default_run_refuses_a_client_without_its_secret(tmp_path):
+    """During a default `tandem run` (no auth option), a local Zenoh client without the
+    run's secret is refused, a peer session connecting to the run's endpoint sees none of
+    its keys and its puts reach no one: the run's /quad/state and result equal those of
+    the same run without the intruder; the secret's file (0600, in a 0700 directory) is
+    gone once the run ended."""
+    duration_s = 20.0
+    quiet = subprocess.run(_run_cmd(tmp_path / "quiet", duration_s), capture_output=True,
+                           text=True, timeout=120, check=False)  # fmt: skip
+    assert quiet.returncode == 0, quiet.stderr[-2000:]
+    proc = subprocess.Popen(_run_cmd(tmp_path / "run", duration_s), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)  # fmt: skip
+    intruder = None
+    try:
+        radio = _radio_command(proc)
+        endpoint, run_id = _option(radio, "--listen"), _option(radio, "--run-id")
+        secret = Path(_option(radio, "--zenoh-auth"))
+        assert stat.S_IMODE(secret.parent.stat().st_mode) == 0o700
+        assert stat.S_IMODE(secret.stat().st_mode) == 0o600
+        intruder = _Intruder(endpoint, run_id)
+        intruder.start()
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if intruder is not None:
+            intruder.stop.set()
+            intruder.join(30)
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 0, err[-2000:]
+    assert intruder.error is None, repr(intruder.error)
+    assert intruder.refused >= 1 and intruder.joined == 0
+    assert intruder.puts >= len(_keys(run_id))
+    assert intruder.seen == [] and intruder.replies == 0
+    assert not secret.parent.exists()
+    assert _result(tmp_path / "run") == _result(tmp_path / "quiet")
+    a = read_log(tmp_path / "run" / "run.mcap", ["/quad/state"]).rows["/quad/state"]
+    b = read_log(tmp_path / "quiet" / "run.mcap", ["/quad/state"]).rows["/quad/state"]
+    assert a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+@pytest.mark.parametrize("how", ["SIGTERM", "SIGINT", "ugv-ctrl SIGKILL"])
+def test_the_run_secret_is_removed_however_the_run_ends(tmp_path, how):
+    proc = subprocess.Popen(_run_cmd(tmp_path / "run", 60.0), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)  # fmt: skip
+    try:
+        secret = Path(_option(_radio_command(proc), "--zenoh-auth"))
+        deadline = time.monotonic() + 60
+        while not (tmp_path / "run" / "logs" / "ugv-ctrl.log").exists():  # every one started
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.02)
+        assert secret.exists()
+        if how == "ugv-ctrl SIGKILL":
+            for pid, (_, cmd) in run_processes(proc.pid).items():
+                if "ugv-ctrl" in cmd:
+                    os.kill(pid, signal.SIGKILL)
+        else:
+            os.kill(proc.pid, getattr(signal, how))
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    expected = {"SIGTERM": 128 + signal.SIGTERM, "SIGINT": 128 + signal.SIGINT}.get(how, 1)
+    assert proc.returncode == expected, err[-2000:]
+    assert not secret.parent.exists()

@@ -32,16 +32,30 @@ the vehicle processes (SIGINT, GRACE_S, SIGKILL), then the recorder, which ends 
 once it has seen them go (it is given GRACE_S for that, then SIGINT, GRACE_S, SIGKILL),
 then the radio, which hosts the Zenoh endpoint everyone talks through (SIGINT, GRACE_S,
 SIGKILL). A second signal skips the waits.
+
+The Zenoh bus is authenticated by default: unless the options name an auth file
+(`--zenoh-auth`), `launch` writes a per-run secret (`RunSecret`: a random user and
+password, `secrets`) to a file of mode 0600 in a fresh directory of mode 0700 under
+$XDG_RUNTIME_DIR (else the temporary directory), hands it to every process
+(`SitlOptions.zenoh_auth`, i.e. `--zenoh-auth FILE`: the radio's router admits only that
+user, every other process logs in with it) and removes the directory when the run ends,
+however it ends (the same `finally` that stops the processes; only a SIGKILL of the
+launcher leaves it, readable by its user alone, for a run whose processes end by
+themselves).
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
+import secrets
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -56,7 +70,7 @@ from tandem.sitl.procs.common import (
 )
 from tandem.sitl.procs.options import SitlOptions
 
-__all__ = ["LaunchError", "LaunchStopped", "launch"]
+__all__ = ["LaunchError", "LaunchStopped", "RunSecret", "launch"]
 
 READY_TIMEOUT_S = 60.0
 GRACE_S = 5.0
@@ -217,6 +231,55 @@ class _Signals:
         raise LaunchStopped(signum)
 
 
+class RunSecret:
+    """A run's Zenoh user/password, in `DIR/zenoh-auth` (DIR of mode 0700, the file 0600).
+
+    `create()` writes it; `remove()` deletes DIR (idempotent, and safe to call when
+    `create` was cut short: DIR's name is chosen, and kept, before DIR exists).
+    """
+
+    FILE = "zenoh-auth"
+
+    def __init__(self) -> None:
+        self.dir: Path | None = None
+
+    @staticmethod
+    def base_dir() -> Path:
+        """$XDG_RUNTIME_DIR (a per-user tmpfs) if it is a directory, else the temp dir."""
+        runtime = os.environ.get("XDG_RUNTIME_DIR", "")
+        if runtime and Path(runtime).is_dir():
+            return Path(runtime)
+        return Path(tempfile.gettempdir())
+
+    def create(self) -> Path:
+        """Write a fresh secret (one `user:password` line); return the file's path.
+        OSError if the directory cannot be made."""
+        self.dir = self.base_dir() / f"tandem-zenoh-{secrets.token_hex(8)}"
+        os.mkdir(self.dir, 0o700)  # fails if it exists: never someone else's directory
+        path = self.dir / self.FILE
+        user, password = f"tandem-{secrets.token_hex(4)}", secrets.token_urlsafe(24)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(f"{user}:{password}\n")
+        return path
+
+    def remove(self) -> None:
+        if self.dir is not None:
+            shutil.rmtree(self.dir, ignore_errors=True)
+
+
+def _with_secret(opts: SitlOptions, secret: RunSecret) -> SitlOptions:
+    """opts with a per-run auth file, unless they name one (`--zenoh-auth`). LaunchError
+    if it cannot be written."""
+    if opts.zenoh_auth is not None:
+        return opts
+    try:
+        return dataclasses.replace(opts, zenoh_auth=str(secret.create()))
+    except OSError as exc:
+        raise LaunchError(f"cannot write the run's Zenoh secret under {secret.base_dir()}: "
+                          f"{exc.strerror or exc}") from None  # fmt: skip
+
+
 VEHICLES = ("quad-sim", "ugv-sim", "quad-ctrl", "ugv-ctrl")
 
 
@@ -268,8 +331,8 @@ def launch(
     out_dir = Path(out_dir)
     log_dir = out_dir / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
-    table = process_table(opts, out_dir, embedded_router=True, force=force, foxglove=foxglove)
     children: dict[str, _Child] = {}
+    secret = RunSecret()
     t0 = time.perf_counter()
     # The lifeline: each process holds the read end, only we hold the write end (os.pipe
     # gives non-inheritable descriptors; pass_fds hands over the read end alone).
@@ -277,6 +340,9 @@ def launch(
     outcome_r, outcome_w = os.pipe()  # how the run ended, to the recorder
     with _Signals() as signals:
         try:
+            opts = _with_secret(opts, secret)
+            table = process_table(opts, out_dir, embedded_router=True, force=force,
+                                  foxglove=foxglove)  # fmt: skip
             # All at once: each process waits for what it needs itself (the Zenoh client
             # retries until the router listens, the readiness queries, the controllers'
             # re-sent HEARTBEAT), so imports overlap and start-up takes one process's time.
@@ -314,6 +380,7 @@ def launch(
             raise
         finally:
             _stop_all(list(children.values()), signals)
+            secret.remove()
             for fd in (lifeline_r, lifeline_w, outcome_r, outcome_w):
                 if fd >= 0:
                     os.close(fd)
