@@ -65,6 +65,7 @@ import logging
 import math
 import re
 import socket
+import struct
 import threading
 import time
 from collections import Counter, deque
@@ -209,6 +210,19 @@ def _int_clamped(value: float, lo: int, hi: int, nan_value: int) -> int:
     if value <= lo:
         return lo
     return round(value)
+
+
+def _shortest_float32(value: float) -> float:
+    """The shortest decimal that a REAL32 `value` is the rounding of (0.2, not
+    0.20000000298...): what the ground station's user typed."""
+    if not math.isfinite(value):
+        return value
+    packed = struct.pack("<f", value)
+    for digits in range(1, 10):
+        candidate = float(f"{value:.{digits}g}")
+        if struct.pack("<f", candidate) == packed:
+            return candidate
+    return value
 
 
 def _flight_sw_version() -> int:
@@ -766,7 +780,7 @@ class GcsEndpoint:
             self.counters["param_set_unknown"] += 1
             logger.debug("sysid %d: PARAM_SET of unknown %r ignored", self.sysid, pid)
             return
-        value = float(msg.param_value)
+        value = _shortest_float32(float(msg.param_value))
         to = self._destinations if addr in self._destinations else (*self._destinations, addr)
         reason = self._refusal(self._specs[pid], value)
         if reason is None:

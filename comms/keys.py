@@ -11,6 +11,10 @@ version 1 carried raw float64 rows. Keys:
     tandem/log_internal/radio_used/{quad,ugv}  a controller's use of radio samples
     tandem/ctl/radio_ready/{quad,ugv}       query: "yes" once the radio heard both controllers
     tandem/ctl/epoch                        query: the run's wall-clock start (real time)
+    tandem/ctl/params/{quad,ugv}            a ground station's accepted PARAM_SET of a
+                                            controller-side parameter, forwarded by the sim
+                                            to that vehicle's controller (real time only):
+                                            JSON {"name", "index", "old", "new"}
     tandem/ctl/recorder_ready               query: "yes" once the recorder subscribed
     tandem/ctl/recorder_complete            query: "yes" once every announced row arrived
     tandem/ctl/done/<process>               a process's end, JSON with its row counts
@@ -44,6 +48,7 @@ __all__ = [
     "check_run_id",
     "done",
     "log",
+    "params",
     "radio_ready",
     "radio_rx",
     "radio_tx",
@@ -118,6 +123,12 @@ def radio_used(vehicle: str) -> str:
 def radio_ready(vehicle: str) -> str:
     """The radio's readiness query for `vehicle`'s controller ("*" for the queryable)."""
     return f"{_PREFIX}/ctl/radio_ready/{vehicle}"
+
+
+def params(vehicle: str) -> str:
+    """Where a sim forwards its ground station's parameter changes to `vehicle`'s
+    ("quad" or "ugv") controller."""
+    return f"{_PREFIX}/ctl/params/{vehicle}"
 
 
 def done(process: str) -> str:

@@ -27,6 +27,11 @@ jumps by more than the two laws' difference times Δt/blend_s (plus the laws' ow
 change) in a step. States are reported in `failsafe` (0 joint law, 1 hold, 2
 resuming) and logged on /failsafe when they change.
 
+Run-time changes (ours): `retune(section, field, value)` changes one scenario parameter
+(landing thresholds, the failsafe's times, the attitude filter's crossover) from the next
+step on; the real-time SITL calls it for a ground station's PARAM_SET
+(`tandem.sitl.procs.vehicle_params`). The engines never call it in lockstep or in process.
+
 Radio samples: `QuadSample` (t, x, ẋ, ẍ, x⁽³⁾, y, ẏ, ÿ, y⁽³⁾, z, landed) and
 `UgvSample` (t, X, Y, θ, v̄x, v̄y) of `tandem.vehicles.controller_api`.
 
@@ -46,7 +51,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from tandem.vehicles.controller_api import (
@@ -156,11 +161,17 @@ class _Failsafe:
     """The hold's state machine and blend factor α (1: the joint law alone)."""
 
     def __init__(self, scenario: Any) -> None:
-        fs = getattr(scenario, "failsafe", FailsafeParams())
-        self.after_s = scenario.delay_steps * scenario.control_dt_s + fs.grace_s
-        self.rate = scenario.control_dt_s / fs.blend_s
+        self.tau_s = scenario.delay_steps * scenario.control_dt_s
+        self.dt_s = scenario.control_dt_s
+        self.set_params(getattr(scenario, "failsafe", FailsafeParams()))
         self.state = FAILSAFE_JOINT
         self.alpha = 1.0
+
+    def set_params(self, fs: FailsafeParams) -> None:
+        """Use `fs` from the next `update` on (its state and α are kept)."""
+        self.params = fs
+        self.after_s = self.tau_s + fs.grace_s
+        self.rate = self.dt_s / fs.blend_s
 
     def update(self, t_s: float, peer) -> int:
         """Advance one step; returns the transition (FAILSAFE_HOLD on entry, else 0)."""
@@ -177,6 +188,23 @@ class _Failsafe:
             if self.alpha >= 1.0:
                 self.state = FAILSAFE_JOINT
         return entered
+
+
+# What `retune` may change, per controller: scenario section → its fields.
+_QUAD_RETUNABLE = {
+    "landing": ("approach_altitude_m", "descent_time_s", "descend_error_m",
+                "descend_speed_mps", "settle_s", "abort_margin_m", "filter_s", "press_m"),
+    "failsafe": ("grace_s", "blend_s", "hold_pole_radps"),
+    "estimator": ("attitude_crossover_radps",),
+}  # fmt: skip
+_UGV_RETUNABLE = {"failsafe": ("grace_s", "blend_s")}
+
+
+def _retuned(obj: Any, section: str, name: str, value: float, allowed: dict) -> Any:
+    """`obj` (a frozen parameter dataclass) with `name` = value, checked by the class."""
+    if name not in allowed.get(section, ()):
+        raise ValueError(f"{section}.{name} cannot be changed at run time")
+    return replace(obj, **{name: float(value)})
 
 
 def _no_params(name: str, params: dict[str, Any] | None) -> None:
@@ -211,6 +239,7 @@ class QuadController:
         K = validate_gain(sc.design.gain)
         dt_s = sc.control_dt_s
         s0 = sc.quad_initial_state()
+        self.estimator = sc.estimator
         self.att_gain = sc.estimator.attitude_crossover_radps * dt_s
         self.att = None  # (φ̂, θ̂, ψ̂) rad, set from the first measurement
         self.k21 = float(K[1, 0])
@@ -315,6 +344,25 @@ class QuadController:
         ))  # fmt: skip
         return _new(QuadOutput, (command, sample, report))
 
+    def retune(self, section: str, name: str, value: float) -> None:
+        """Change one scenario parameter from the next step on (a ground station's
+        PARAM_SET in real time): section "landing" (any LandingParams field but trigger),
+        "failsafe" (grace_s, blend_s, hold_pole_radps) or "estimator"
+        (attitude_crossover_radps). ValueError for anything else, or a value the
+        parameter class refuses; nothing changes then."""
+        if section == "landing":
+            sup = self.supervisor
+            sup.params = _retuned(sup.params, section, name, value, _QUAD_RETUNABLE)
+        elif section == "failsafe":
+            fs = _retuned(self.failsafe.params, section, name, value, _QUAD_RETUNABLE)
+            self.failsafe.set_params(fs)
+            self.hold_gains = fs.hold_gains
+        elif section == "estimator":
+            self.estimator = _retuned(self.estimator, section, name, value, _QUAD_RETUNABLE)
+            self.att_gain = self.estimator.attitude_crossover_radps * self.dt_s
+        else:
+            raise ValueError(f"{section}.{name} cannot be changed at run time")
+
     def joint_error(self, ugv: UgvSample, step: int, x_m: float, y_m: float) -> tuple[float, float]:
         """e1 of (13) per axis: own position at the sample's stamp minus the UGV's (m).
 
@@ -352,6 +400,13 @@ class UgvController:
         self._own: deque = deque(maxlen=2 * self.delay_steps + 1)  # own (x, y), oldest first
         self.stopped = False
         self.failsafe = _Failsafe(scenario)
+
+    def retune(self, section: str, name: str, value: float) -> None:
+        """Change one scenario parameter from the next step on (a ground station's
+        PARAM_SET in real time): section "failsafe" (grace_s, blend_s). ValueError for
+        anything else, or a value the parameter class refuses; nothing changes then."""
+        fs = _retuned(self.failsafe.params, section, name, value, _UGV_RETUNABLE)
+        self.failsafe.set_params(fs)
 
     def step(self, inp: UgvInput) -> UgvOutput:
         """One control step (see `tandem.vehicles.controller_api`)."""

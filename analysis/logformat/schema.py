@@ -181,6 +181,14 @@ TOPICS: dict[str, Topic] = {
             "horizontal error (NaN if it has none), aborts = its abort count",
         ),
         Topic(
+            "/params",
+            ("step", "vehicle", "param_index", "old_value", "new_value"),
+            "A ground station's parameter change (PARAM_SET, real time only), at the control "
+            "step it was applied: vehicle 1 quadrotor, 2 UGV; param_index = the parameter's "
+            "index in that vehicle's table (its PARAM_VALUE param_index, "
+            "tandem.sitl.procs.vehicle_params); old and new value in the parameter's unit",
+        ),
+        Topic(
             "/contact",
             ("event", "dx_m", "dy_m", "offset_m"),
             "The plant's contact events, at the physics step they happen: 3 touchdown on the "

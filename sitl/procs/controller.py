@@ -16,6 +16,11 @@ flushed at least every N/4 rows, so the two vehicle loops run in parallel with
 lookahead τ. Real time: it delivers every sample the radio has passed on whose stamp
 is ≤ t − τ (the radio holds each for τ of wall time, releasing it slightly early).
 
+Ground-station parameters (real time only): the sim forwards an accepted PARAM_SET of a
+controller-side parameter (`tandem.sitl.procs.vehicle_params`) on
+`tandem.comms.keys.params`; it is applied through the controller's `retune` at the next
+control step and logged on /params at that step.
+
 Peer link (`--peer-link`, real time only; `tandem.comms.peerlink`): the same MAVLink
 frames go straight to the other controller over UDP (a few per datagram) instead of
 through the Zenoh radio, and this process enforces the delay itself: the peer's sample
@@ -29,6 +34,7 @@ import json
 import logging
 import math
 import sys
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -66,6 +72,7 @@ from tandem.sitl.procs.options import (
     counters_row,
     sim_address,
 )
+from tandem.sitl.procs.vehicle_params import VEHICLE_CODE, param_by_name
 from tandem.sitl.sim.control_step import QuadStep, UgvStep, build_controllers
 from tandem.vehicles.controller_api import (
     QuadMeasurement,
@@ -358,6 +365,38 @@ def _delivered(sample):
     return sample
 
 
+class ParamsIn:
+    """The ground station's parameter changes the sim forwarded (real time): queued by a
+    short Zenoh callback, applied with the controller's `retune` at a control step."""
+
+    def __init__(self, session, me: str, controller, logs: LogStreams) -> None:
+        self.me, self.controller, self.logs = me, controller, logs
+        self.code = VEHICLE_CODE[me]
+        self.pending: deque[bytes] = deque()
+        self.sub = session.declare_subscriber(
+            keys.params(me), lambda sample: self.pending.append(sample.payload.to_bytes())
+        )
+
+    def apply(self, t_s: float, step: int) -> None:
+        """Apply what arrived (call only when `pending` is not empty)."""
+        while self.pending:
+            raw = self.pending.popleft()
+            try:
+                ch = json.loads(raw)
+                index, p = param_by_name(self.me, ch["name"])
+                self.controller.retune(p.section, p.field, float(ch["new"]))
+            except (ValueError, KeyError, TypeError, AttributeError) as exc:
+                log.warning("%s: parameter change %r not applied: %s", self.me, raw[:200], exc)
+                continue
+            self.logs.add("/params", (t_s, step, self.code, index, float(ch["old"]),
+                                      float(ch["new"])))  # fmt: skip
+            log.info("%s: %s %s -> %s at step %d", self.me, ch["name"], ch["old"], ch["new"],
+                     step)  # fmt: skip
+
+    def close(self) -> None:
+        self.sub.undeclare()
+
+
 def _wait_radio_ready(session, me: str, timeout_s: float) -> None:
     """Wait until the radio has heard from both controllers (after their subscriptions)."""
     key = keys.radio_ready(me)
@@ -375,9 +414,10 @@ def controller_main(opts: SitlOptions, v: _Vehicle) -> int:
     tx = RadioOut(session, v.me, b)
     rx_decode = RadioDecoder(v.peer, v.peer_sample, sc.control_dt_s)
     rx = BytesSubscriber(session, keys.radio_rx(v.me), rx_decode)
-    logs = LogStreams(session, [*v.topics, "/mavlink"], b)
+    extra = ["/params"] if opts.realtime else []
+    logs = LogStreams(session, [*v.topics, "/mavlink", *extra], b)
     used = RowPublisher(session, keys.radio_used(v.me), len(RADIO_USED_COLUMNS), b)
-    link = peer_link = peer_in = peer_out = None
+    link = peer_link = peer_in = peer_out = params_in = None
     try:
         N, dtc = sc.delay_steps, sc.control_dt_s
         if opts.peer_link is not None:  # bound before the handshakes: both ends listen then
@@ -393,6 +433,9 @@ def controller_main(opts: SitlOptions, v: _Vehicle) -> int:
         emit = {topic: logs.pubs[topic].add for topic in v.topics}
         step = QuadStep(quad_ctrl, emit) if v.me == "quad" else UgvStep(ugv_ctrl, emit)
         radio = RadioIn(rx, _delivered, sc.control_dt_s, opts.peer_timeout_s, rx_decode.slots)
+        if opts.realtime:
+            params_in = ParamsIn(session, v.me, step.controller, logs)
+        pending = params_in.pending if params_in is not None else ()
         wait_recorder(session, SETUP_TIMEOUT_S)
         _wait_radio_ready(session, v.me, SETUP_TIMEOUT_S)
         say_ready(v.name)
@@ -410,6 +453,8 @@ def controller_main(opts: SitlOptions, v: _Vehicle) -> int:
                 peer = radio.released(t, sc.delay_s)
             else:
                 peer = radio.exact(j, N) if j >= N else none
+            if pending:
+                params_in.apply(t, j)
             meas = v.measurement(st)
             if v.me == "quad":
                 out = step(j, t, meas, st.landed_state == _ON_GROUND, peer)
@@ -443,6 +488,8 @@ def controller_main(opts: SitlOptions, v: _Vehicle) -> int:
     except KeyboardInterrupt:
         return 0
     finally:
+        if params_in is not None:
+            params_in.close()
         for c in (tx, rx, logs, used):
             c.close()
         if link is not None:

@@ -7,6 +7,16 @@ its true state to the recorder. Lockstep: a sim sends the measured state of cont
 step j and steps only when its controller answered for j. Real time (`--realtime`):
 each physics step is paced to the shared epoch plus its sim time.
 
+Ground stations (`tandem.comms.gcs`): each sim's GCS port offers its vehicle's
+parameters (`tandem.sitl.procs.vehicle_params`, values of the resolved scenario) and
+runs on the wall clock (`GcsEndpoint.start_wall_clock`): heartbeats at 1 Hz of wall
+time and answers to requests even while a lockstep sim waits for a slow controller; the
+thread never touches the simulation. In lockstep every PARAM_SET is refused. In real
+time an accepted one is applied at the sim's next control step: a sim-side parameter
+(the noise σ) by the sim, logged on /params at that step; a controller-side one is
+forwarded to the vehicle's controller (`tandem.comms.keys.params`), which applies and
+logs it at its next control step.
+
 Every sim second each sim logs a /mavlink row of its controller link's counters and one of
 its GCS port's (process codes in `tandem.sitl.procs.options.PROCESS_CODE`), and one more of
 each at its end. Its done message says how its loop ended (`ended_by`: "duration", or
@@ -21,10 +31,12 @@ sends its done message with ended_by "peer_silent:PEER" and exits with status
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -46,7 +58,16 @@ from tandem.sitl.procs.common import (
 )
 from tandem.sitl.procs.controller import SETUP_TIMEOUT_S
 from tandem.sitl.procs.options import QUAD_SYSID, UGV_SYSID, SitlOptions, batch_rows, counters_row
-from tandem.sitl.sim.plants import QuadPlant, UgvPlant, contact_row
+from tandem.sitl.procs.vehicle_params import (
+    LOCKSTEP_REFUSAL,
+    VEHICLE_CODE,
+    apply_sim_param,
+    gcs_params,
+    param_by_name,
+)
+from tandem.sitl.sim.control_step import controller_class
+from tandem.sitl.sim.plants import Normals, QuadPlant, UgvPlant, contact_row
+from tandem.vehicles.sensors import quad_sigmas, ugv_sigmas
 
 __all__ = ["quad_sim_main", "ugv_sim_main"]
 
@@ -112,15 +133,43 @@ def _pace(epoch: float, t_s: float) -> None:
         time.sleep(delay)
 
 
+class _ParamChanges:
+    """A real-time sim's accepted PARAM_SETs, taken at each control step: sim-side ones
+    (the noise σ) applied to the plant and logged on /params, controller-side ones
+    forwarded to the vehicle's controller (which logs them when it applies them)."""
+
+    def __init__(self, gcs: GcsEndpoint, vehicle: str, session, logs: LogStreams, plant,
+                 sigmas: Callable) -> None:  # fmt: skip
+        self.gcs, self.vehicle, self.session, self.logs = gcs, vehicle, session, logs
+        self.plant, self.sigmas = plant, sigmas
+        self.noise = plant.sc.noise  # the NoiseParams in force
+        self.code = VEHICLE_CODE[vehicle]
+
+    def apply(self, t_s: float, step: int) -> None:
+        for ch in self.gcs.take_param_changes():
+            _, p = param_by_name(self.vehicle, ch.name)
+            if p.side == "sim":
+                self.noise = apply_sim_param(self.noise, self.vehicle, ch.name, ch.new)
+                noise = self.plant.noise
+                self.plant.noise = Normals(noise.rng, noise.width, self.sigmas(self.noise))
+                self.logs.add("/params", (t_s, step, self.code, ch.index, ch.old, ch.new))
+                log.info("%s: %s %g -> %g at step %d", self.vehicle, ch.name, ch.old, ch.new,
+                         step)  # fmt: skip
+            else:
+                self.session.put(keys.params(self.vehicle), json.dumps(ch._asdict()))
+
+
 def quad_sim_main(opts: SitlOptions) -> int:
     """The quadrotor simulator: model (1), wind, drag, sensors, deck contact, MAVLink."""
     sc = opts.resolve()
     stop = Stop()
-    link, gcs, session = _open(opts, QUAD_SYSID, "quadrotor", opts.quad_port)
+    link, gcs, session = _open(opts, sc, QUAD_SYSID, "quad", opts.quad_port)
     batch = batch_rows(sc) * sc.physics_per_control
-    logs = LogStreams(session, ["/quad/state", "/environment", "/contact", "/mavlink"], batch)
+    topics = ["/quad/state", "/environment", "/contact", "/mavlink"]
+    logs = LogStreams(session, topics + (["/params"] if opts.realtime else []), batch)
     truth = RowSubscriber(session, keys.log("/ugv/state"), len(TOPICS["/ugv/state"].columns))
     plant = QuadPlant(sc)
+    changes = _ParamChanges(gcs, "quad", session, logs, plant, quad_sigmas)
     ugv_rows: dict[int, list] = {}
     t = 0.0
     loop0 = time.perf_counter()
@@ -153,6 +202,7 @@ def quad_sim_main(opts: SitlOptions) -> int:
             if k % ppc == 0:
                 if opts.realtime:
                     _pace(epoch, t)
+                    changes.apply(t, k // ppc)
                 if k == 0:
                     loop0 = time.perf_counter()  # stepping starts (after the epoch wait)
                 m = plant.measure()
@@ -167,8 +217,6 @@ def quad_sim_main(opts: SitlOptions) -> int:
                 u = tuple(_controls(link, round(t * 1e6), "quad-ctrl")[:4])
                 if t >= gcs.next_due_s:
                     gcs.update(t, _quad_telemetry(qs, plant.landed))
-                if k % (ppc * 50) == 0:
-                    gcs.poll()
             if plant.needs_ugv():
                 now, nxt = _ugv_pose(truth, ugv_rows, k, dt, opts.peer_timeout_s)
             else:
@@ -198,14 +246,27 @@ def quad_sim_main(opts: SitlOptions) -> int:
         session.close()
 
 
-def _open(opts: SitlOptions, sysid: int, kind: str, port: int):
-    """A sim's controller link, GCS endpoint (signed with --signing-key, link id = its
-    system id) and Zenoh session; what was opened is closed again if a later one fails."""
+def _retunable(sc, vehicle: str) -> bool:
+    """Whether the run's controller of `vehicle` takes run-time parameter changes."""
+    spec = sc.controller
+    ref = spec.quad if vehicle == "quad" else spec.ugv
+    return callable(getattr(controller_class(ref, vehicle, spec.search_path), "retune", None))
+
+
+def _open(opts: SitlOptions, sc, sysid: int, vehicle: str, port: int):
+    """A sim's controller link, GCS endpoint (the vehicle's parameters; signed with
+    --signing-key, link id = its system id; on the wall clock) and Zenoh session; what was
+    opened is closed again if a later one fails."""
     link = SimLink(sysid, (opts.host, port), opts.peer_timeout_s)
     gcs = None
     try:
-        gcs = GcsEndpoint(sysid, kind, remote=opts.gcs_address, bind=(opts.host, 0),
-                          signing=signing_from(opts.signing_key, sysid))  # fmt: skip
+        gcs = GcsEndpoint(
+            sysid, "quadrotor" if vehicle == "quad" else "rover", remote=opts.gcs_address,
+            bind=(opts.host, 0), signing=signing_from(opts.signing_key, sysid),
+            params=gcs_params(sc, vehicle, opts.realtime, _retunable(sc, vehicle)),
+            refuse_param_set=None if opts.realtime else LOCKSTEP_REFUSAL,
+        )  # fmt: skip
+        gcs.start_wall_clock()
         return link, gcs, open_bus(opts.endpoint)
     except BaseException:
         if gcs is not None:
@@ -250,14 +311,16 @@ def ugv_sim_main(opts: SitlOptions) -> int:
     """The UGV simulator: model (6), pose sensor, MAVLink."""
     sc = opts.resolve()
     stop = Stop()
-    link, gcs, session = _open(opts, UGV_SYSID, "rover", opts.ugv_port)
+    link, gcs, session = _open(opts, sc, UGV_SYSID, "ugv", opts.ugv_port)
     batch = batch_rows(sc) * sc.physics_per_control
-    logs = LogStreams(session, ["/ugv/state", "/mavlink"], batch)
+    logs = LogStreams(session, ["/ugv/state", "/mavlink"] + (["/params"] if opts.realtime
+                                                              else []), batch)  # fmt: skip
     # the quad-sim reads our true pose for the deck contact until its very end: keep the
     # session open until it is done (a session closed at once can lose its last batch)
     quad_done = threading.Event()
     done_sub = session.declare_subscriber(keys.done("quad-sim"), lambda _s: quad_done.set())
     plant = UgvPlant(sc)
+    changes = _ParamChanges(gcs, "ugv", session, logs, plant, ugv_sigmas)
     t = 0.0
 
     def counters(t_s: float) -> None:
@@ -287,6 +350,7 @@ def ugv_sim_main(opts: SitlOptions) -> int:
             if k % ppc == 0:
                 if opts.realtime:
                     _pace(epoch, t)
+                    changes.apply(t, k // ppc)
                 m = plant.measure()
                 north, east, yaw = frames.paper_to_ned_ugv_pose(m[0], m[1], m[2])
                 zero = 0.0
@@ -298,8 +362,6 @@ def ugv_sim_main(opts: SitlOptions) -> int:
                 vc = (c[0], c[1])
                 if t >= gcs.next_due_s:
                     gcs.update(t, _ugv_telemetry(us, vc))
-                if k % (ppc * 50) == 0:
-                    gcs.poll()
             plant.step(vc)
             if k % round(1.0 / dt) == 0:
                 counters(t)
