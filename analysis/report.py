@@ -93,13 +93,22 @@ def _delay_figure(log: RunLog, result: CheckResult, path: Path) -> Path:
     r = result.radio
     radio = log.rows.get("/radio")
     ms = 1e3
-    for name, label in (("q2u_delay_s", "quadrotor → UGV"), ("u2q_delay_s", "UGV → quadrotor")):
+    for name, direction in (
+        ("q2u_delay_s", "quadrotor → UGV"),
+        ("u2q_delay_s", "UGV → quadrotor"),
+    ):
         d = column(log.rows, "/radio", name) if radio is not None and radio.shape[0] else []
         d = np.asarray(d)[np.isfinite(d)] if len(d) else np.empty(0)
         if d.size:
             lo, hi = float(d.min()), float(d.max())
-            bins = 1 if hi - lo < 1e-9 else 60
-            ax.hist(d * ms, bins=bins, alpha=0.6, label=f"{label} ({d.size} samples)")
+            if hi - lo < 1e-9:  # one value: a narrow bar at it, not a bin as wide as the band
+                half_s = 0.1 * r.tolerance_s if r.tolerance_s > 0 else 1e-6
+                bins = [(lo - half_s) * ms, (lo + half_s) * ms]
+                label = f"{direction} ({d.size} samples, all {lo * ms:.6g} ms)"
+            else:
+                bins = 60
+                label = f"{direction} ({d.size} samples)"
+            ax.hist(d * ms, bins=bins, alpha=0.6, label=label)
     ax.axvline(r.nominal_delay_s * ms, color="k", lw=1, label=f"τ = {r.nominal_delay_s:g} s")
     ax.axvspan(
         (r.nominal_delay_s - r.tolerance_s) * ms,
@@ -114,6 +123,8 @@ def _delay_figure(log: RunLog, result: CheckResult, path: Path) -> Path:
         yscale="log",
         title=f"{result.scenario}: realized radio delay",
     )
+    ax.set_ylim(bottom=0.5)  # a bin of one sample still shows on the log axis
+    ax.ticklabel_format(axis="x", useOffset=False)  # 999.5 ms, not −0.5 + 1e3
     ax.legend(fontsize=8)
     ax.grid(True, alpha=0.3)
     return save_figure(fig, path)
