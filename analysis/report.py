@@ -60,7 +60,7 @@ def _envelope_figure(log: RunLog, result: CheckResult, path: Path) -> Path:
             amp_axis * grow,
             "k--",
             lw=0.9,
-            label=f"predicted envelope ±A e^(σt), σ = {sigma:.4g} /s",
+            label=f"predicted envelope ±A e^(σ(t − t0)), σ = {sigma:.4g} /s, t0 = {t0:.1f} s",
         )
         a1.plot(tt, -amp_axis * grow, "k--", lw=0.9)
         a1.set_ylim(-top, top)
@@ -84,7 +84,7 @@ def _envelope_figure(log: RunLog, result: CheckResult, path: Path) -> Path:
     a2.set(xlabel="time (s)", ylabel="|e| (m)")
     for a in (a1, a2):
         a.grid(True, alpha=0.3)
-        a.legend(loc="upper right", fontsize=8)
+        a.legend(loc="best", fontsize=8)  # a short run's error fills the upper right
     return save_figure(fig, path)
 
 
@@ -93,6 +93,7 @@ def _delay_figure(log: RunLog, result: CheckResult, path: Path) -> Path:
     r = result.radio
     radio = log.rows.get("/radio")
     ms = 1e3
+    most = 1  # the largest bin's count
     for name, direction in (
         ("q2u_delay_s", "quadrotor → UGV"),
         ("u2q_delay_s", "UGV → quadrotor"),
@@ -108,7 +109,8 @@ def _delay_figure(log: RunLog, result: CheckResult, path: Path) -> Path:
             else:
                 bins = 60
                 label = f"{direction} ({d.size} samples)"
-            ax.hist(d * ms, bins=bins, alpha=0.6, label=label)
+            counts, _, _ = ax.hist(d * ms, bins=bins, alpha=0.6, label=label)
+            most = max(most, int(counts.max()))
     ax.axvline(r.nominal_delay_s * ms, color="k", lw=1, label=f"τ = {r.nominal_delay_s:g} s")
     ax.axvspan(
         (r.nominal_delay_s - r.tolerance_s) * ms,
@@ -123,7 +125,8 @@ def _delay_figure(log: RunLog, result: CheckResult, path: Path) -> Path:
         yscale="log",
         title=f"{result.scenario}: realized radio delay",
     )
-    ax.set_ylim(bottom=0.5)  # a bin of one sample still shows on the log axis
+    # a bin of one sample still shows on the log axis; room above the tallest for the legend
+    ax.set_ylim(0.5, 20.0 * most)
     ax.ticklabel_format(axis="x", useOffset=False)  # 999.5 ms, not −0.5 + 1e3
     ax.legend(fontsize=8)
     ax.grid(True, alpha=0.3)
