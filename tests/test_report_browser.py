@@ -77,23 +77,33 @@ class Checked:
 
 
 @pytest.fixture(scope="module")
-def checked(tmp_path_factory) -> dict[str, Checked]:
-    out = {}
-    for case, (duration_s, _) in CASES.items():
-        root = tmp_path_factory.mktemp(f"report-{case}")
-        run_dir, report_dir = root / "run", root / "report"
-        r = tandem(
-            "run", SCENARIO, "--inprocess", "--duration", str(duration_s),
-            "--out", str(run_dir), "--quiet",
-        )  # fmt: skip
-        assert r.returncode == 0, r.stderr
-        log = str(run_dir / "run.mcap")
-        rep = tandem("check", log, "--report", str(report_dir))
-        assert rep.returncode in (0, 1), rep.stderr  # a verdict, not bad input
-        js = tandem("check", log, "--json")
-        assert js.returncode == rep.returncode, js.stderr
-        out[case] = Checked(report_dir, json.loads(js.stdout), rep.returncode, rep.stdout)
-    return out
+def checked(tmp_path_factory):
+    """case → Checked, each case run and checked on first use only (under pytest-xdist a
+    worker that gets one case's test does not make the other's run)."""
+    done: dict[str, Checked] = {}
+
+    def get(case: str) -> Checked:
+        if case not in done:
+            done[case] = _run_and_check(case, tmp_path_factory.mktemp(f"report-{case}"))
+        return done[case]
+
+    return get
+
+
+def _run_and_check(case: str, root: Path) -> Checked:
+    duration_s = CASES[case][0]
+    run_dir, report_dir = root / "run", root / "report"
+    r = tandem(
+        "run", SCENARIO, "--inprocess", "--duration", str(duration_s),
+        "--out", str(run_dir), "--quiet",
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    log = str(run_dir / "run.mcap")
+    rep = tandem("check", log, "--report", str(report_dir))
+    assert rep.returncode in (0, 1), rep.stderr  # a verdict, not bad input
+    js = tandem("check", log, "--json")
+    assert js.returncode == rep.returncode, js.stderr
+    return Checked(report_dir, json.loads(js.stdout), rep.returncode, rep.stdout)
 
 
 @pytest.fixture(scope="module")
@@ -177,8 +187,9 @@ def page_faults(page: Page, report_dir: Path, verdict: str, said: list[str]) -> 
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_report_page_loads_every_figure_and_shows_the_verdict(case, checked, browser):
-    c = checked[case]
+    c = checked(case)
     verdict = c.result["verdict"]
+    # the cases' verdicts differ (test below): the page shows what was computed, not a constant
     assert verdict == CASES[case][1], c.result["reasons"]
     assert c.report_exit == (0 if verdict == "consistent" else 1)
     assert re.search(rf"^verdict\s+{verdict}$", c.report_stdout, re.M), c.report_stdout
@@ -196,15 +207,13 @@ def test_report_page_loads_every_figure_and_shows_the_verdict(case, checked, bro
     assert width >= doc[0] and height == doc[1] > doc[2], (width, height, doc)
 
 
-def test_the_cases_get_different_verdicts(checked):
-    """The pages above show what the check computed, not a constant: their verdicts differ."""
-    got = {case: c.result["verdict"] for case, c in checked.items()}
-    assert len(set(got.values())) == len(got), got
+def test_the_cases_expect_different_verdicts():
+    assert len({verdict for _, verdict in CASES.values()}) == len(CASES), CASES
 
 
 def test_the_inspection_finds_a_broken_page(checked, browser, tmp_path):
     """A copy of a report with a corrupt image, a missing file and the verdict hidden."""
-    c = checked["full"]
+    c = checked("full")
     verdict = c.result["verdict"]
     for png in c.report_dir.glob("*.png"):
         (tmp_path / png.name).write_bytes(png.read_bytes())
