@@ -63,9 +63,10 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 MAGIC = b"\x89MCAP0\r\n"
-# Topics whose messages are events, not samples at a rate: they neither define where a
-# truncated log stops being intact nor have "gaps".
-EVENT_TOPICS = ("/landing", "/contact")
+# Topics whose messages are events, not samples at a rate: they have no "gaps" (and only
+# the flat topics of the schema, events aside, define where a truncated log stops being
+# intact: the Foxglove ones, derived from them, are written later)
+EVENT_TOPICS = ("/landing", "/contact", "/foxglove/log")
 
 _REC_HEAD = 9  # opcode (1) + record length (8)
 _MSG_FIXED = 22  # channel (2) + sequence (4) + log time (8) + publish time (8)
@@ -544,6 +545,8 @@ def _intact_until(times: dict[str, TopicTimes], complete: bool) -> tuple[float, 
     if complete:
         return latest, latest
     periodic = [
-        tt.times_s[-1] for name, tt in times.items() if tt.count and name not in EVENT_TOPICS
+        tt.times_s[-1]
+        for name, tt in times.items()
+        if tt.count and name in TOPICS and name not in EVENT_TOPICS
     ]
     return (float(min(periodic)) if periodic else latest), latest

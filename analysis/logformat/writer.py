@@ -30,6 +30,12 @@ at the same time; the file is byte-for-byte the one `LogWriter` writes from the
 same calls. (Not a thread: the numpy calls would each wait for the GIL that the
 pure-Python simulation loop holds, and slow it down.)
 
+With `foxglove=True` the same file also carries Foxglove's well-known messages
+(`tandem.analysis.logformat.foxglove`: transforms, scene, map fixes, events) at 30 Hz of
+sim time, JSON of varying length, derived from the rows and written in their own chunks
+(one topic per chunk, so a reader of the flat topics never decompresses them): about
+40 µs per 30 Hz frame, 0.15 s of a 120 s run.
+
 `tandem.analysis.logformat.reader` parses such messages back with numpy (and falls back to
 `json.loads` for messages of any other shape).
 """
@@ -68,6 +74,13 @@ try:  # installed with pymavlink: the same CRC-32 as zlib's, ~15x as fast (4 µs
 except ImportError:  # pragma: no cover
     from zlib import crc32 as _crc32
 
+from tandem.analysis.logformat.foxglove import (
+    WELL_KNOWN,
+    FoxgloveDeriver,
+    FoxgloveMessage,
+    Geometry,
+    schema_data,
+)
 from tandem.analysis.logformat.schema import (
     METADATA_DESIGN,
     METADATA_ENGINE,
@@ -86,6 +99,7 @@ _NULL = np.frombuffer(b"null".rjust(NUMBER_WIDTH), dtype=np.uint8)
 _HEAD = 9 + 22  # a Message record before its payload: opcode, length, channel, seq, 2 times
 _WORD_A, _WORD_B = 4, 12  # offsets of the two 8-byte words of a number's text in its field
 _FAST_BELOW = 1e12  # round(|v|·1e9) below this: at most 3 integer digits, the tables' range
+_MSG_HEAD = struct.Struct("<BQHIQQ")  # a Message record before its payload
 
 
 # ---------------------------------------------------------------- number text
@@ -333,9 +347,18 @@ class _Records:
 
 
 class LogWriter:
-    """An MCAP file being written: schemas and channels of every topic, then blocks."""
+    """An MCAP file being written: schemas and channels of every topic, then blocks.
 
-    def __init__(self, path: Path, chunk_bytes: int = CHUNK_BYTES, level: int = 1) -> None:
+    foxglove: also the Foxglove well-known topics (`tandem.analysis.logformat.foxglove`:
+    /foxglove/tf, /foxglove/scene, /foxglove/quad/fix, /foxglove/ugv/fix at 30 Hz of sim
+    time, /foxglove/log), derived from the rows as they are added (the deck and arm
+    sizes from the `scenario` metadata record) and written one chunk per topic, when
+    `CHUNK_BYTES` are held, at `flush` and at `close`. Both engines' logs have them
+    (`tandem run`); off by default, so the flat format alone stays the writer's default.
+    """
+
+    def __init__(self, path: Path, chunk_bytes: int = CHUNK_BYTES, level: int = 1,
+                 foxglove: bool = False) -> None:  # fmt: skip
         self.path = Path(path)
         self._f = open(self.path, "wb")  # noqa: SIM115 (closed in close())
         self._zstd = zstandard.ZstdCompressor(level=level)
@@ -360,6 +383,26 @@ class LogWriter:
             self._schemas.append(s)
             self._channels[topic.name] = c
             self._counts[i] = 0
+        # the Foxglove well-known topics (`tandem.analysis.logformat.foxglove`), after them
+        self._fox = FoxgloveDeriver() if foxglove else None
+        self._fox_pending: dict[str, list[FoxgloveMessage]] = {}
+        self._fox_bytes: dict[str, int] = {}
+        if foxglove:
+            schema_ids: dict[str, int] = {}
+            for topic, name in WELL_KNOWN.items():
+                if name not in schema_ids:
+                    schema_ids[name] = len(self._schemas) + 1
+                    s = Schema(id=schema_ids[name], name=name, encoding="jsonschema",
+                               data=schema_data(name))  # fmt: skip
+                    s.write(b)
+                    self._schemas.append(s)
+                cid = len(self._channels) + 1
+                c = Channel(id=cid, topic=topic, message_encoding="json", metadata={},
+                            schema_id=schema_ids[name])  # fmt: skip
+                c.write(b)
+                self._channels[topic] = c
+                self._counts[cid] = 0
+                self._fox_pending[topic], self._fox_bytes[topic] = [], 0
         self._f.write(MAGIC + b.end())
 
     def metadata(self, name: str, value: dict) -> None:
@@ -368,6 +411,8 @@ class LogWriter:
         self._metadata_json(name, json.dumps(value))
 
     def _metadata_json(self, name: str, text: str) -> None:
+        if name == METADATA_SCENARIO and self._fox is not None:  # the deck's and arm's sizes
+            self._fox.set_geometry(Geometry.from_scenario(json.loads(text)))
         b = RecordBuilder()
         Metadata(name=name, metadata=_metadata_map(name, text)).write(b)
         data = b.end()
@@ -402,6 +447,54 @@ class LogWriter:
             self._seq += n
             self._chunk(ch, t_ns[block], raw[: n * size], recs.offsets[:n])
         self._counts[ch] += arr.shape[0]
+        if self._fox is not None:
+            self._queue_foxglove(self._fox.add(topic, arr))
+
+    def add_event(self, t_s: float, level: int, name: str, text: str) -> None:
+        """A foxglove.Log message on /foxglove/log at sim time t_s (level: the
+        `foxglove.LEVEL_*`; name: the process it is about). Nothing without foxglove."""
+        if self._fox is not None:
+            self._queue_foxglove([self._fox.event(t_s, level, name, text)])
+
+    def _queue_foxglove(self, msgs: list[FoxgloveMessage]) -> None:
+        """Hold derived messages per topic; a topic's chunk is written once it is full."""
+        for m in msgs:
+            self._fox_pending[m.topic].append(m)
+            self._fox_bytes[m.topic] += len(m.payload) + _MSG_HEAD.size
+        for topic, size in self._fox_bytes.items():
+            if size >= self._chunk_bytes:
+                self._write_foxglove(topic)
+
+    def _write_foxglove(self, topic: str) -> None:
+        """The held messages of one Foxglove topic as one chunk (in log-time order)."""
+        msgs = sorted(self._fox_pending[topic], key=lambda m: m.log_time_ns)
+        self._fox_pending[topic], self._fox_bytes[topic] = [], 0
+        if not msgs:
+            return
+        ch = self._channels[topic].id
+        parts, offsets, pos = [], [], 0
+        for m in msgs:
+            parts.append(
+                _MSG_HEAD.pack(
+                    Opcode.MESSAGE,
+                    22 + len(m.payload),
+                    ch,
+                    self._seq & 0xFFFFFFFF,
+                    m.log_time_ns,
+                    m.log_time_ns,
+                )
+            )
+            parts.append(m.payload)
+            offsets.append(pos)
+            pos += _MSG_HEAD.size + len(m.payload)
+            self._seq += 1
+        t_ns = np.fromiter((m.log_time_ns for m in msgs), dtype=np.uint64, count=len(msgs))
+        self._chunk(ch, t_ns, b"".join(parts), np.array(offsets, dtype=np.uint64))
+        self._counts[ch] += len(msgs)
+
+    def _flush_foxglove(self) -> None:
+        for topic in self._fox_pending:
+            self._write_foxglove(topic)
 
     def _chunk(self, ch: int, t_ns: np.ndarray, records, offsets: np.ndarray) -> None:
         n = t_ns.shape[0]
@@ -436,12 +529,14 @@ class LogWriter:
 
     def flush(self) -> None:
         """Push what is written to the OS (the file is readable up to here if killed)."""
+        self._flush_foxglove()
         self._f.flush()
 
     def close(self) -> None:
         """Write DataEnd, the summary section and the footer; close the file."""
         if self._f.closed:
             return
+        self._flush_foxglove()
         b = RecordBuilder()
         DataEnd(data_section_crc=0).write(b)
         self._f.write(b.end())
@@ -537,7 +632,8 @@ class BackgroundLogWriter:
     started at once: its ~0.2 s of imports overlap with the caller's work.
     """
 
-    def __init__(self, path: Path, chunk_bytes: int = CHUNK_BYTES, level: int = 1) -> None:
+    def __init__(self, path: Path, chunk_bytes: int = CHUNK_BYTES, level: int = 1,
+                 foxglove: bool = False) -> None:  # fmt: skip
         import os
         import subprocess
         import sys
@@ -546,7 +642,15 @@ class BackgroundLogWriter:
         open(self.path, "ab").close()  # fail here, not in the child, if it cannot be written
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
         self._proc = subprocess.Popen(
-            [sys.executable, "-c", _CHILD, str(self.path), str(chunk_bytes), str(level)],
+            [
+                sys.executable,
+                "-c",
+                _CHILD,
+                str(self.path),
+                str(chunk_bytes),
+                str(level),
+                str(int(foxglove)),
+            ],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             bufsize=0,
@@ -667,12 +771,13 @@ def _serve() -> None:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
     path, chunk_bytes, level = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+    foxglove = sys.argv[4:5] == ["1"]
     inp = open(0, "rb", buffering=0, closefd=False)  # noqa: SIM115 (the process's own)
     out = open(1, "wb", buffering=0, closefd=False)  # noqa: SIM115
     sys.stdout = sys.stderr  # a stray print must not garble the replies
     w = None
     try:
-        w = LogWriter(Path(path), chunk_bytes, level)
+        w = LogWriter(Path(path), chunk_bytes, level, foxglove)
         while True:
             try:
                 kind, topic, m, n = _MSG.unpack(_read_exactly(inp, _MSG.size))

@@ -180,7 +180,8 @@ def run_main(args: argparse.Namespace) -> int:
     out = _out_dir(args, sc.name)
     log_path = out / "run.mcap"
     progress = _Progress(not args.quiet)
-    writer = BackgroundLogWriter(log_path)  # writes in a child process while we simulate
+    # writes in a child process while we simulate: the flat topics and Foxglove's ones
+    writer = BackgroundLogWriter(log_path, foxglove=True)
     stopped: list[int] = []  # the signal that interrupted the run
     try:
         from tandem.analysis.logformat.schema import (

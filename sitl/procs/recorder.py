@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from tandem.analysis.logformat.foxglove import LEVEL_INFO, LEVEL_WARNING
 from tandem.analysis.logformat.schema import (
     METADATA_DESIGN,
     METADATA_ENGINE,
@@ -112,7 +113,7 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
         raise CommsError(f"{path} already exists (use --force to overwrite it)")
     engine = "sitl-realtime" if opts.realtime else "sitl-lockstep"
     wall0 = time.perf_counter()
-    writer = LogWriter(path)
+    writer = LogWriter(path, foxglove=True)  # the flat topics and Foxglove's well-known ones
     writer.metadata(METADATA_SCENARIO, sc.to_dict())
     writer.metadata(METADATA_DESIGN, sc.design.to_dict())
     writer.metadata(METADATA_ENGINE, {"engine": engine})
@@ -157,6 +158,12 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
     end = _Ending()
     deck_top = sc.deck.top_m
     steps_per_s = sc.physics_rate_hz
+
+    def warn(text: str) -> None:
+        """A warning of the recorder: its log, and /foxglove/log at the latest sim time."""
+        log.warning("recorder: %s", text)
+        writer.add_event(max(writer.last_time_s.values(), default=0.0), LEVEL_WARNING,
+                         "recorder", text)  # fmt: skip
 
     def put(topic: str, arr: np.ndarray) -> None:
         pending[topic].append(arr)
@@ -233,19 +240,18 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
                     if end.accounted(VEHICLES, done) and complete():
                         break
                     if end.waited_s() > CUT_GRACE_S:
-                        log.warning("recorder: run cut short (%s); not heard the end of %s "
-                                    "within %g s", end.cause, ", ".join(
-                                        n for n in VEHICLES if not end.accounted((n,), done)),
-                                    CUT_GRACE_S)  # fmt: skip
+                        warn(f"run cut short ({end.cause}); not heard the end of "
+                             + ", ".join(n for n in VEHICLES if not end.accounted((n,), done))
+                             + f" within {CUT_GRACE_S:g} s")  # fmt: skip
                         break
                 elif len(done) == len(PRODUCERS):
                     if complete():
                         break
                     all_done_at = all_done_at or time.monotonic()
                     if time.monotonic() - all_done_at > COMPLETE_TIMEOUT_S:
-                        log.warning("rows missing after every producer was done: %s", {
+                        warn("rows missing after every producer was done: " + str({
                             k: n - received.get(k, 0) for k, n in expected.items()
-                            if received.get(k, 0) < n})  # fmt: skip
+                            if received.get(k, 0) < n}))  # fmt: skip
                         break
                 try:
                     key, data = inbox.get(timeout=_TICK_S)
@@ -278,6 +284,15 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
             rows[t] = rows[t][np.argsort(rows[t][:, 0], kind="stable")]
         rec = record_of_rows(sc, engine, rows, time.perf_counter() - wall0)
         rec.ended_by = end.ended_by()
+        if duplicates:
+            warn(f"batches received twice, dropped: {duplicates}")
+        if end.cause is not None:
+            warn(f"run cut short at t = {rec.end_time_s:.3f} s: {rec.ended_by}"
+                 + (f" ({end.detail})" if end.detail else ""))  # fmt: skip
+        else:
+            writer.add_event(rec.end_time_s, LEVEL_INFO, "recorder",
+                             f"run ended: {rec.ended_by or 'duration'} at t = "
+                             f"{rec.end_time_s:.3f} s")  # fmt: skip
         writer.metadata(METADATA_OUTCOME, outcome(rec, end.detail))
     finally:
         writer.close()
@@ -298,11 +313,6 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
     cpu["recorder"] = time.process_time()
     summary["process_cpu_s"] = cpu  # CPU time of each process (the radio's at its end)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    if duplicates:
-        log.warning("recorder: batches received twice, dropped: %s", duplicates)
-    if end.cause is not None:
-        log.warning("recorder: run cut short at t = %.3f s: %s%s", rec.end_time_s,
-                    rec.ended_by, f" ({end.detail})" if end.detail else "")  # fmt: skip
     return 0
 
 

@@ -1,0 +1,311 @@
+"""Foxglove well-known messages in a run's log, read with the official `mcap` reader.
+
+Both engines: an in-process run that lands (descent and touchdown events) and a SITL
+lockstep run with a radio outage (the controllers' radio-loss hold, lost samples).
+Every well-known message is validated against the published JSON schema (the channel's
+schema, byte for byte the vendored file); the transforms and fixes are checked against
+/quad/state and /ugv/state at the same sim time, with an independent rotation oracle;
+the rate is 30 Hz of sim time; `tandem check` and `tandem log info` read the logs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from tandem.analysis.logformat.foxglove import (
+    LOG_TOPIC,
+    QUAD_FIX_TOPIC,
+    RATE_HZ,
+    SCENE_TOPIC,
+    TF_TOPIC,
+    UGV_FIX_TOPIC,
+    WELL_KNOWN,
+    FoxgloveDeriver,
+    decimate,
+    schema_data,
+)
+from tandem.analysis.logformat.reader import read_log
+from tandem.analysis.logformat.schema import METADATA_SCENARIO, TOPICS
+from tandem.analysis.logformat.writer import LogWriter
+from tandem.comms.frames import DEFAULT_HOME, global_to_ned
+from tests.conftest import free_tcp_port, free_udp_ports
+
+pytestmark = pytest.mark.timeout(600)
+
+SCHEMA_DIR = Path(__file__).resolve().parents[1] / "analysis/logformat/foxglove_schemas"
+
+
+def _tandem(*args: str, timeout_s: float = 500) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "tandem.sitl.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        check=False,
+    )
+
+
+@pytest.fixture(scope="module")
+def inprocess_log(tmp_path_factory) -> Path:
+    """seed-delay-1s in process for 55 s: it descends (~45 s) and lands (~51 s)."""
+    out = tmp_path_factory.mktemp("inprocess")
+    r = _tandem(
+        "run", "seed-delay-1s", "--inprocess", "--duration", "55", "--out", str(out), "--quiet"
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    return out / "run.mcap"
+
+
+@pytest.fixture(scope="module")
+def sitl_log(tmp_path_factory) -> Path:
+    """ideal-delay-1s SITL lockstep for 9 s, the radio out from 2 s to 5 s: both
+    controllers hold at 3.25 s (τ + grace after the last sample) and resume."""
+    out = tmp_path_factory.mktemp("sitl")
+    q, u = free_udp_ports(2)
+    r = _tandem(
+        "run",
+        "ideal-delay-1s",
+        "--duration",
+        "9",
+        "--outage",
+        "2:3",
+        "--out",
+        str(out),
+        "--quiet",
+        "--zenoh",
+        f"tcp/127.0.0.1:{free_tcp_port()}",
+        "--ports",
+        f"{q},{u}",
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    return out / "run.mcap"
+
+
+def _messages(path: Path) -> dict[str, list[tuple[int, dict]]]:
+    """Every well-known message: topic → [(log time ns, decoded JSON)], checking each
+    channel's encodings and that its schema is the published one."""
+    out: dict[str, list[tuple[int, dict]]] = defaultdict(list)
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        topics = {ch.topic for ch in summary.channels.values()}
+        assert set(WELL_KNOWN) <= topics and set(TOPICS) <= topics
+        for schema, channel, message in reader.iter_messages(topics=list(WELL_KNOWN)):
+            assert channel.message_encoding == "json"
+            assert schema.encoding == "jsonschema"
+            assert schema.name == WELL_KNOWN[channel.topic]
+            assert schema.data == (SCHEMA_DIR / f"{schema.name[9:]}.json").read_bytes()
+            out[channel.topic].append((message.log_time, json.loads(message.data)))
+    return out
+
+
+def _validate(msgs: dict[str, list[tuple[int, dict]]]) -> None:
+    for topic, name in WELL_KNOWN.items():
+        schema = json.loads(schema_data(name))
+        validator = jsonschema.validators.validator_for(schema)(schema)
+        for t_ns, m in msgs[topic]:
+            validator.validate(m)
+            stamps = [x["timestamp"] for x in m.get("transforms", m.get("entities", [m]))]
+            assert {s["sec"] * 10**9 + s["nsec"] for s in stamps} == {t_ns}  # the sim time
+
+
+def _rotation(q: dict) -> np.ndarray:
+    x, y, z, w = q["x"], q["y"], q["z"], q["w"]
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _zyx(phi: float, theta: float, psi: float) -> np.ndarray:
+    """R_z(ψ)·R_y(θ)·R_x(φ), built from the three elementary rotations."""
+    c, s = math.cos, math.sin
+    rx = np.array([[1, 0, 0], [0, c(phi), -s(phi)], [0, s(phi), c(phi)]])
+    ry = np.array([[c(theta), 0, s(theta)], [0, 1, 0], [-s(theta), 0, c(theta)]])
+    rz = np.array([[c(psi), -s(psi), 0], [s(psi), c(psi), 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def _check_frames(path: Path, msgs, duration_s: float, atol_m: float) -> None:
+    log = read_log(path, ("/quad/state", "/ugv/state"))
+    assert not log.truncated
+    deck_top = log.scenario["deck"]["top_m"]
+    q, u = log.rows["/quad/state"], log.rows["/ugv/state"]
+    tf = msgs[TF_TOPIC]
+    # 30 Hz of sim time: one frame per 1/30 s, the first physics row at or after k/30
+    n_frames = math.floor(duration_s * RATE_HZ + 1e-6) + 1
+    for topic in (TF_TOPIC, SCENE_TOPIC, QUAD_FIX_TOPIC, UGV_FIX_TOPIC):
+        times = np.array([t for t, _ in msgs[topic]]) * 1e-9
+        assert len(times) == n_frames, topic
+        k = np.arange(n_frames)
+        dt = 1.0 / log.scenario["physics_rate_hz"]
+        assert np.all(times >= k / RATE_HZ - 1e-7) and np.all(times < k / RATE_HZ + dt), topic
+    for t_ns, m in tf:
+        i = int(np.searchsorted(q[:, 0], t_ns * 1e-9 - 1e-10))
+        assert abs(q[i, 0] - t_ns * 1e-9) < 1e-9 and abs(u[i, 0] - q[i, 0]) < 1e-9
+        by_child = {t["child_frame_id"]: t for t in m["transforms"]}
+        assert set(by_child) == {"quad", "ugv", "deck"}
+        quad, ugv, deck = by_child["quad"], by_child["ugv"], by_child["deck"]
+        assert (quad["parent_frame_id"], ugv["parent_frame_id"], deck["parent_frame_id"]) == (
+            "world",
+            "world",
+            "ugv",
+        )
+        c = {n: q[i, TOPICS["/quad/state"].columns.index(n)] for n in TOPICS["/quad/state"].columns}
+        p = quad["translation"]
+        np.testing.assert_allclose(
+            [p["x"], p["y"], p["z"]], [c["x_m"], c["y_m"], c["z_m"]], atol=atol_m
+        )
+        np.testing.assert_allclose(
+            _rotation(quad["rotation"]), _zyx(c["phi_rad"], c["theta_rad"], c["psi_rad"]), atol=1e-8
+        )
+        X, Y, heading = u[i, 1:4]
+        p = ugv["translation"]
+        np.testing.assert_allclose([p["x"], p["y"], p["z"]], [X, Y, 0.0], atol=atol_m)
+        np.testing.assert_allclose(_rotation(ugv["rotation"]), _zyx(0, 0, heading), atol=1e-8)
+        assert deck["translation"] == {"x": 0.0, "y": 0.0, "z": deck_top}
+    # the map: the GCS's projection about the GCS's home, back to paper x, y, z
+    for topic, frame in ((QUAD_FIX_TOPIC, "quad"), (UGV_FIX_TOPIC, "ugv")):
+        for (_, fix), (_, m) in zip(msgs[topic][::29], tf[::29], strict=True):
+            assert fix["frame_id"] == frame
+            north, east, down = global_to_ned(
+                fix["latitude"], fix["longitude"], fix["altitude"], *DEFAULT_HOME
+            )
+            p = next(t for t in m["transforms"] if t["child_frame_id"] == frame)["translation"]
+            np.testing.assert_allclose([north, -east, -down], [p["x"], p["y"], p["z"]], atol=1e-3)
+    # the scene: the deck's footprint from the scenario, the error arrow from the state
+    _, scene = msgs[SCENE_TOPIC][-1]
+    ents = {e["id"]: e for e in scene["entities"]}
+    assert set(ents) == {"ugv", "deck", "quad", "error"}
+    size = ents["deck"]["cubes"][0]["size"]
+    assert (size["x"], size["y"]) == (
+        log.scenario["deck"]["length_m"],
+        log.scenario["deck"]["width_m"],
+    )
+    arrow = ents["error"]["arrows"][0]
+    e = q[-1, [1, 3]] - u[-1, [1, 2]]
+    assert arrow["shaft_length"] + arrow["head_length"] == pytest.approx(np.hypot(*e), abs=1e-6)
+    assert arrow["pose"]["position"]["z"] == deck_top
+
+
+def _events(msgs) -> list[tuple[float, str, str]]:
+    return [(t * 1e-9, m["name"], m["message"]) for t, m in msgs[LOG_TOPIC]]
+
+
+def test_inprocess_log_carries_valid_foxglove_messages(inprocess_log):
+    msgs = _messages(inprocess_log)
+    _validate(msgs)
+    _check_frames(inprocess_log, msgs, 55.0, atol_m=2e-9)  # fixed point, 9 decimals
+    log = read_log(inprocess_log, ("/landing", "/contact"))
+    events = _events(msgs)
+    descent = log.rows["/landing"][log.rows["/landing"][:, 1] == 1, 0]
+    touchdown = log.rows["/contact"][log.rows["/contact"][:, 1] == 3, 0]
+    assert len(descent) == 1 and len(touchdown) == 1  # the run lands
+    assert [t for t, _, text in events if text.startswith("descent started")] == [
+        pytest.approx(descent[0], abs=1e-9)
+    ]
+    assert [t for t, _, text in events if text.startswith("touchdown on the deck")] == [
+        pytest.approx(touchdown[0], abs=1e-9)
+    ]
+
+
+def test_sitl_lockstep_log_carries_valid_foxglove_messages(sitl_log):
+    msgs = _messages(sitl_log)
+    _validate(msgs)
+    _check_frames(sitl_log, msgs, 9.0, atol_m=2e-9)
+    log = read_log(sitl_log, ("/failsafe",))
+    events = _events(msgs)
+    fs = log.rows["/failsafe"]
+    holds = fs[fs[:, 2] == 1]
+    assert len(holds) == 2  # each controller once
+    got = sorted((t, name) for t, name, text in events if "radio-loss hold" in text)
+    assert got == sorted(
+        (pytest.approx(t, abs=1e-9), "quad-ctrl" if v == 1 else "ugv-ctrl") for t, v in holds[:, :2]
+    )
+    assert any(name == "radio" and "lost in an outage" in text for _, name, text in events)
+    assert events[-1][1:] == ("recorder", "run ended: duration at t = 9.000 s")
+
+
+@pytest.mark.parametrize("which", ["inprocess_log", "sitl_log"])
+def test_check_and_log_info_read_the_new_logs(which, request):
+    path = request.getfixturevalue(which)
+    r = _tandem("check", str(path), "--json", timeout_s=120)
+    assert r.returncode in (0, 1), r.stderr  # a verdict (1: negative), not bad input
+    assert isinstance(json.loads(r.stdout), dict) and "Traceback" not in r.stderr
+    r = _tandem("log", "info", str(path), "--json", timeout_s=120)
+    assert r.returncode == 0, r.stderr
+    info = {t["topic"]: t for t in json.loads(r.stdout)["topics"]}
+    assert info[TF_TOPIC]["rate_hz"] == pytest.approx(RATE_HZ, rel=0.02)
+    assert info[LOG_TOPIC]["events"] and info[LOG_TOPIC]["gaps"] == 0
+
+
+def test_a_truncated_log_is_intact_up_to_its_flat_topics(tmp_path):
+    """The Foxglove chunks are written after the rows they come from: a killed writer's
+    log is intact up to the flat topics' last row, whatever the derived ones hold."""
+    path = tmp_path / "run.mcap"
+    w = LogWriter(path, foxglove=True)
+    w.metadata(METADATA_SCENARIO, {"deck": {"top_m": 1.0, "length_m": 1.0, "width_m": 0.8}})
+    t = np.arange(0, 2001) * 1e-3
+    quad = np.zeros((len(t), len(TOPICS["/quad/state"].columns)))
+    quad[:, 0], quad[:, 5] = t, 5.0
+    ugv = np.zeros((len(t), 4))
+    ugv[:, 0] = t
+    w.add_rows("/quad/state", quad)
+    w.add_rows("/ugv/state", ugv)
+    w.flush()
+    late_q, late_u = quad[-1:].copy(), ugv[-1:].copy()
+    late_q[0, 0] = late_u[0, 0] = 3.0
+    w.add_rows("/quad/state", late_q)
+    w.add_rows("/ugv/state", late_u)
+    w._f.flush()  # the rows of 3 s are in the file, their Foxglove frame held back
+    cut = path.read_bytes()
+    w.close()
+    (tmp_path / "cut.mcap").write_bytes(cut)
+    log = read_log(tmp_path / "cut.mcap", (), require_metadata=False)
+    assert log.truncated and log.last_time_s == pytest.approx(3.0)
+    assert log.topics[TF_TOPIC].times_s[-1] == pytest.approx(2.0)
+    done = read_log(path, (), require_metadata=False)
+    assert done.topics[TF_TOPIC].count == 61 + 1  # 0..2 s at 30 Hz, then 3 s
+
+
+def test_decimation_and_the_join_of_separate_streams():
+    """Rows of the two vehicles in blocks of any size, in any interleaving: the same
+    frames, one per 1/30 s, as in one block."""
+    t = np.arange(0, 3001) * 1e-3
+    quad = np.zeros((len(t), len(TOPICS["/quad/state"].columns)))
+    quad[:, 0], quad[:, 1] = t, np.sin(t)
+    ugv = np.zeros((len(t), 4))
+    ugv[:, 0], ugv[:, 1] = t, np.cos(t)
+    whole = FoxgloveDeriver()
+    ref = whole.add("/quad/state", quad) + whole.add("/ugv/state", ugv)
+    assert len(ref) == 4 * 91  # frames 0..90: 3 s at 30 Hz
+    split = FoxgloveDeriver()
+    got = []
+    rng = np.random.default_rng(1)
+    qi = ui = 0
+    while qi < len(t) or ui < len(t):
+        if rng.random() < 0.5 and qi < len(t):
+            n = int(rng.integers(1, 200))
+            got += split.add("/quad/state", quad[qi : qi + n])
+            qi += n
+        elif ui < len(t):
+            n = int(rng.integers(1, 200))
+            got += split.add("/ugv/state", ugv[ui : ui + n])
+            ui += n
+    assert sorted(got) == sorted(ref)
+    kept, last = decimate(quad, -1)
+    assert last == 90 and len(kept) == 91
+    assert np.all(np.diff(kept[:, 0]) > 1 / 30 - 1.001e-3)
