@@ -41,6 +41,7 @@ __all__ = [
     "decode_rows",
     "open_session",
     "read_auth_file",
+    "read_zenoh_config",
 ]
 
 log = logging.getLogger(__name__)
@@ -78,15 +79,24 @@ class BusConfig:
     # Zenoh user/password authentication (`read_auth_file`): the router admits only the
     # users of this file; a client logs in with its first entry. None: no authentication
     auth_file: str | None = None
+    # a Zenoh JSON5 configuration (`read_zenoh_config`) under what this object sets; None:
+    # Zenoh's defaults
+    config_file: str | None = None
 
     @functools.cached_property
     def _credentials(self) -> tuple[str, str]:
         """The auth file's (user, password), read once (not at every connection attempt)."""
         return read_auth_file(self.auth_file)
 
+    @functools.cached_property
+    def _config_text(self) -> str:
+        """The configuration file's text, read and checked once."""
+        return _read_config_text(self.config_file)
+
     def zenoh_config(self, attempt_s: float = CONNECT_ATTEMPT_S) -> zenoh.Config:
         """The session's configuration; a client's connection attempt lasts attempt_s."""
-        conf = zenoh.Config()
+        conf = zenoh.Config() if self.config_file is None else zenoh.Config.from_json5(
+            self._config_text)  # fmt: skip
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("scouting/gossip/enabled", "false")
         if self.router:
@@ -135,6 +145,60 @@ def read_auth_file(path: str) -> tuple[str, str]:
         if sep and user and password:
             return user, password
     raise CommsError(f"Zenoh auth file {path}: no 'user:password' line")
+
+
+# transport/link/tls/* and transport/auth/usrpwd/* values that name files (checked up front:
+# Zenoh would find a missing one only when the session opens, or the router listens)
+_CONFIG_FILES = (
+    "transport/link/tls/root_ca_certificate", "transport/link/tls/listen_certificate",
+    "transport/link/tls/listen_private_key", "transport/link/tls/connect_certificate",
+    "transport/link/tls/connect_private_key", "transport/auth/usrpwd/dictionary_file",
+)  # fmt: skip
+
+
+def _read_config_text(path: str) -> str:
+    """The text of a Zenoh JSON5 configuration that Zenoh accepts and whose files exist;
+    CommsError (one line) if not."""
+    from pathlib import Path
+
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise CommsError(f"Zenoh config {path}: cannot read it: {reason}") from None
+    try:
+        conf = zenoh.Config.from_json5(text)
+    except zenoh.ZError as exc:
+        raise CommsError(f"Zenoh config {path}: {_config_error(str(exc))}") from None
+    for key in _CONFIG_FILES:
+        value = json.loads(conf.get_json(key))
+        if value is None:
+            continue
+        file = Path(value)  # Zenoh takes a relative path from the working directory
+        if not file.is_file() or not os.access(file, os.R_OK):
+            raise CommsError(f"Zenoh config {path}: {key} {value}: no such readable file")
+    return text
+
+
+def _config_error(message: str) -> str:
+    """Zenoh's parse error on one line: "line 3, column 5: expected ..." for a JSON5
+    syntax error (reported as a drawing over several lines), else the message."""
+    import re
+
+    where = re.search(r"-->\s*(\d+):(\d+)", message)
+    what = re.search(r"^\s*=\s*(.+)$", message, re.MULTILINE)
+    if where and what:
+        return f"not JSON5: line {where[1]}, column {where[2]}: {what[1].strip()}"
+    return " ".join(message.split())
+
+
+def read_zenoh_config(path: str) -> zenoh.Config:
+    """A Zenoh JSON5 configuration file as Zenoh reads it (`get_json(KEY)` gives a key's
+    value, Zenoh's default for one the file lacks), checked: readable, JSON5 whose keys and
+    values Zenoh accepts, and every certificate, key or dictionary file it names a readable
+    file (Zenoh takes a relative path from the process's working directory). CommsError
+    (one line, naming the file and the problem) if not."""
+    return zenoh.Config.from_json5(_read_config_text(path))
 
 
 def open_session(cfg: BusConfig) -> zenoh.Session:

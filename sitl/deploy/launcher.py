@@ -34,9 +34,10 @@ then the radio, which hosts the Zenoh endpoint everyone talks through (SIGINT, G
 SIGKILL). A second signal skips the waits.
 
 The Zenoh bus is authenticated by default: unless the options name an auth file
-(`--zenoh-auth`), `launch` writes a per-run secret (`RunSecret`: a random user and
-password, `secrets`) to a file of mode 0600 in a fresh directory of mode 0700 under
-$XDG_RUNTIME_DIR (else the temporary directory), hands it to every process
+(`--zenoh-auth`) or a Zenoh configuration that sets its own (`--zenoh-config`), `launch`
+writes a per-run secret (`RunSecret`: a random user and password, `secrets`) to a file
+of mode 0600 in a fresh directory of mode 0700 under $XDG_RUNTIME_DIR (else the
+temporary directory), hands it to every process
 (`SitlOptions.zenoh_auth`, i.e. `--zenoh-auth FILE`: the radio's router admits only that
 user, every other process logs in with it) and removes the directory when the run ends,
 however it ends (the same `finally` that stops the processes; only a SIGKILL of the
@@ -269,15 +270,26 @@ class RunSecret:
 
 
 def _with_secret(opts: SitlOptions, secret: RunSecret) -> SitlOptions:
-    """opts with a per-run auth file, unless they name one (`--zenoh-auth`). LaunchError
-    if it cannot be written."""
-    if opts.zenoh_auth is not None:
+    """opts with a per-run auth file, unless they name one (`--zenoh-auth`) or their Zenoh
+    configuration (`--zenoh-config`) sets its own user/password authentication (a user, or
+    the router's dictionary file). LaunchError if it cannot be written."""
+    if opts.zenoh_auth is not None or _config_has_usrpwd(opts.zenoh_config):
         return opts
     try:
         return dataclasses.replace(opts, zenoh_auth=str(secret.create()))
     except OSError as exc:
         raise LaunchError(f"cannot write the run's Zenoh secret under {secret.base_dir()}: "
                           f"{exc.strerror or exc}") from None  # fmt: skip
+
+
+def _config_has_usrpwd(path: str | None) -> bool:
+    if path is None:
+        return False
+    from tandem.comms.bus import read_zenoh_config
+
+    conf = read_zenoh_config(path)  # checked by tandem run already: no error here
+    return any(json.loads(conf.get_json(f"transport/auth/usrpwd/{k}")) is not None
+               for k in ("user", "dictionary_file"))  # fmt: skip
 
 
 VEHICLES = ("quad-sim", "ugv-sim", "quad-ctrl", "ugv-ctrl")

@@ -265,19 +265,23 @@ def publish_done(
     return True
 
 
-_AUTH: dict[str, str | None] = {"file": None}
+_AUTH: dict[str, str | None] = {"file": None, "config": None}
 
 
-def set_bus_auth(path: str | None) -> None:
-    """The Zenoh auth file every `open_bus` of this process uses (`--zenoh-auth`); set
-    once at the process's start (`options_from_args`), like the run id."""
+def set_bus_auth(path: str | None, config: str | None = None) -> None:
+    """The Zenoh auth file (`--zenoh-auth`) and Zenoh configuration file (`--zenoh-config`)
+    every `open_bus` of this process uses; set once at the process's start
+    (`options_from_args`), like the run id."""
     _AUTH["file"] = path
+    _AUTH["config"] = config
 
 
 def open_bus(endpoint: str, router: bool = False) -> zenoh.Session:
     """The process's Zenoh session (`say_ready` declares the liveliness token on it), with
-    the process's auth file (`set_bus_auth`) if any."""
-    session = open_session(BusConfig(endpoint=endpoint, router=router, auth_file=_AUTH["file"]))
+    the process's auth file and Zenoh configuration (`set_bus_auth`) if any."""
+    cfg = BusConfig(endpoint=endpoint, router=router, auth_file=_AUTH["file"],
+                    config_file=_AUTH["config"])  # fmt: skip
+    session = open_session(cfg)
     _bus["session"] = session
     return session
 

@@ -40,6 +40,7 @@ QUAD_SYSID, UGV_SYSID = 1, 2
 QUAD_SIM_PORT, UGV_SIM_PORT = 14580, 14581  # onboard-controller links (UDP)
 GCS_PORT = 14550  # where QGroundControl / MAVProxy listen (PX4 SITL sends there)
 ZENOH_AUTH_ENV = "TANDEM_ZENOH_AUTH_FILE"
+ZENOH_CONFIG_ENV = "TANDEM_ZENOH_CONFIG_FILE"
 
 # internal streams (not log topics): name → columns
 RADIO_TX = {"quad": QuadSample._fields, "ugv": UgvSample._fields}  # float64 row columns
@@ -94,6 +95,10 @@ class SitlOptions:
     # Zenoh user/password authentication: a `user:password` file, mode 0600
     # (`tandem.comms.bus.read_auth_file`; else $TANDEM_ZENOH_AUTH_FILE; neither: none)
     zenoh_auth: str | None = None
+    # a Zenoh JSON5 configuration under what tandem sets (mode, endpoint, scouting): TLS,
+    # user/password, access control (`tandem.comms.bus.read_zenoh_config`; else
+    # $TANDEM_ZENOH_CONFIG_FILE; neither: Zenoh's defaults)
+    zenoh_config: str | None = None
 
     def resolve(self) -> Scenario:
         """The scenario with the overrides, validated (ScenarioError if bad)."""
@@ -148,6 +153,8 @@ class SitlOptions:
             out += ["--gains", self.gains]
         if self.zenoh_auth is not None:
             out += ["--zenoh-auth", self.zenoh_auth]
+        if self.zenoh_config is not None:
+            out += ["--zenoh-config", self.zenoh_config]
         if self.realtime:
             out.append("--realtime")
         return out
@@ -209,11 +216,17 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_zenoh_auth_argument(p: argparse.ArgumentParser) -> None:
-    """--zenoh-auth FILE (`tandem run` and the process subcommands)."""
+    """--zenoh-auth FILE and --zenoh-config FILE (`tandem run` and the process
+    subcommands)."""
     p.add_argument("--zenoh-auth", default=None, metavar="FILE",
                    help="Zenoh user/password authentication: FILE holds user:password lines "
                    "(mode 0600); the router admits only them, a client logs in with the "
-                   "first (default: $TANDEM_ZENOH_AUTH_FILE; neither: none)")  # fmt: skip
+                   "first (default: $TANDEM_ZENOH_AUTH_FILE; neither: tandem run writes a "
+                   "per-run secret, a process started alone uses none)")  # fmt: skip
+    p.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="a Zenoh JSON5 configuration (TLS certificates for tls/HOST:PORT "
+                   "endpoints, user/password, access_control) under what tandem sets: mode, "
+                   "endpoint, scouting (default: $TANDEM_ZENOH_CONFIG_FILE)")  # fmt: skip
 
 
 def zenoh_auth_file(given: str | None) -> str | None:
@@ -232,11 +245,34 @@ def zenoh_auth_file(given: str | None) -> str | None:
     return path
 
 
+def zenoh_config_file(given: str | None) -> str | None:
+    """--zenoh-config, else $TANDEM_ZENOH_CONFIG_FILE, as an absolute path, checked
+    (`tandem.comms.bus.read_zenoh_config`: CommsError, one line, if Zenoh would refuse it
+    or a file it names is missing); None: none."""
+    import os
+    from pathlib import Path
+
+    from tandem.comms.bus import read_zenoh_config
+
+    path = given or os.environ.get(ZENOH_CONFIG_ENV) or None
+    if path is None:
+        return None
+    path = str(Path(path).resolve())
+    read_zenoh_config(path)
+    return path
+
+
 def zenoh_security_extra(args: argparse.Namespace) -> dict:
-    """The SitlOptions fields of `tandem run`'s Zenoh security options (--zenoh-auth),
-    checked before anything runs (CommsError, one line)."""
+    """The SitlOptions fields of `tandem run`'s Zenoh security options (--zenoh-auth,
+    --zenoh-config), checked before anything runs (CommsError, one line)."""
+    extra = {}
     auth = zenoh_auth_file(args.zenoh_auth)
-    return {} if auth is None else {"zenoh_auth": auth}
+    if auth is not None:
+        extra["zenoh_auth"] = auth
+    config = zenoh_config_file(getattr(args, "zenoh_config", None))
+    if config is not None:
+        extra["zenoh_config"] = config
+    return extra
 
 
 def add_gains_argument(p: argparse.ArgumentParser) -> None:
@@ -317,10 +353,11 @@ def options_from_args(a: argparse.Namespace) -> SitlOptions:
         signing_key=a.signing_key,
         gains=a.gains,
         zenoh_auth=zenoh_auth_file(a.zenoh_auth),
+        zenoh_config=zenoh_config_file(a.zenoh_config),
     )
     from tandem.sitl.procs.common import set_bus_auth
 
-    set_bus_auth(opts.zenoh_auth)
+    set_bus_auth(opts.zenoh_auth, opts.zenoh_config)
     check_peer_link(opts)
     _check_gcs(opts.gcs, resolve=getattr(a, "process", None) in ("quad-sim", "ugv-sim"))
     try:  # once, at the process's start, before any key is spelled

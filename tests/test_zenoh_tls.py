@@ -1,0 +1,221 @@
+"""Zenoh over TLS (`--zenoh tls/HOST:PORT --zenoh-config FILE`), with certificates made in
+the test by docker/make-secrets.sh (openssl): a lockstep run over TLS gives the same
+/quad/state as over TCP; only a client with the CA, a certificate of that CA and the
+password joins; a bad configuration file is one line and exit status 2 before anything
+starts."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from tandem.analysis.logformat.reader import read_log
+from tests.conftest import free_tcp_port, run_processes
+
+pytestmark = pytest.mark.timeout(240)
+
+REPO = Path(__file__).resolve().parent.parent
+MAKE_SECRETS = REPO / "docker" / "make-secrets.sh"
+TANDEM = [sys.executable, "-m", "tandem.sitl.cli"]
+SCENARIO = "seed-delay-1s"
+RESULT = ("completed", "ended_by", "end_time_s", "final_xy_error_m", "max_xy_error_m",
+          "rms_xy_error_m", "landed", "descents", "aborts")  # fmt: skip
+
+
+def make_secrets(out: Path) -> Path:
+    """docker/make-secrets.sh into out (a CA, the router's certificate for 127.0.0.1 and
+    localhost, a certificate and a password per service)."""
+    if shutil.which("openssl") is None:
+        pytest.skip("needs the openssl command")
+    r = subprocess.run(["sh", str(MAKE_SECRETS), "-d", str(out)], capture_output=True,
+                       text=True, timeout=120, check=False)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def secrets(tmp_path_factory) -> Path:
+    return make_secrets(tmp_path_factory.mktemp("pki") / "secrets")
+
+
+def run_config(secrets: Path, path: Path, client: str = "radio") -> Path:
+    """One --zenoh-config for every process of a `tandem run` over TLS: the radio listens
+    with the router's certificate, every process connects with `client`'s (mTLS)."""
+    tls = {
+        "root_ca_certificate": str(secrets / "ca.pem"),
+        "listen_certificate": str(secrets / "router.pem"),
+        "listen_private_key": str(secrets / "router.key"),
+        "connect_certificate": str(secrets / f"{client}.pem"),
+        "connect_private_key": str(secrets / f"{client}.key"),
+        "enable_mtls": True,
+    }
+    path.write_text(
+        "// a tandem run over TLS\n" + json.dumps({"transport": {"link": {"tls": tls}}})
+    )
+    return path
+
+
+def client(endpoint: str, tls: dict | None = None, auth: Path | None = None,
+           password: str | None = None) -> zenoh.Session:  # fmt: skip
+    """A Zenoh client of endpoint with these transport/link/tls settings and the
+    user:password of auth (password: another one instead)."""
+    conf = zenoh.Config.from_json5(json.dumps({"transport": {"link": {"tls": tls or {}}}}))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("connect/timeout_ms", "1000")
+    if auth is not None:
+        user, _, secret = auth.read_text().strip().partition(":")
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password or secret))
+    return zenoh.open(conf)
+
+
+def client_tls(secrets: Path, name: str = "quad-ctrl") -> dict:
+    return {
+        "root_ca_certificate": str(secrets / "ca.pem"),
+        "connect_certificate": str(secrets / f"{name}.pem"),
+        "connect_private_key": str(secrets / f"{name}.key"),
+        "enable_mtls": True,
+    }
+
+
+def _run(out: Path, duration_s: float, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run([*TANDEM, "run", SCENARIO, "--duration", f"{duration_s:g}", "--out",
+                           str(out), "--quiet", "--json", *extra],
+                          capture_output=True, text=True, timeout=180, check=False)  # fmt: skip
+
+
+def _result(out: Path) -> dict:
+    summary = json.loads((out / "summary.json").read_text())
+    return {k: summary[k] for k in RESULT}
+
+
+def test_a_lockstep_run_over_tls_equals_the_same_run_over_tcp(tmp_path, secrets):
+    tcp = _run(tmp_path / "tcp", 10.0)
+    assert tcp.returncode == 0, tcp.stderr[-2000:]
+    endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
+    cfg = run_config(secrets, tmp_path / "tls.json5")
+    tls = _run(tmp_path / "tls", 10.0, "--zenoh", endpoint, "--zenoh-config", str(cfg))
+    assert tls.returncode == 0, tls.stderr[-2000:]
+    assert _result(tmp_path / "tls") == _result(tmp_path / "tcp")
+    a = read_log(tmp_path / "tls" / "run.mcap", ["/quad/state"]).rows["/quad/state"]
+    b = read_log(tmp_path / "tcp" / "run.mcap", ["/quad/state"]).rows["/quad/state"]
+    assert a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+def _wait_radio(proc: subprocess.Popen, endpoint: str, tls: dict, auth: Path) -> zenoh.Session:
+    """A client with everything it needs, once the run's radio listens."""
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            return client(endpoint, tls, auth)
+        except zenoh.ZError:
+            time.sleep(0.2)
+    pytest.fail(f"no client joined the TLS run (exit {proc.poll()})")
+
+
+def test_only_a_client_with_the_ca_its_certificate_and_the_password_joins(tmp_path, secrets):
+    """During a TLS run (mTLS, user/password): the client with the CA, a certificate of
+    the CA and the password joins and sees the run's keys; without the CA, without a
+    certificate, with a certificate of another CA, over plain TCP on the same port, or
+    with a wrong password, it cannot open a session."""
+    port = free_tcp_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    cfg = run_config(secrets, tmp_path / "tls.json5")
+    auth = tmp_path / "zenoh-auth"
+    auth.write_text("tandem:correct-horse-battery\n")
+    auth.chmod(0o600)
+    other = make_secrets(tmp_path / "other-ca")
+    proc = subprocess.Popen([*TANDEM, "run", SCENARIO, "--duration", "600", "--out",
+                             str(tmp_path / "run"), "--quiet", "--zenoh", endpoint,
+                             "--zenoh-config", str(cfg), "--zenoh-auth", str(auth)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)  # fmt: skip
+    try:
+        good = _wait_radio(proc, endpoint, client_tls(secrets), auth)
+        seen: list[str] = []
+        sub = good.declare_subscriber("tandem/**", lambda s: seen.append(str(s.key_expr)))
+        deadline = time.monotonic() + 30
+        while not any("/log/" in k for k in seen) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        sub.undeclare()
+        good.close()
+        assert any("/log/" in k for k in seen), seen[:5]
+        no_ca = {k: v for k, v in client_tls(secrets).items() if k != "root_ca_certificate"}
+        no_cert = {"root_ca_certificate": str(secrets / "ca.pem")}
+        foreign = {**client_tls(other), "root_ca_certificate": str(secrets / "ca.pem")}
+        refused = {
+            "no CA": (endpoint, no_ca, auth, None),
+            "no certificate": (endpoint, no_cert, auth, None),
+            "another CA's certificate": (endpoint, foreign, auth, None),
+            "plain TCP": (f"tcp/127.0.0.1:{port}", None, auth, None),
+            "wrong password": (endpoint, client_tls(secrets), auth, "wrong"),
+            "no password": (endpoint, client_tls(secrets), None, None),
+        }
+        joined = []
+        for what, args in refused.items():
+            try:
+                client(*args).close()
+                joined.append(what)
+            except zenoh.ZError:
+                pass
+        assert joined == [], f"joined the TLS run: {joined}"
+        assert proc.poll() is None, proc.stderr.read()[-2000:] if proc.stderr else ""
+        os.kill(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            for pid in run_processes(proc.pid):
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 128 + signal.SIGINT, err[-2000:]
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (None, "cannot read it: No such file or directory"),
+        ("{ transport: { link: ", "not JSON5: line 1, column"),
+        ("{ transprot: {} }", "unknown field `transprot`"),
+        ('{ transport: { link: { tls: { enable_mtls: "yes" } } } }', "invalid type"),
+        ('{ transport: { link: { tls: { root_ca_certificate: "/no/such/ca.pem" } } } }',
+         "transport/link/tls/root_ca_certificate /no/such/ca.pem: no such readable file"),
+    ],
+)  # fmt: skip
+@pytest.mark.parametrize("command", ["run", "radio"])
+def test_a_bad_zenoh_config_is_one_line_and_exit_2(tmp_path, content, message, command):
+    path = tmp_path / "zenoh.json5"
+    if content is not None:
+        path.write_text(content)
+    extra = ["--out", str(tmp_path / "run")] if command == "run" else []
+    r = subprocess.run([*TANDEM, command, SCENARIO, "--duration", "2", *extra,
+                        "--zenoh-config", str(path)],
+                       capture_output=True, text=True, timeout=60, check=False)  # fmt: skip
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0] and str(path) in lines[0], r.stderr
+    assert not (tmp_path / "run").exists()  # refused before anything started
+
+
+def test_tandem_run_reads_the_zenoh_config_from_the_environment(tmp_path):
+    path = tmp_path / "zenoh.json5"
+    path.write_text("{ transprot: {} }")
+    env = {**os.environ, "TANDEM_ZENOH_CONFIG_FILE": str(path)}
+    r = subprocess.run([*TANDEM, "run", SCENARIO, "--duration", "2", "--out",
+                        str(tmp_path / "run")], capture_output=True, text=True, timeout=60,
+                       check=False, env=env)  # fmt: skip
+    assert r.returncode == 2 and "unknown field `transprot`" in r.stderr, r.stderr
