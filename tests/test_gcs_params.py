@@ -1,0 +1,411 @@
+"""The ground-station parameter protocol, HOME_POSITION and the wall-clock heartbeat.
+
+Layers: `GcsEndpoint` units against a raw UDP ground station; the parameter table
+(`tandem.sitl.procs.vehicle_params`) against the scenario, the built-in controllers'
+`retune` and the README; real `tandem run`s (lockstep and real time) driven over real
+UDP by a raw pymavlink ground station. No mocks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tandem.analysis.logformat.reader import read_log
+from tandem.analysis.logformat.schema import TOPICS
+from tandem.comms.frames import DEFAULT_HOME
+from tandem.comms.gcs import GcsEndpoint, GcsParam, Telemetry
+from tandem.sitl.procs.vehicle_params import (
+    LOCKSTEP_REFUSAL,
+    PARAMS,
+    VEHICLE_CODE,
+    gcs_params,
+    param_by_name,
+    readme_table,
+)
+from tandem.sitl.scenario import load_scenario
+from tandem.sitl.sim.control_step import build_controllers
+from tandem.sitl.sim.engine import run_inprocess
+from tests.gcs_helpers import RawGroundStation, TandemRun, mavlink2
+
+pytestmark = pytest.mark.timeout(120)
+
+ROOT = Path(__file__).resolve().parents[1]
+TEL = Telemetry(1.0, 2.0, -3.0, armed=True)
+QUAD, UGV = 1, 2
+SPECS = [
+    GcsParam("RO_GAIN", 2.5, why_read_only="fixed for the run"),
+    GcsParam("W_ERR_M", 0.15, writable=True, lo_value=0.001, hi_value=10.0),
+    GcsParam("W_COUNT", 3.0, writable=True, lo_value=0.0, hi_value=100.0, integer=True),
+]
+
+
+def _is(name: str, sysid: int | None = None):
+    return lambda m: m.get_type() == name and (sysid is None or m.get_srcSystem() == sysid)
+
+
+@pytest.fixture
+def gs():
+    station = RawGroundStation()
+    yield station
+    station.close()
+
+
+@pytest.fixture
+def endpoint(gs):
+    """A quadrotor endpoint on the wall clock (its own thread polls and heartbeats)."""
+    with GcsEndpoint(QUAD, "quadrotor", remote=("127.0.0.1", gs.port), params=SPECS) as ep:
+        ep.update(0.0, TEL)
+        ep.start_wall_clock()
+        gs.wait_for(_is("HEARTBEAT", QUAD), 5.0)
+        yield ep
+
+
+# --- GcsEndpoint units ---------------------------------------------------------------------
+
+
+def test_wall_clock_heartbeats_without_any_sim_time(gs):
+    with GcsEndpoint(QUAD, "quadrotor", remote=("127.0.0.1", gs.port),
+                     heartbeat_period_s=0.5) as ep:  # fmt: skip
+        ep.start_wall_clock()  # no update() at all: a sim blocked before its first step
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 2.6:
+            gs.read(0.05)
+    beats = [t for t, m in gs.received if m.get_type() == "HEARTBEAT"]
+    assert len(beats) >= 5  # t = 0, 0.5, ..., 2.5 s of wall time
+    assert max(np.diff(beats)) < 0.5 + 0.3
+    hb = next(m for _, m in gs.received if m.get_type() == "HEARTBEAT")
+    assert hb.system_status == mavlink2.MAV_STATE_STANDBY  # no telemetry yet: not armed
+    kinds = {m.get_type() for _, m in gs.received}
+    assert {"HOME_POSITION", "GPS_GLOBAL_ORIGIN"} <= kinds  # sent at start
+
+
+def test_sim_time_update_sends_no_heartbeat_on_the_wall_clock(gs):
+    with GcsEndpoint(QUAD, "quadrotor", remote=("127.0.0.1", gs.port),
+                     heartbeat_period_s=100.0) as ep:  # fmt: skip
+        ep.start_wall_clock()
+        for k in range(400):  # 40 s of sim time in a moment of wall time
+            ep.update(k * 0.1, TEL)
+        time.sleep(0.2)
+        assert ep.counters["tx.HEARTBEAT"] == 1  # the wall clock's first, not 40 sim seconds'
+        assert ep.counters["tx.ATTITUDE"] == 400
+
+
+def test_list_and_read_answered_by_the_wall_clock_thread(gs, endpoint):
+    got = gs.all_params(QUAD, 5.0)
+    assert {k: m.param_value for k, m in got.items()} == pytest.approx(
+        {s.name: s.value for s in SPECS}
+    )
+    assert [got[s.name].param_index for s in SPECS] == [0, 1, 2]
+    assert {m.param_count for m in got.values()} == {3}
+    assert {m.param_type for m in got.values()} == {mavlink2.MAV_PARAM_TYPE_REAL32}
+    gs.send(QUAD, gs.mav.param_request_read_encode(QUAD, 1, b"", 2))
+    m = gs.wait_for(_is("PARAM_VALUE", QUAD), 5.0)
+    assert (m.param_id, m.param_index, m.param_value) == ("W_COUNT", 2, 3.0)
+
+
+def test_accepted_set_answers_the_new_value_and_is_queued(gs, endpoint):
+    answer, texts = gs.param_set(QUAD, "W_ERR_M", 0.3)
+    assert answer.param_value == pytest.approx(0.3)
+    assert texts == []
+    changes = endpoint.take_param_changes()
+    assert [(c.name, c.index, c.old) for c in changes] == [("W_ERR_M", 1, 0.15)]
+    assert changes[0].new == 0.3  # the decimal the user typed, not 0.30000001192...
+    assert endpoint.params["W_ERR_M"] == 0.3
+    assert endpoint.take_param_changes() == []
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "reason"),
+    [
+        ("RO_GAIN", 3.0, "RO_GAIN is read-only: fixed for the run"),
+        ("W_ERR_M", 50.0, "W_ERR_M not set: 50 is outside [0.001, 10]"),
+        ("W_ERR_M", float("nan"), "W_ERR_M not set: nan is not a finite number"),
+        ("W_COUNT", 2.5, "W_COUNT not set: 2.5 is not an integer"),
+    ],
+)
+def test_refused_set_answers_the_unchanged_value_and_the_reason(gs, endpoint, name, value,
+                                                                 reason):  # fmt: skip
+    before = endpoint.params[name]
+    answer, texts = gs.param_set(QUAD, name, value)
+    assert answer.param_value == pytest.approx(before)
+    assert texts == [reason]
+    assert endpoint.params[name] == before
+    assert endpoint.take_param_changes() == []
+
+
+def test_refuse_param_set_refuses_even_writable_ones_with_a_long_reason_in_chunks(gs):
+    with GcsEndpoint(QUAD, "quadrotor", remote=("127.0.0.1", gs.port), params=SPECS,
+                     refuse_param_set=LOCKSTEP_REFUSAL) as ep:  # fmt: skip
+        ep.start_wall_clock()
+        gs.wait_for(_is("HEARTBEAT", QUAD), 5.0)
+        answer, texts = gs.param_set(QUAD, "W_ERR_M", 0.3)
+        assert answer.param_value == pytest.approx(0.15)
+        assert texts == [f"W_ERR_M not set: {LOCKSTEP_REFUSAL}"]
+        assert len(texts[0]) > 50  # more than one STATUSTEXT chunk, joined by id
+        assert ep.take_param_changes() == []
+
+
+@pytest.mark.parametrize(
+    ("command", "param1", "wanted"),
+    [
+        (mavlink2.MAV_CMD_REQUEST_MESSAGE, mavlink2.MAVLINK_MSG_ID_HOME_POSITION, "HOME_POSITION"),
+        (mavlink2.MAV_CMD_GET_HOME_POSITION, 0.0, "HOME_POSITION"),
+        (mavlink2.MAV_CMD_REQUEST_MESSAGE, mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+         "GPS_GLOBAL_ORIGIN"),
+    ],
+)  # fmt: skip
+def test_home_and_origin_on_request(gs, command, param1, wanted):
+    # no wall clock here: the only HOME_POSITION / GPS_GLOBAL_ORIGIN is the answer
+    with GcsEndpoint(QUAD, "quadrotor", remote=("127.0.0.1", gs.port)) as ep:
+        ep.update(0.0, TEL)
+        gs.wait_for(_is("HEARTBEAT", QUAD), 5.0)
+        gs.send(QUAD, gs.mav.command_long_encode(QUAD, 1, command, 0, param1, 0, 0, 0, 0, 0, 0))
+        deadline = time.monotonic() + 5.0
+        kinds: list[str] = []
+        while "COMMAND_ACK" not in kinds or wanted not in kinds:
+            assert time.monotonic() < deadline, f"got only {kinds}"
+            ep.poll()
+            kinds += [m.get_type() for m in gs.read(0.01)]
+    msgs = [m for _, m in gs.received]
+    ack = next(m for m in msgs if m.get_type() == "COMMAND_ACK")
+    assert (ack.command, ack.result) == (command, mavlink2.MAV_RESULT_ACCEPTED)
+    assert kinds.index("COMMAND_ACK") < kinds.index(wanted)
+    m = next(m for m in msgs if m.get_type() == wanted)
+    lat, lon, alt = DEFAULT_HOME
+    assert (m.latitude, m.longitude, m.altitude) == (round(lat * 1e7), round(lon * 1e7),
+                                                     round(alt * 1000))  # fmt: skip
+    if wanted == "HOME_POSITION":
+        assert (m.x, m.y, m.z) == (0.0, 0.0, 0.0)  # home is the NED origin
+
+
+def test_telemetry_has_a_3d_gps_fix_and_a_healthy_gps(gs):
+    with GcsEndpoint(QUAD, "quadrotor", remote=("127.0.0.1", gs.port)) as ep:
+        ep.update(0.0, TEL)
+        gs.wait_for(_is("EXTENDED_SYS_STATE"), 5.0)  # the burst's last message
+    msgs = {m.get_type(): m for _, m in gs.received}
+    gps, status = msgs["GPS_RAW_INT"], msgs["SYS_STATUS"]
+    assert gps.fix_type == mavlink2.GPS_FIX_TYPE_3D_FIX and gps.satellites_visible >= 8
+    bit = mavlink2.MAV_SYS_STATUS_SENSOR_GPS
+    assert status.onboard_control_sensors_present & status.onboard_control_sensors_health & bit
+
+
+# --- the parameter table -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("vehicle", ["quad", "ugv"])
+def test_table_names_fit_mavlink_and_values_come_from_the_scenario(vehicle):
+    names = [p.name for p in PARAMS[vehicle]]
+    assert len(set(names)) == len(names)
+    assert all(re.fullmatch(r"[A-Z0-9_]{1,16}", n) for n in names)
+    sc = load_scenario("seed-delay-1s")
+    specs = gcs_params(sc, vehicle, realtime=True, retunable=True)
+    values = {s.name: s.value for s in specs}
+    assert values["TND_DELAY_S"] == sc.delay_s
+    assert values["TND_K21"] == sc.design.K[1][0]
+    assert values["SNS_POS_SD"] == sc.noise.position_m
+    assert values["FS_GRACE_S"] == sc.failsafe.grace_s
+    for p, s in zip(PARAMS[vehicle], specs, strict=True):
+        assert s.writable == (p.side != "fixed")
+        assert not p.integer or float(s.value).is_integer()
+        if s.writable:
+            assert p.lo_value <= s.value <= p.hi_value, p.name
+
+
+def test_noise_off_or_a_controller_without_retune_makes_them_read_only():
+    sc = load_scenario("ideal-delay-1s")  # noise off
+    assert not sc.noise_on
+    specs = {s.name: s for s in gcs_params(sc, "quad", realtime=True, retunable=False)}
+    assert not specs["SNS_POS_SD"].writable
+    assert specs["SNS_POS_SD"].why_read_only == "noise is off in this scenario"
+    assert not specs["LND_DESC_ERR"].writable
+
+
+def _retuned_value(ctrl, section: str, field: str) -> float:
+    holder = {"landing": lambda: ctrl.supervisor.params, "failsafe": lambda: ctrl.failsafe.params,
+              "estimator": lambda: ctrl.estimator}[section]()  # fmt: skip
+    return getattr(holder, field)
+
+
+@pytest.mark.parametrize("vehicle", ["quad", "ugv"])
+def test_every_controller_side_parameter_is_retunable_by_the_builtin_controller(vehicle):
+    sc = load_scenario("seed-delay-1s")
+    quad, ugv = build_controllers(sc)
+    ctrl = quad if vehicle == "quad" else ugv
+    controller_side = [p for p in PARAMS[vehicle] if p.side == "controller"]
+    assert controller_side
+    for p in controller_side:
+        new = min(p.hi_value, max(p.lo_value, p.value(sc) * 1.5 + 0.01))
+        ctrl.retune(p.section, p.field, new)
+        assert _retuned_value(ctrl, p.section, p.field) == new, p.name
+    for p in PARAMS[vehicle]:
+        if p.side == "fixed" and p.section is not None:
+            with pytest.raises(ValueError, match="cannot be changed at run time"):
+                ctrl.retune(p.section, p.field, p.value(sc))
+
+
+def test_retune_changes_what_the_controller_computes():
+    sc = load_scenario("seed-delay-1s")
+    quad, _ = build_controllers(sc)
+    quad.retune("failsafe", "grace_s", 2.0)
+    assert quad.failsafe.after_s == pytest.approx(sc.delay_s + 2.0)
+    quad.retune("failsafe", "hold_pole_radps", 1.0)
+    assert quad.hold_gains == (1.0, 4.0, 6.0, 4.0)
+    quad.retune("estimator", "attitude_crossover_radps", 2.0)
+    assert quad.att_gain == pytest.approx(2.0 * sc.control_dt_s)
+    with pytest.raises(ValueError):
+        quad.retune("landing", "descend_error_m", -1.0)  # LandingParams refuses it
+    assert quad.supervisor.params.descend_error_m == sc.landing.descend_error_m
+
+
+@pytest.mark.parametrize("vehicle", ["quad", "ugv"])
+def test_readme_lists_every_parameter_with_its_unit(vehicle):
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    # each row's name and unit cells ("`NAME` | unit") must appear in the README's table
+    cells = [" | ".join(row.split(" | ")[1:3]) for row in readme_table(vehicle).splitlines()[2:]]
+    missing = [c for c in cells if f"| {c} |" not in readme]
+    assert not missing, f"README.md lacks the {vehicle} parameter rows: {missing[:3]} ..."
+
+
+def test_params_topic_has_numeric_columns_in_the_schema():
+    topic = TOPICS["/params"]
+    assert topic.columns == ("t_s", "step", "vehicle", "param_index", "old_value", "new_value")
+
+
+# --- real runs -----------------------------------------------------------------------------
+
+
+def _wait_both(gs: RawGroundStation, timeout_s: float = 30.0) -> None:
+    seen: set[int] = set()
+
+    def both(m) -> bool:
+        if m.get_type() == "HEARTBEAT":
+            seen.add(m.get_srcSystem())
+        return seen >= {QUAD, UGV}
+
+    gs.wait_for(both, timeout_s)
+
+
+def _rows(out: Path, topic: str) -> np.ndarray:
+    return read_log(out / "run.mcap").rows.get(topic, np.zeros((0, len(TOPICS[topic].columns))))
+
+
+def test_lockstep_run_lists_refuses_answers_home_and_stays_bit_identical(tmp_path):
+    """A busy ground station on one lockstep run, nobody on a twin run: same states."""
+    sc = load_scenario("seed-delay-1s")
+    gs, quiet_gs = RawGroundStation(), RawGroundStation()
+    with (
+        TandemRun(tmp_path / "busy", "seed-delay-1s", "--duration", "10", gcs_port=gs.port) as busy,
+        TandemRun(tmp_path / "quiet", "seed-delay-1s", "--duration", "10",
+                  gcs_port=quiet_gs.port) as quiet,
+    ):  # fmt: skip
+        stop = threading.Event()
+
+        def listen() -> None:  # the quiet run's ground station only listens
+            while not stop.is_set():
+                quiet_gs.read(0.1)
+
+        drain = threading.Thread(target=listen)
+        drain.start()
+        try:
+            _wait_both(gs)
+            for sysid, vehicle in ((QUAD, "quad"), (UGV, "ugv")):
+                got = gs.all_params(sysid)
+                table = PARAMS[vehicle]
+                assert sorted(got) == sorted(p.name for p in table)
+                for i, p in enumerate(table):
+                    m = got[p.name]
+                    assert (m.param_index, m.param_count) == (i, len(table))
+                    assert m.param_value == pytest.approx(p.value(sc), rel=1e-6, abs=1e-9)
+                answer, texts = gs.param_set(sysid, "FS_GRACE_S", 0.5)  # writable in real time
+                assert answer.param_value == pytest.approx(sc.failsafe.grace_s)
+                assert texts == [f"FS_GRACE_S not set: {LOCKSTEP_REFUSAL}"]
+                answer, texts = gs.param_set(sysid, "TND_DELAY_S", 2.0)
+                assert answer.param_value == pytest.approx(sc.delay_s)
+                assert texts == ["TND_DELAY_S is read-only: fixed for the run"]
+                ack = gs.command(sysid, mavlink2.MAV_CMD_REQUEST_MESSAGE,
+                                 mavlink2.MAVLINK_MSG_ID_HOME_POSITION)  # fmt: skip
+                assert ack.result == mavlink2.MAV_RESULT_ACCEPTED
+                home = gs.wait_for(_is("HOME_POSITION", sysid))
+                assert home.latitude == round(DEFAULT_HOME[0] * 1e7)
+            assert busy.proc.poll() is None, "the run ended before the ground station was done"
+            busy.finish()
+            quiet.finish()
+        finally:
+            stop.set()
+            drain.join(5)
+            gs.close()
+            quiet_gs.close()
+    assert _rows(tmp_path / "busy", "/params").shape[0] == 0
+    for topic in ("/quad/state", "/ugv/state", "/quad/command"):
+        a, b = _rows(tmp_path / "busy", topic), _rows(tmp_path / "quiet", topic)
+        assert a.shape == b.shape and a.shape[0] > 0
+        assert np.array_equal(a, b, equal_nan=True), topic
+
+
+def test_realtime_set_is_applied_at_the_next_step_logged_and_used(tmp_path):
+    sc = load_scenario("seed-delay-1s")
+    gs = RawGroundStation()
+    out = tmp_path / "rt"
+    sets = {  # the safe trigger fires as soon as a UGV sample arrives; measurement noise up
+        QUAD: [("LND_DESC_ERR", 10.0), ("LND_DESC_SPD", 10.0), ("LND_SETTLE_S", 0.0),
+               ("SNS_POS_SD", 1.5)],
+        UGV: [("FS_GRACE_S", 0.5)],
+    }  # fmt: skip
+    try:
+        with TandemRun(out, "seed-delay-1s", "--realtime", "--duration", "6",
+                       gcs_port=gs.port) as run:  # fmt: skip
+            _wait_both(gs)
+            for sysid, items in sets.items():
+                for name, value in items:
+                    answer, texts = gs.param_set(sysid, name, value)
+                    assert answer.param_value == pytest.approx(value) and texts == [], name
+            answer, texts = gs.param_set(QUAD, "LND_DESC_ERR", 50.0)
+            assert answer.param_value == pytest.approx(10.0)
+            assert texts == ["LND_DESC_ERR not set: 50 is outside [0.001, 10]"]
+            run.finish()
+    finally:
+        gs.close()
+    rows = _rows(out, "/params")
+    col = {c: i for i, c in enumerate(TOPICS["/params"].columns)}
+    logged = {(int(r[col["vehicle"]]), int(r[col["param_index"]])): r for r in rows}
+    assert len(rows) == 5
+    for sysid, items in sets.items():
+        vehicle = "quad" if sysid == QUAD else "ugv"
+        for name, value in items:
+            index, p = param_by_name(vehicle, name)
+            r = logged[(VEHICLE_CODE[vehicle], index)]
+            assert r[col["old_value"]] == pytest.approx(p.value(sc))
+            assert r[col["new_value"]] == pytest.approx(value)
+            assert r[col["step"]] == round(r[col["t_s"]] * sc.control_rate_hz)
+    # used: the descent starts at the first control step with a UGV sample (t = τ), or at
+    # the step the thresholds changed if that is later ...
+    t_applied = max(logged[(VEHICLE_CODE["quad"], param_by_name("quad", n)[0])][0]
+                    for n in ("LND_DESC_ERR", "LND_DESC_SPD", "LND_SETTLE_S"))  # fmt: skip
+    landing = _rows(out, "/landing")
+    descents = landing[landing[:, 1] == 1]
+    assert descents.shape[0] >= 1
+    assert descents[0, 0] == pytest.approx(max(sc.delay_s, t_applied), abs=0.05)
+    # ... and the quadrotor's position noise is the new σ from its /params step on
+    t_set = logged[(VEHICLE_CODE["quad"], param_by_name("quad", "SNS_POS_SD")[0])][0]
+    state, meas = _rows(out, "/quad/state"), _rows(out, "/quad/measured")
+    true_x = dict(zip(np.round(state[:, 0] * 1000).astype(int), state[:, 1], strict=True))
+    after = meas[meas[:, 0] > t_set]
+    err = after[:, 1] - np.array([true_x[k] for k in np.round(after[:, 0] * 1000).astype(int)])
+    assert 1.3 < float(np.std(err)) < 1.7  # the scenario's σ is 0.1 m
+    assert math.isclose(sc.noise.position_m, 0.1)
+
+
+def test_without_the_changes_no_descent_starts_by_6_s():
+    """The oracle of the test above: the same scenario, unchanged, in the engine."""
+    sc = load_scenario("seed-delay-1s")
+    rec = run_inprocess(dataclasses.replace(sc, duration_s=6.0))
+    landing = np.asarray(rec.rows["/landing"]).reshape(-1, len(TOPICS["/landing"].columns))
+    assert not np.any(landing[:, 1] == 1)
