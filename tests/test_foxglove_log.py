@@ -309,3 +309,38 @@ def test_decimation_and_the_join_of_separate_streams():
     kept, last = decimate(quad, -1)
     assert last == 90 and len(kept) == 91
     assert np.all(np.diff(kept[:, 0]) > 1 / 30 - 1.001e-3)
+
+
+def test_the_layout_names_only_topics_fields_and_frames_that_logs_have():
+    """docs/foxglove-layout.json (Foxglove's export format): each Plot path is a column of
+    a flat topic, each 3D, Map and Log topic a well-known one, each frame one we send."""
+    layout = json.loads((Path(__file__).resolve().parents[1] / "docs/foxglove-layout.json")
+                        .read_text())  # fmt: skip
+    panels = layout["configById"]
+    assert {key.split("!")[0] for key in panels} == {"3D", "map", "Plot", "RosOut"}
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(panels)  # every panel placed, once
+    frames = {"world", "quad", "ugv", "deck"}
+    plotted = 0
+    for key, cfg in panels.items():
+        kind = key.split("!")[0]
+        if kind == "Plot":
+            for s in cfg["paths"]:
+                for path in (s["value"], s.get("xValuePath")):
+                    if path is None:
+                        continue
+                    topic, _, field = path.rpartition(".")
+                    assert field in TOPICS[topic].columns, path
+                    plotted += 1
+        elif kind == "3D":
+            assert set(cfg["topics"]) <= set(WELL_KNOWN) and cfg["followTf"] in frames
+            assert {k.removeprefix("frame:") for k in cfg["transforms"]} <= frames
+        elif kind == "map":
+            assert cfg["followTopic"] in (QUAD_FIX_TOPIC, UGV_FIX_TOPIC)
+            assert set(cfg["topicColors"]) == {QUAD_FIX_TOPIC, UGV_FIX_TOPIC}
+        else:
+            assert cfg["topicToRender"] == LOG_TOPIC
+    assert plotted >= 9  # figs. 1/4 (2 series), 2/5 (2 × x, y), 3 (x, y, z), landing
