@@ -15,6 +15,7 @@ Protocol reference: https://chromedevtools.github.io/devtools-protocol/
 from __future__ import annotations
 
 import base64
+import collections
 import contextlib
 import itertools
 import json
@@ -34,6 +35,7 @@ __all__ = ["CHROMIUM_NAMES", "CdpError", "Chromium", "Page", "find_chromium"]
 CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
 START_TIMEOUT_S = 30.0  # wall time for the browser to write DevToolsActivePort
 CALL_TIMEOUT_S = 30.0  # wall time for one CDP command's answer
+BACKLOG_EVENTS = 10_000  # the newest events kept for `Chromium.wait_event`
 
 
 class CdpError(RuntimeError):
@@ -123,6 +125,10 @@ class Chromium:
         self.window = window
         self._ids = itertools.count(1)
         self._pages: dict[str, Page] = {}
+        # events seen, for wait_event (a load event can come before navigate's answer)
+        self._backlog: collections.deque[tuple[str | None, str, dict]] = collections.deque(
+            maxlen=BACKLOG_EVENTS
+        )
         self._ws: ClientConnection | None = None
         self._proc: subprocess.Popen | None = None
         self._profile: tempfile.TemporaryDirectory | None = None
@@ -209,27 +215,35 @@ class Chromium:
                 return reply.get("result", {})
 
     def wait_event(self, session_id: str, method: str, timeout_s: float = CALL_TIMEOUT_S) -> dict:
-        """Dispatch messages until the page's event `method` arrives; its params."""
+        """The params of the page's event `method`: one that came while a command waited for
+        its answer (taken from the backlog), else the next to arrive."""
+        for i, (sid, name, params) in enumerate(self._backlog):
+            if sid == session_id and name == method:
+                del self._backlog[i]
+                return params
         deadline = time.monotonic() + timeout_s
         while True:
             msg = self._receive(deadline, method)
             if msg.get("method") == method and msg.get("sessionId") == session_id:
+                self._backlog.pop()  # _receive kept it: taken now
                 return msg.get("params", {})
 
     def _receive(self, deadline: float, waiting_for: str) -> dict:
         """The next message (events go to their page's problem list on the way)."""
         left = deadline - time.monotonic()
         if left <= 0:
-            raise CdpError(f"no answer to {waiting_for} within {CALL_TIMEOUT_S} s")
+            raise CdpError(f"no answer to {waiting_for} in time")
         try:
             raw = self._ws.recv(timeout=left)
         except TimeoutError:
-            raise CdpError(f"no answer to {waiting_for} within {CALL_TIMEOUT_S} s") from None
+            raise CdpError(f"no answer to {waiting_for} in time") from None
         msg = json.loads(raw)
         if "method" in msg:
+            params = msg.get("params", {})
             page = self._pages.get(msg.get("sessionId", ""))
             if page is not None:
-                page._event(msg["method"], msg.get("params", {}))
+                page._event(msg["method"], params)
+            self._backlog.append((msg.get("sessionId"), msg["method"], params))
         return msg
 
     def open(self, url: str, timeout_s: float = CALL_TIMEOUT_S) -> Page:
@@ -243,8 +257,12 @@ class Chromium:
         nav = page.call("Page.navigate", url=url)
         if nav.get("errorText"):
             raise CdpError(f"navigation to {url} failed: {nav['errorText']}")
-        self.wait_event(session, "Page.loadEventFired", timeout_s)
-        return page
+        # the load event of this document (about:blank's may come late: not that one)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self.wait_event(session, "Page.loadEventFired", deadline - time.monotonic())
+            if page.evaluate("document.readyState === 'complete' && location.href") == url:
+                return page
 
     def close(self) -> None:
         """Browser.close, then end the process group (SIGKILL after 5 s), remove the profile."""
