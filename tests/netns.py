@@ -297,7 +297,7 @@ def radio_figures(run_dir: Path) -> dict:
     is a whole number of control periods); late_steps_q2u / _u2q: steps that used an
     older sample than the one stamped t − τ (`tandem.analysis.radio_stats`); link_late_q2u
     / _u2q: samples the radio got after their due time (/radio/link status 1);
-    radio_counts: the summary's; ended_by.
+    radio_counts, real_time_factor, ended_by, completed: the summary's.
     """
     import numpy as np
 
@@ -323,6 +323,7 @@ def radio_figures(run_dir: Path) -> dict:
         "link_late_u2q": int(np.count_nonzero((link[:, 1] == 1) & (link[:, 4] == 1))),
         "link_carried": int(link.shape[0]),
         "radio_counts": summary.get("radio_counts"), "ended_by": summary.get("ended_by"),
+        "real_time_factor": summary.get("real_time_factor"),
         "completed": summary.get("completed"),
     }  # fmt: skip
 

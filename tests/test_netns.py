@@ -112,14 +112,17 @@ def test_real_time_with_50_ms_of_network_latency_delivers_every_sample_at_tau(
           f"{_ms(rtt)}; realized delay error max |used − stamp − τ| q2u {f['err_q2u_s']:.3g} s, "
           f"u2q {f['err_u2q_s']:.3g} s over {f['rows']} of {f['steps']} steps; late steps "
           f"{f['late_steps_q2u']} / {f['late_steps_u2q']}; radio counts {f['radio_counts']}; "
-          f"wall {wall:.1f} s; link {link}")  # fmt: skip
+          f"real-time factor {f['real_time_factor']:.3f}; wall {wall:.1f} s; "
+          f"link {link}")  # fmt: skip
     assert min(rtt) > 2 * 0.040 - 0.005 and np.median(rtt) < 2 * 0.060 + 0.030
     assert f["completed"], f["ended_by"]
     assert f["steps"] == round((duration - f["tau_s"]) * 1000)  # control steps at t ≥ τ
-    assert f["rows"] == f["steps"]  # every step from τ on used a sample, both ways
-    assert f["err_q2u_s"] < 1e-9 and f["err_u2q_s"] < 1e-9  # each exactly τ after its stamp
-    assert f["late_steps_q2u"] == 0 and f["late_steps_u2q"] == 0
-    assert f["link_late_q2u"] == 0 and f["link_late_u2q"] == 0
+    # a process that cannot keep up with the wall clock (CPU) makes samples late too
+    why = f"real-time factor {f['real_time_factor']:.3f}: {f}"
+    assert f["rows"] == f["steps"], why  # every step from τ on used a sample, both ways
+    assert f["err_q2u_s"] < 1e-9 and f["err_u2q_s"] < 1e-9, why  # exactly τ after its stamp
+    assert f["late_steps_q2u"] == 0 and f["late_steps_u2q"] == 0, why
+    assert f["link_late_q2u"] == 0 and f["link_late_u2q"] == 0, why
     assert f["radio_counts"]["late"] == 0 and f["radio_counts"]["delivered"] == f["link_carried"]
 
 

@@ -40,6 +40,8 @@ from tandem.comms.errors import CommsError
 from tandem.comms.mavframe import MSG_TANDEM_QUAD_STATE, MSG_TANDEM_UGV_STATE, pack_states
 from tandem.comms.peerlink import PeerBuffer, PeerLink, parse_peer_link
 from tests.conftest import popen_group, reap
+from tests.netns import sh as _sh
+from tests.netns import unavailable
 
 # --- the receive-side buffer ----------------------------------------------------------------
 
@@ -194,20 +196,11 @@ A_IP, B_IP, PREFIX = "10.213.0.1", "10.213.0.2", 30
 PEER_PORT, RELAY_PORT, ZENOH_PORT = 14600, 14601, 17447
 
 
-def _sh(*cmd: str, check: bool = True) -> subprocess.CompletedProcess:
-    p = subprocess.run(list(cmd), check=False, capture_output=True, text=True, timeout=30)
-    if check and p.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)}: {p.stderr.strip()}")
-    return p
-
-
 def _root_and_tools() -> str | None:
-    if os.geteuid() != 0:
-        return "needs root (network namespaces, veth, tc)"
-    for tool in ("ip", "tc"):
-        if shutil.which(tool) is None:
-            return f"needs the `{tool}` command (iproute2)"
-    return None
+    reason = unavailable()  # root, `ip`, a kernel that makes namespaces and veth pairs
+    if reason is None and shutil.which("tc") is None:
+        reason = "needs the `tc` command (iproute2)"
+    return reason
 
 
 class _Namespaces:
