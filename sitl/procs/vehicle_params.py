@@ -250,5 +250,6 @@ def readme_table(vehicle: str) -> str:
     for i, p in enumerate(PARAMS[vehicle]):
         side = {"sim": "sim", "controller": "controller", "fixed": "read-only"}[p.side]
         rng = "" if p.side == "fixed" else f"{p.lo_value:g} … {p.hi_value:g}"
-        lines.append(f"| {i} | `{p.name}` | {p.unit} | {side} | {rng} | {p.description} |")
+        what = p.description + (" (integer)" if p.integer else "")
+        lines.append(f"| {i} | `{p.name}` | {p.unit} | {side} | {rng} | {what} |")
     return "\n".join(lines)
