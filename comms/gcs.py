@@ -274,8 +274,11 @@ class GcsEndpoint:
 
     Sends to `remote` (and to the last ground station that sent us a valid
     message, if different) from a UDP socket bound to `bind`. Drive it from the
-    sim loop: `update(t_s, tel)` each physics step, `poll()` whenever
-    convenient (e.g. each control step) to answer requests.
+    sim loop: `update(t_s, tel)` each physics step, and either `poll()` whenever
+    convenient (e.g. each control step) to answer requests, or `start_wall_clock()`
+    once: then its own thread polls and sends the heartbeat on the wall clock.
+    `counters` may change under a reader while that thread runs: take `dict(counters)`
+    (one atomic copy) to read several.
 
     Args:
         sysid: MAVLink system id of the vehicle, 1..255.

@@ -97,13 +97,14 @@ def _ports_info(name: str, link: SimLink, gcs: GcsEndpoint) -> dict:
     """The done message's ports: the controller link and the GCS port, with counters."""
     host, port = link.address
     ghost, gport = gcs.local_address
+    counts = dict(gcs.counters)  # one atomic copy: the endpoint's wall-clock thread counts too
     return {
         "ports": {
             f"{name}/ctrl": {"address": f"{host}:{port}", **link.counters.as_dict()},
             f"{name}/gcs": {"address": f"{ghost}:{gport}", **gcs.link_counters._asdict(),
-                            "detail": {k: v for k, v in gcs.counters.items() if "." not in k}},
+                            "detail": {k: v for k, v in counts.items() if "." not in k}},
         },
-        "counters": link.counters.as_dict(), "gcs": dict(gcs.counters),
+        "counters": link.counters.as_dict(), "gcs": counts,
     }  # fmt: skip
 
 
