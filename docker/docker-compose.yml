@@ -7,7 +7,26 @@ services:
     - -c
     - /etc/zenoh/zenoh-router.json5
     volumes:
-    - ./zenoh-router.json5:/etc/zenoh/zenoh-router.json5:ro
+    - type: bind
+      source: ./zenoh-router.json5
+      target: /etc/zenoh/zenoh-router.json5
+      read_only: true
+    - type: bind
+      source: ./secrets/ca.pem
+      target: /run/secrets/ca.pem
+      read_only: true
+    - type: bind
+      source: ./secrets/router.pem
+      target: /run/secrets/router.pem
+      read_only: true
+    - type: bind
+      source: ./secrets/router.key
+      target: /run/secrets/router.key
+      read_only: true
+    - type: bind
+      source: ./secrets/zenoh-users
+      target: /run/secrets/zenoh-users
+      read_only: true
     ports:
     - ${TANDEM_ZENOH_PUBLISH:-127.0.0.1:7447}:7447
     init: true
@@ -23,7 +42,7 @@ services:
     - --delay
     - ${TANDEM_DELAY:-}
     - --zenoh
-    - ${TANDEM_ZENOH:-tcp/zenoh-router:7447}
+    - ${TANDEM_ZENOH:-tls/zenoh-router:7447}
     - --host
     - 0.0.0.0
     - --quad-port
@@ -40,6 +59,8 @@ services:
         condition: service_started
     environment:
       TANDEM_READY_FILE: /tmp/ready
+      TANDEM_ZENOH_AUTH_FILE: /run/secrets/zenoh-auth
+      TANDEM_ZENOH_CONFIG_FILE: /etc/tandem/zenoh-client.json5
     healthcheck:
       test:
       - CMD
@@ -53,6 +74,28 @@ services:
     - /tmp
     init: true
     restart: 'no'
+    user: ${TANDEM_UID:-1000}:${TANDEM_GID:-1000}
+    volumes:
+    - type: bind
+      source: ./zenoh-client.json5
+      target: /etc/tandem/zenoh-client.json5
+      read_only: true
+    - type: bind
+      source: ./secrets/ca.pem
+      target: /run/secrets/ca.pem
+      read_only: true
+    - type: bind
+      source: ./secrets/radio.pem
+      target: /run/secrets/client.pem
+      read_only: true
+    - type: bind
+      source: ./secrets/radio.key
+      target: /run/secrets/client.key
+      read_only: true
+    - type: bind
+      source: ./secrets/radio.auth
+      target: /run/secrets/zenoh-auth
+      read_only: true
   recorder:
     image: tandem:latest
     build:
@@ -64,7 +107,7 @@ services:
     - --delay
     - ${TANDEM_DELAY:-}
     - --zenoh
-    - ${TANDEM_ZENOH:-tcp/zenoh-router:7447}
+    - ${TANDEM_ZENOH:-tls/zenoh-router:7447}
     - --host
     - 0.0.0.0
     - --quad-port
@@ -85,6 +128,8 @@ services:
         condition: service_healthy
     environment:
       TANDEM_READY_FILE: /tmp/ready
+      TANDEM_ZENOH_AUTH_FILE: /run/secrets/zenoh-auth
+      TANDEM_ZENOH_CONFIG_FILE: /etc/tandem/zenoh-client.json5
     healthcheck:
       test:
       - CMD
@@ -100,6 +145,26 @@ services:
     restart: 'no'
     user: ${TANDEM_UID:-1000}:${TANDEM_GID:-1000}
     volumes:
+    - type: bind
+      source: ./zenoh-client.json5
+      target: /etc/tandem/zenoh-client.json5
+      read_only: true
+    - type: bind
+      source: ./secrets/ca.pem
+      target: /run/secrets/ca.pem
+      read_only: true
+    - type: bind
+      source: ./secrets/recorder.pem
+      target: /run/secrets/client.pem
+      read_only: true
+    - type: bind
+      source: ./secrets/recorder.key
+      target: /run/secrets/client.key
+      read_only: true
+    - type: bind
+      source: ./secrets/recorder.auth
+      target: /run/secrets/zenoh-auth
+      read_only: true
     - ../runs:/runs
   quad-sim:
     image: tandem:latest
@@ -112,7 +177,7 @@ services:
     - --delay
     - ${TANDEM_DELAY:-}
     - --zenoh
-    - ${TANDEM_ZENOH:-tcp/zenoh-router:7447}
+    - ${TANDEM_ZENOH:-tls/zenoh-router:7447}
     - --host
     - 0.0.0.0
     - --quad-port
@@ -133,6 +198,8 @@ services:
         condition: service_healthy
     environment:
       TANDEM_READY_FILE: /tmp/ready
+      TANDEM_ZENOH_AUTH_FILE: /run/secrets/zenoh-auth
+      TANDEM_ZENOH_CONFIG_FILE: /etc/tandem/zenoh-client.json5
     healthcheck:
       test:
       - CMD
@@ -146,6 +213,28 @@ services:
     - /tmp
     init: true
     restart: 'no'
+    user: ${TANDEM_UID:-1000}:${TANDEM_GID:-1000}
+    volumes:
+    - type: bind
+      source: ./zenoh-client.json5
+      target: /etc/tandem/zenoh-client.json5
+      read_only: true
+    - type: bind
+      source: ./secrets/ca.pem
+      target: /run/secrets/ca.pem
+      read_only: true
+    - type: bind
+      source: ./secrets/quad-sim.pem
+      target: /run/secrets/client.pem
+      read_only: true
+    - type: bind
+      source: ./secrets/quad-sim.key
+      target: /run/secrets/client.key
+      read_only: true
+    - type: bind
+      source: ./secrets/quad-sim.auth
+      target: /run/secrets/zenoh-auth
+      read_only: true
     extra_hosts:
     - host.docker.internal:host-gateway
   ugv-sim:
@@ -159,7 +248,7 @@ services:
     - --delay
     - ${TANDEM_DELAY:-}
     - --zenoh
-    - ${TANDEM_ZENOH:-tcp/zenoh-router:7447}
+    - ${TANDEM_ZENOH:-tls/zenoh-router:7447}
     - --host
     - 0.0.0.0
     - --quad-port
@@ -180,6 +269,8 @@ services:
         condition: service_healthy
     environment:
       TANDEM_READY_FILE: /tmp/ready
+      TANDEM_ZENOH_AUTH_FILE: /run/secrets/zenoh-auth
+      TANDEM_ZENOH_CONFIG_FILE: /etc/tandem/zenoh-client.json5
     healthcheck:
       test:
       - CMD
@@ -193,6 +284,28 @@ services:
     - /tmp
     init: true
     restart: 'no'
+    user: ${TANDEM_UID:-1000}:${TANDEM_GID:-1000}
+    volumes:
+    - type: bind
+      source: ./zenoh-client.json5
+      target: /etc/tandem/zenoh-client.json5
+      read_only: true
+    - type: bind
+      source: ./secrets/ca.pem
+      target: /run/secrets/ca.pem
+      read_only: true
+    - type: bind
+      source: ./secrets/ugv-sim.pem
+      target: /run/secrets/client.pem
+      read_only: true
+    - type: bind
+      source: ./secrets/ugv-sim.key
+      target: /run/secrets/client.key
+      read_only: true
+    - type: bind
+      source: ./secrets/ugv-sim.auth
+      target: /run/secrets/zenoh-auth
+      read_only: true
     extra_hosts:
     - host.docker.internal:host-gateway
   quad-ctrl:
@@ -206,7 +319,7 @@ services:
     - --delay
     - ${TANDEM_DELAY:-}
     - --zenoh
-    - ${TANDEM_ZENOH:-tcp/zenoh-router:7447}
+    - ${TANDEM_ZENOH:-tls/zenoh-router:7447}
     - --host
     - 0.0.0.0
     - --quad-port
@@ -231,6 +344,8 @@ services:
         condition: service_healthy
     environment:
       TANDEM_READY_FILE: /tmp/ready
+      TANDEM_ZENOH_AUTH_FILE: /run/secrets/zenoh-auth
+      TANDEM_ZENOH_CONFIG_FILE: /etc/tandem/zenoh-client.json5
     healthcheck:
       test:
       - CMD
@@ -244,6 +359,28 @@ services:
     - /tmp
     init: true
     restart: 'no'
+    user: ${TANDEM_UID:-1000}:${TANDEM_GID:-1000}
+    volumes:
+    - type: bind
+      source: ./zenoh-client.json5
+      target: /etc/tandem/zenoh-client.json5
+      read_only: true
+    - type: bind
+      source: ./secrets/ca.pem
+      target: /run/secrets/ca.pem
+      read_only: true
+    - type: bind
+      source: ./secrets/quad-ctrl.pem
+      target: /run/secrets/client.pem
+      read_only: true
+    - type: bind
+      source: ./secrets/quad-ctrl.key
+      target: /run/secrets/client.key
+      read_only: true
+    - type: bind
+      source: ./secrets/quad-ctrl.auth
+      target: /run/secrets/zenoh-auth
+      read_only: true
   ugv-ctrl:
     image: tandem:latest
     build:
@@ -255,7 +392,7 @@ services:
     - --delay
     - ${TANDEM_DELAY:-}
     - --zenoh
-    - ${TANDEM_ZENOH:-tcp/zenoh-router:7447}
+    - ${TANDEM_ZENOH:-tls/zenoh-router:7447}
     - --host
     - 0.0.0.0
     - --quad-port
@@ -280,6 +417,8 @@ services:
         condition: service_healthy
     environment:
       TANDEM_READY_FILE: /tmp/ready
+      TANDEM_ZENOH_AUTH_FILE: /run/secrets/zenoh-auth
+      TANDEM_ZENOH_CONFIG_FILE: /etc/tandem/zenoh-client.json5
     healthcheck:
       test:
       - CMD
@@ -293,3 +432,25 @@ services:
     - /tmp
     init: true
     restart: 'no'
+    user: ${TANDEM_UID:-1000}:${TANDEM_GID:-1000}
+    volumes:
+    - type: bind
+      source: ./zenoh-client.json5
+      target: /etc/tandem/zenoh-client.json5
+      read_only: true
+    - type: bind
+      source: ./secrets/ca.pem
+      target: /run/secrets/ca.pem
+      read_only: true
+    - type: bind
+      source: ./secrets/ugv-ctrl.pem
+      target: /run/secrets/client.pem
+      read_only: true
+    - type: bind
+      source: ./secrets/ugv-ctrl.key
+      target: /run/secrets/client.key
+      read_only: true
+    - type: bind
+      source: ./secrets/ugv-ctrl.auth
+      target: /run/secrets/zenoh-auth
+      read_only: true

@@ -1,6 +1,7 @@
 """docker compose: the committed file against the process table, `--check`, and the
-compose topology (a separate Zenoh router, every tandem process its client) run
-as local processes over loopback."""
+compose topology (a separate Zenoh router, every tandem process its client over TLS with
+its own certificate and password, behind the router's access-control list) run as local
+processes over loopback."""
 
 from __future__ import annotations
 
@@ -16,11 +17,13 @@ from pathlib import Path
 
 import pytest
 
+from tandem.analysis.logformat.reader import read_log
 from tandem.sitl.deploy import compose
 from tandem.sitl.deploy.process_table import process_table
 from tandem.sitl.procs.options import SitlOptions
 from tests.conftest import free_tcp_port as _free_tcp_port
 from tests.conftest import free_udp_ports as _free_udp_ports
+from tests.test_zenoh_tls import compose_client_config, make_secrets
 
 REPO = Path(__file__).resolve().parent.parent
 COMPOSE_YML = REPO / "docker" / "docker-compose.yml"
@@ -51,7 +54,7 @@ def test_committed_file_follows_the_process_table():
         assert cmd[0] == spec.name
         assert len(cmd) >= 1 + len(spec.args)
         assert "--listen" not in cmd  # a client of the router, not hosting it
-        assert cmd[cmd.index("--zenoh") + 1] == "${TANDEM_ZENOH:-tcp/zenoh-router:7447}"
+        assert cmd[cmd.index("--zenoh") + 1] == "${TANDEM_ZENOH:-tls/zenoh-router:7447}"
         assert cmd[cmd.index("--host") + 1] == "0.0.0.0"
         assert "${TANDEM_CLOCK:---realtime}" in cmd  # real time by default
         # depends_on: the router, then the spec's dependencies in order, healthy
@@ -60,8 +63,24 @@ def test_committed_file_follows_the_process_table():
         for dep in spec.depends_on:
             assert svc["depends_on"][dep] == {"condition": "service_healthy"}
             assert "healthcheck" in services[dep]
-        assert svc["environment"] == {"TANDEM_READY_FILE": compose.READY_FILE}
+        assert svc["environment"] == {
+            "TANDEM_READY_FILE": compose.READY_FILE,
+            "TANDEM_ZENOH_AUTH_FILE": "/run/secrets/zenoh-auth",
+            "TANDEM_ZENOH_CONFIG_FILE": compose.CLIENT_CONFIG,
+        }
         assert svc["restart"] == "no"
+        # its own certificate, key and password (make-secrets.sh's names), and the CA, all
+        # read-only and refused by compose when missing (no directory made in their place)
+        mounts = {v["target"]: v for v in svc["volumes"] if isinstance(v, dict)}
+        assert {t: m["source"] for t, m in mounts.items()} == {
+            compose.CLIENT_CONFIG: "./zenoh-client.json5",
+            "/run/secrets/ca.pem": "./secrets/ca.pem",
+            "/run/secrets/client.pem": f"./secrets/{spec.name}.pem",
+            "/run/secrets/client.key": f"./secrets/{spec.name}.key",
+            "/run/secrets/zenoh-auth": f"./secrets/{spec.name}.auth",
+        }
+        assert all(m["type"] == "bind" and m["read_only"] for m in mounts.values())
+        assert svc["user"] == "${TANDEM_UID:-1000}:${TANDEM_GID:-1000}"
     assert services["quad-ctrl"]["command"][-2:] == ["--sim-host", "quad-sim"]
     assert services["ugv-ctrl"]["command"][-2:] == ["--sim-host", "ugv-sim"]
     rec = services["recorder"]["command"]
@@ -92,7 +111,7 @@ def test_commands_with_the_defaults_parse_and_resolve():
         opts = options_from_args(build_parser().parse_args(cmd))
         assert opts.realtime
         assert opts.delay_s is None and opts.resolve().delay_s == 1.0
-        assert opts.endpoint == "tcp/zenoh-router:7447"
+        assert opts.endpoint == "tls/zenoh-router:7447"
     clock = "${TANDEM_CLOCK:---realtime}"
     assert _defaults([clock], {"TANDEM_CLOCK": "--no-realtime"}) == ["--no-realtime"]
 
@@ -144,6 +163,12 @@ def test_first_difference_cases():
         "service radio: environment.TANDEM_READY_FILE"
     )
     other = json.loads(json.dumps(doc))
+    other["services"]["ugv-ctrl"]["volumes"][3]["source"] = "./secrets/quad-ctrl.key"
+    assert compose.first_difference(doc, other) == (
+        'service ugv-ctrl: volumes[3].source is "./secrets/quad-ctrl.key", '
+        'expected "./secrets/ugv-ctrl.key"'
+    )
+    other = json.loads(json.dumps(doc))
     deps = other["services"]["quad-ctrl"]["depends_on"]
     other["services"]["quad-ctrl"]["depends_on"] = dict(reversed(list(deps.items())))
     assert compose.first_difference(doc, other).startswith("service quad-ctrl: depends_on")
@@ -190,8 +215,10 @@ def test_check_file_same_content_other_formatting_and_bad_yaml(tmp_path):
 
 ROUTER_SCRIPT = r"""
 import json, signal, sys, threading, zenoh
-conf = zenoh.Config.from_file(sys.argv[1])   # docker/zenoh-router.json5
-conf.insert_json5("listen/endpoints", json.dumps([sys.argv[2]]))
+from pathlib import Path
+from tests.test_zenoh_tls import compose_router_config
+# docker/zenoh-router.json5 as committed, on a loopback port, the test's secrets
+conf = compose_router_config(Path(sys.argv[1]), sys.argv[2])
 stop = threading.Event()
 for sig in (signal.SIGINT, signal.SIGTERM):
     signal.signal(sig, lambda *_: stop.set())
@@ -203,14 +230,14 @@ session.close()
 
 
 class _Proc:
-    def __init__(self, name: str, cmd: list[str], log_dir: Path) -> None:
+    def __init__(self, name: str, cmd: list[str], log_dir: Path, env: dict | None = None) -> None:
         self.name = name
         self.log = log_dir / f"{name}.log"
         self.ready = threading.Event()
         with open(self.log, "w") as err:
             self.proc = subprocess.Popen(
                 cmd, stdout=subprocess.PIPE, stderr=err, text=True, start_new_session=True,
-                env=dict(os.environ, PYTHONUNBUFFERED="1"), cwd=REPO,
+                env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})), cwd=REPO,
             )  # fmt: skip
         threading.Thread(target=self._read, daemon=True).start()
 
@@ -238,15 +265,17 @@ class _Proc:
                 self.proc.wait()
 
 
-@pytest.mark.timeout(150)
-@pytest.mark.slow
-def test_compose_topology_over_loopback(tmp_path):
-    """A separate router (docker/zenoh-router.json5 on a free loopback port) and the
-    process table with embedded_router=False, real time, seed-delay-1s for 20 s."""
-    endpoint = f"tcp/127.0.0.1:{_free_tcp_port()}"
+def _compose_run(tmp_path: Path, realtime: bool, duration_s: float) -> Path:
+    """The compose topology as local processes: a separate router (docker/zenoh-router.json5
+    as committed: TLS only, mTLS, passwords, the access-control list) on a free loopback
+    port, and the process table with embedded_router=False, each process with its own
+    certificate and password (docker/make-secrets.sh) and docker/zenoh-client.json5, as
+    docker-compose.yml gives them. Returns the run's folder once every process ended."""
+    secrets = make_secrets(tmp_path / "secrets")
+    endpoint = f"tls/127.0.0.1:{_free_tcp_port()}"
     q, u, g = _free_udp_ports(3)
     opts = SitlOptions(
-        "seed-delay-1s", duration_s=20.0, endpoint=endpoint, realtime=True,
+        "seed-delay-1s", duration_s=duration_s, endpoint=endpoint, realtime=realtime,
         quad_port=q, ugv_port=u, gcs=f"127.0.0.1:{g}",
     )  # fmt: skip
     out = tmp_path / "run"
@@ -257,15 +286,18 @@ def test_compose_topology_over_loopback(tmp_path):
     procs: dict[str, _Proc] = {}
     try:
         router = _Proc(
-            "zenoh-router",
-            [sys.executable, "-c", ROUTER_SCRIPT, str(ROUTER_JSON5), endpoint],
-            logs,
+            "zenoh-router", [sys.executable, "-c", ROUTER_SCRIPT, str(secrets), endpoint], logs
         )
         router.wait_ready(30)
         for spec in table:
             for dep in spec.depends_on:
                 procs[dep].wait_ready(60)
-            procs[spec.name] = _Proc(spec.name, spec.command(), logs)
+            env = {  # what the compose file's environment and mounts give the service
+                "TANDEM_ZENOH_AUTH_FILE": str(secrets / f"{spec.name}.auth"),
+                "TANDEM_ZENOH_CONFIG_FILE": str(compose_client_config(
+                    secrets, spec.name, tmp_path / f"{spec.name}.json5")),
+            }  # fmt: skip
+            procs[spec.name] = _Proc(spec.name, spec.command(), logs, env)
         for p in procs.values():
             p.wait_ready(60)
         deadline = time.monotonic() + 90
@@ -282,8 +314,18 @@ def test_compose_topology_over_loopback(tmp_path):
             p.stop()
         if "router" in locals():
             router.stop()
+    return out
+
+
+@pytest.mark.timeout(150)
+@pytest.mark.slow
+def test_compose_topology_over_loopback(tmp_path):
+    """Real time, seed-delay-1s for 20 s, behind the router's TLS, passwords and
+    access-control list: the run completes and the log has every topic it should."""
+    out = _compose_run(tmp_path, realtime=True, duration_s=20.0)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["engine"] == "sitl-realtime"
+    assert summary["completed"] is True and summary["ended_by"] == "duration"
     assert summary["end_time_s"] == pytest.approx(20.0, abs=0.01)
     r = subprocess.run(
         [sys.executable, "-m", "tandem.sitl.cli", "check", str(out / "run.mcap"), "--json"],
@@ -291,3 +333,80 @@ def test_compose_topology_over_loopback(tmp_path):
     )  # fmt: skip
     assert r.returncode in (0, 1), r.stderr
     assert isinstance(json.loads(r.stdout), dict)
+    rows = read_log(out / "run.mcap").rows
+    # what each process publishes reached the recorder through the list
+    for topic in (
+        "/quad/state",
+        "/ugv/state",
+        "/quad/command",
+        "/ugv/command",
+        "/relative",
+        "/radio",
+        "/radio/link",
+        "/mavlink",
+        "/environment",
+        "/joint",
+    ):
+        assert len(rows[topic]) > 0, topic  # fmt: skip
+
+
+@pytest.mark.timeout(150)
+@pytest.mark.slow
+def test_compose_topology_in_lockstep_equals_tandem_run(tmp_path):
+    """Lockstep behind the router's access-control list gives the log of `tandem run`
+    (bit-identical trajectories): the list lets through every row the processes send."""
+    out = _compose_run(tmp_path, realtime=False, duration_s=10.0)
+    ref = tmp_path / "tandem-run"
+    r = subprocess.run(
+        [sys.executable, "-m", "tandem.sitl.cli", "run", "seed-delay-1s", "--duration", "10",
+         "--out", str(ref), "--quiet", "--json"],
+        check=False, capture_output=True, text=True, timeout=120, cwd=REPO,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    a, b = read_log(out / "run.mcap").rows, read_log(ref / "run.mcap").rows
+    assert json.loads((out / "summary.json").read_text())["completed"] is True
+    for topic in (
+        "/quad/state",
+        "/ugv/state",
+        "/quad/command",
+        "/ugv/command",
+        "/relative",
+        "/radio",
+        "/joint",
+        "/quad/measured",
+        "/ugv/measured",
+    ):
+        assert a[topic].shape == b[topic].shape and len(a[topic]) > 0, topic
+        assert a[topic].tobytes() == b[topic].tobytes(), topic  # fmt: skip
+
+
+def test_the_zenoh_configurations_are_checked_beside_the_compose_file(tmp_path):
+    for name in ("docker-compose.yml", compose.ROUTER_CONFIG_FILE, compose.CLIENT_CONFIG_FILE):
+        (tmp_path / name).write_text((REPO / "docker" / name).read_text())
+    assert compose.check_file(tmp_path / "docker-compose.yml") is None
+    router = tmp_path / compose.ROUTER_CONFIG_FILE
+    router.write_text(router.read_text().replace('"default_permission": "deny"',
+                                                 '"default_permission": "allow"'))  # fmt: skip
+    r = subprocess.run(
+        [sys.executable, "-m", "tandem.sitl.deploy.compose", "--check",
+         str(tmp_path / "docker-compose.yml")],
+        check=False, capture_output=True, text=True, timeout=60, cwd=REPO,
+    )  # fmt: skip
+    assert r.returncode == 1
+    assert r.stdout.strip() == (
+        f"{router}: differs from what the generator writes (regenerate: python -m "
+        f"tandem.sitl.deploy.compose --write {tmp_path / 'docker-compose.yml'})"
+    )
+
+
+def test_make_secrets_writes_the_credentials_of_every_compose_service():
+    script = (REPO / "docker" / "make-secrets.sh").read_text()
+    line = next(ln for ln in script.splitlines() if ln.startswith("SERVICES="))
+    assert tuple(line.split("=", 1)[1].strip('"').split()) == compose.SERVICES
+    services = compose.parse_yaml(COMPOSE_YML.read_text())["services"]
+    assert tuple(n for n in services if n != compose.ROUTER_SERVICE) == compose.SERVICES
+    # every key a service uses is one of the run's (comms/keys.py spells them all)
+    for name, k in compose.service_keys().items():
+        assert f"tandem/ctl/alive/{name}" in k.puts
+        for expr in (*k.puts, *k.subscribes, *k.serves, *k.queries, *k.watches):
+            assert expr.startswith("tandem/") and "//" not in expr, (name, expr)

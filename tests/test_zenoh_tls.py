@@ -2,7 +2,9 @@
 the test by docker/make-secrets.sh (openssl): a lockstep run over TLS gives the same
 /quad/state as over TCP; only a client with the CA, a certificate of that CA and the
 password joins; a bad configuration file is one line and exit status 2 before anything
-starts."""
+starts; the docker compose router's access-control list (docker/zenoh-router.json5) lets
+a service put and get only its own keys (tests/test_compose.py runs the whole compose
+topology behind it)."""
 
 from __future__ import annotations
 
@@ -20,12 +22,14 @@ import pytest
 import zenoh
 
 from tandem.analysis.logformat.reader import read_log
+from tandem.sitl.deploy import compose
 from tests.conftest import free_tcp_port, run_processes
 
 pytestmark = pytest.mark.timeout(240)
 
 REPO = Path(__file__).resolve().parent.parent
 MAKE_SECRETS = REPO / "docker" / "make-secrets.sh"
+DOCKER = REPO / "docker"
 TANDEM = [sys.executable, "-m", "tandem.sitl.cli"]
 SCENARIO = "seed-delay-1s"
 RESULT = ("completed", "ended_by", "end_time_s", "final_xy_error_m", "max_xy_error_m",
@@ -219,3 +223,92 @@ def test_tandem_run_reads_the_zenoh_config_from_the_environment(tmp_path):
                         str(tmp_path / "run")], capture_output=True, text=True, timeout=60,
                        check=False, env=env)  # fmt: skip
     assert r.returncode == 2 and "unknown field `transprot`" in r.stderr, r.stderr
+
+
+# --- the docker compose router's access-control list --------------------------------------
+
+
+def compose_router_config(secrets: Path, endpoint: str) -> zenoh.Config:
+    """docker/zenoh-router.json5 as committed, listening on endpoint, with the secrets of
+    `secrets` where the compose file mounts them (/run/secrets)."""
+    text = (DOCKER / compose.ROUTER_CONFIG_FILE).read_text()
+    conf = zenoh.Config.from_json5(text.replace(str(compose.SECRETS_IN), str(secrets)))
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    return conf
+
+
+def compose_client_config(secrets: Path, service: str, path: Path) -> Path:
+    """docker/zenoh-client.json5 as committed, with `service`'s certificate and key and the
+    CA of `secrets` (the compose file mounts them as /run/secrets/client.pem, ...)."""
+    text = (DOCKER / compose.CLIENT_CONFIG_FILE).read_text()
+    text = text.replace(f"{compose.SECRETS_IN}/client.", f"{secrets}/{service}.")
+    path.write_text(text.replace(str(compose.SECRETS_IN), str(secrets)))
+    return path
+
+
+class _Peer:
+    """A compose service's Zenoh client: its certificate (`cert`) and password (`user`)."""
+
+    def __init__(self, endpoint: str, secrets: Path, user: str, cert: str | None = None):
+        self.session = client(endpoint, client_tls(secrets, cert or user), secrets / f"{user}.auth")
+        self.got: list[tuple[str, bytes]] = []
+        self.replies: list[str] = []
+
+    def subscribe(self, key: str):
+        got = self.got
+        return self.session.declare_subscriber(
+            key, lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))  # fmt: skip
+
+    def ask(self, key: str) -> list[str]:
+        return [r.ok.payload.to_string() for r in self.session.get(key, timeout=1.0) if r.ok]
+
+
+def _until(cond, timeout_s: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return cond()
+
+
+def test_the_compose_access_control_list_gives_each_service_only_its_own_keys(secrets):
+    """Behind docker/zenoh-router.json5 (TLS, mTLS, passwords, default deny): the UGV's
+    controller cannot put on the quadrotor's radio key, receive the quadrotor's radio
+    samples, or ask the radio about the quadrotor; the quadrotor's controller can (the
+    same puts, subscriptions and queries, so a refusal is the list's, not the test's); a
+    client whose password and certificate are of different services may do nothing."""
+    endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
+    router = zenoh.open(compose_router_config(secrets, endpoint))
+    peers: list[_Peer] = []
+    subs = []
+    try:
+        radio, quad, ugv = (_Peer(endpoint, secrets, n) for n in ("radio", "quad-ctrl", "ugv-ctrl"))
+        mixed = _Peer(endpoint, secrets, "quad-ctrl", cert="ugv-ctrl")
+        peers += [radio, quad, ugv, mixed]
+        subs += [radio.subscribe("tandem/radio/tx/quad"), radio.subscribe("tandem/radio/tx/ugv")]
+        subs += [quad.subscribe("tandem/radio/rx/quad"), ugv.subscribe("tandem/radio/rx/quad"),
+                 mixed.subscribe("tandem/radio/rx/quad")]  # fmt: skip
+        subs.append(radio.session.declare_queryable(
+            "tandem/ctl/radio_ready/*", lambda q: q.reply(q.key_expr, "yes")))  # fmt: skip
+        time.sleep(0.3)  # the declarations reach the router (no handshake to wait on)
+        ugv.session.put("tandem/radio/tx/quad", b"forged by ugv-ctrl")
+        mixed.session.put("tandem/radio/tx/quad", b"forged by a mixed identity")
+        ugv.session.put("tandem/radio/tx/ugv", b"ugv-ctrl's own")
+        quad.session.put("tandem/radio/tx/quad", b"quad-ctrl's own")
+        assert _until(lambda: len(radio.got) >= 2)
+        radio.session.put("tandem/radio/rx/quad", b"for quad-ctrl")
+        assert _until(lambda: quad.got)
+        time.sleep(0.5)  # anything else that was let through has arrived by now
+        assert sorted(radio.got) == [("tandem/radio/tx/quad", b"quad-ctrl's own"),
+                                     ("tandem/radio/tx/ugv", b"ugv-ctrl's own")]  # fmt: skip
+        assert quad.got == [("tandem/radio/rx/quad", b"for quad-ctrl")]
+        assert ugv.got == [] and mixed.got == []
+        assert quad.ask("tandem/ctl/radio_ready/quad") == ["yes"]
+        assert ugv.ask("tandem/ctl/radio_ready/ugv") == ["yes"]
+        assert ugv.ask("tandem/ctl/radio_ready/quad") == []
+        assert mixed.ask("tandem/ctl/radio_ready/quad") == []
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        for p in peers:
+            p.session.close()
+        router.close()

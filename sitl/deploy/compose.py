@@ -11,8 +11,15 @@ One service per `ProcessSpec` (service name = process name = `tandem` subcommand
 from the spec), plus `zenoh-router` (the official `eclipse/zenoh` image with
 `docker/zenoh-router.json5`). Under compose:
 
-- every tandem process is a Zenoh client of `tcp/zenoh-router:7447`
-  (`embedded_router=False`: the radio gets no `--listen`);
+- every tandem process is a Zenoh client of `tls/zenoh-router:7447`
+  (`embedded_router=False`: the radio gets no `--listen`), through TLS with mutual
+  certificates, logged in with its own user and password, and allowed by the router's
+  access-control list to put, subscribe to, serve and query only its own keys
+  (`service_keys`, spelled by `tandem.comms.keys`); the secrets are files
+  `docker/make-secrets.sh` writes into docker/secrets/, each service mounting its own
+  (certificate, key and `--zenoh-auth` file, `TANDEM_ZENOH_AUTH_FILE`) and the CA, with
+  `docker/zenoh-client.json5` as its `--zenoh-config` (`TANDEM_ZENOH_CONFIG_FILE`);
+  every tandem service runs as `${TANDEM_UID}:${TANDEM_GID}`, the owner of those files;
 - the sims bind 0.0.0.0 (`--host`), the controllers reach their sim by service
   name (`--sim-host quad-sim` / `ugv-sim`);
 - real time is the default; `TANDEM_CLOCK=--no-realtime` gives lockstep;
@@ -28,10 +35,15 @@ Environment variables (compose interpolation `${VAR:-default}`):
     TANDEM_DELAY      τ in s; empty (the default): the scenario's own τ
     TANDEM_CLOCK      --realtime, or --no-realtime for lockstep (--realtime)
     TANDEM_RUN        folder under runs/ for run.mcap and summary.json (compose)
-    TANDEM_ZENOH      the router endpoint the processes connect to (tcp/zenoh-router:7447)
+    TANDEM_ZENOH      the router endpoint the processes connect to (tls/zenoh-router:7447)
     TANDEM_ZENOH_PUBLISH  host address:port the router is published on (127.0.0.1:7447)
     TANDEM_GCS        where the sims send ground-station MAVLink (host.docker.internal:14550)
-    TANDEM_UID, TANDEM_GID  the recorder's user, owner of the files in runs/ (1000)
+    TANDEM_UID, TANDEM_GID  the tandem services' user: owner of docker/secrets and of the
+                      files in runs/ (1000)
+
+`--write FILE` also writes the router's and the clients' Zenoh configurations beside
+FILE (`zenoh-router.json5`, `zenoh-client.json5`, `router_config`, `client_config`) and
+`--check FILE` checks them too.
 
 The YAML is written with PyYAML's `yaml.safe_dump` (block style, the document's
 order) under a generated header comment, and read back with `yaml.safe_load`'s
@@ -42,9 +54,11 @@ generated one and names the first service and field that differ.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 import sys
+from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 import yaml
@@ -54,16 +68,24 @@ from tandem.sitl.procs.options import GCS_PORT, SitlOptions
 from tandem.sitl.scenario import load_scenario
 
 __all__ = [
+    "CLIENT_CONFIG_FILE",
     "COMPOSE_FILE",
     "DEFAULT_SCENARIO",
+    "ROUTER_CONFIG_FILE",
     "ROUTER_SERVICE",
+    "SERVICES",
     "ComposeYamlError",
+    "ServiceKeys",
+    "client_config",
     "compose_document",
     "compose_options",
     "compose_yaml",
+    "config_text",
     "first_difference",
     "main",
     "parse_yaml",
+    "router_config",
+    "service_keys",
     "with_defaults",
 ]
 
@@ -74,6 +96,12 @@ ROUTER_SERVICE = "zenoh-router"
 ROUTER_PORT = 7447
 ZENOH_IMAGE = "eclipse/zenoh:1.10.2"  # the zenohd matching the eclipse-zenoh Python we test
 ROUTER_CONFIG = "/etc/zenoh/zenoh-router.json5"  # where docker/zenoh-router.json5 is mounted
+CLIENT_CONFIG = "/etc/tandem/zenoh-client.json5"  # where docker/zenoh-client.json5 is mounted
+ROUTER_CONFIG_FILE = "zenoh-router.json5"  # beside the compose file
+CLIENT_CONFIG_FILE = "zenoh-client.json5"
+SECRETS = "./secrets"  # docker/make-secrets.sh writes them there
+SECRETS_IN = PurePosixPath("/run/secrets")  # where a container finds its own
+SERVICES = ("radio", "recorder", "quad-sim", "ugv-sim", "quad-ctrl", "ugv-ctrl")
 TANDEM_IMAGE = "tandem:latest"
 RUNS_DIR = PurePosixPath("/runs")  # the mount point of the repository's runs/ folder
 READY_FILE = "/tmp/ready"  # written by a process once it printed READY (TANDEM_READY_FILE)
@@ -98,7 +126,7 @@ def compose_options() -> SitlOptions:
     return SitlOptions(
         scenario=_var("TANDEM_SCENARIO", DEFAULT_SCENARIO),
         delay_s=load_scenario(DEFAULT_SCENARIO).delay_s,  # replaced by ${TANDEM_DELAY:-}
-        endpoint=_var("TANDEM_ZENOH", f"tcp/{ROUTER_SERVICE}:{ROUTER_PORT}"),
+        endpoint=_var("TANDEM_ZENOH", f"tls/{ROUTER_SERVICE}:{ROUTER_PORT}"),
         realtime=True,  # replaced by ${TANDEM_CLOCK:---realtime}
         host="0.0.0.0",
         gcs=_var("TANDEM_GCS", f"{GCS_HOST}:{GCS_PORT}"),
@@ -116,6 +144,12 @@ def _compose_args(args: tuple[str, ...]) -> list[str]:
     return out
 
 
+def _bind(source: str, target: PurePosixPath | str) -> dict:
+    """A read-only bind mount whose source must exist (the long syntax: compose refuses to
+    start instead of making a directory where a secret file is missing)."""
+    return {"type": "bind", "source": source, "target": str(target), "read_only": True}
+
+
 def _service(spec: ProcessSpec) -> dict:
     command = [spec.name, *_compose_args(spec.args)]
     if spec.name in CONTROLLER_SIM:
@@ -128,7 +162,11 @@ def _service(spec: ProcessSpec) -> dict:
         "build": {"context": "..", "dockerfile": "docker/Dockerfile"},
         "command": command,
         "depends_on": depends,
-        "environment": {"TANDEM_READY_FILE": READY_FILE},
+        "environment": {
+            "TANDEM_READY_FILE": READY_FILE,
+            "TANDEM_ZENOH_AUTH_FILE": str(SECRETS_IN / "zenoh-auth"),
+            "TANDEM_ZENOH_CONFIG_FILE": CLIENT_CONFIG,
+        },
         "healthcheck": {
             "test": ["CMD", "test", "-f", READY_FILE],
             "interval": "1s",
@@ -138,12 +176,20 @@ def _service(spec: ProcessSpec) -> dict:
         "tmpfs": ["/tmp"],  # fresh per container start: no stale ready file
         "init": True,
         "restart": "no",
+        # the owner of docker/secrets (its keys and passwords are mode 0600)
+        "user": "${TANDEM_UID:-1000}:${TANDEM_GID:-1000}",
+        "volumes": [
+            _bind(f"./{CLIENT_CONFIG_FILE}", CLIENT_CONFIG),
+            _bind(f"{SECRETS}/ca.pem", SECRETS_IN / "ca.pem"),
+            _bind(f"{SECRETS}/{spec.name}.pem", SECRETS_IN / "client.pem"),
+            _bind(f"{SECRETS}/{spec.name}.key", SECRETS_IN / "client.key"),
+            _bind(f"{SECRETS}/{spec.name}.auth", SECRETS_IN / "zenoh-auth"),
+        ],
     }
     if spec.name in SIMS:
         svc["extra_hosts"] = [f"{GCS_HOST}:host-gateway"]
     if spec.name == "recorder":
-        svc["user"] = "${TANDEM_UID:-1000}:${TANDEM_GID:-1000}"
-        svc["volumes"] = [f"../runs:{RUNS_DIR}"]
+        svc["volumes"].append(f"../runs:{RUNS_DIR}")
     return svc
 
 
@@ -151,15 +197,25 @@ def compose_document() -> dict:
     """The compose document (a dict, in file order) from the process table."""
     out_dir = RUNS_DIR / _var("TANDEM_RUN", "compose")
     table = process_table(compose_options(), Path(str(out_dir)), embedded_router=False)
-    names = {spec.name for spec in table}
-    missing = (set(CONTROLLER_SIM) | set(CONTROLLER_SIM.values()) | set(SIMS)) - names
+    names = [spec.name for spec in table]
+    missing = (set(CONTROLLER_SIM) | set(CONTROLLER_SIM.values()) | set(SIMS)) - set(names)
     if missing:
         raise ValueError(f"process table lacks {sorted(missing)}: update sitl/deploy/compose.py")
+    if tuple(names) != SERVICES:
+        raise ValueError(f"process table has {names}, the secrets and the access-control "
+                         f"list {list(SERVICES)}: update sitl/deploy/compose.py and "
+                         "docker/make-secrets.sh")  # fmt: skip
     services: dict = {
         ROUTER_SERVICE: {
             "image": ZENOH_IMAGE,
             "command": ["-c", ROUTER_CONFIG],
-            "volumes": [f"./zenoh-router.json5:{ROUTER_CONFIG}:ro"],
+            "volumes": [
+                _bind(f"./{ROUTER_CONFIG_FILE}", ROUTER_CONFIG),
+                _bind(f"{SECRETS}/ca.pem", SECRETS_IN / "ca.pem"),
+                _bind(f"{SECRETS}/router.pem", SECRETS_IN / "router.pem"),
+                _bind(f"{SECRETS}/router.key", SECRETS_IN / "router.key"),
+                _bind(f"{SECRETS}/zenoh-users", SECRETS_IN / "zenoh-users"),
+            ],
             "ports": [_var("TANDEM_ZENOH_PUBLISH", f"127.0.0.1:{ROUTER_PORT}") + f":{ROUTER_PORT}"],
             "init": True,
             "restart": "no",
@@ -168,6 +224,233 @@ def compose_document() -> dict:
     for spec in table:
         services[spec.name] = _service(spec)
     return {"services": services}
+
+
+# --- the Zenoh router's access-control list and the two Zenoh configurations ----------
+
+
+@dataclass(frozen=True)
+class ServiceKeys:
+    """The key expressions one service uses (without a run id: compose has none)."""
+
+    puts: tuple[str, ...]  # publishes on (and declares its liveliness token on, alive/NAME)
+    subscribes: tuple[str, ...]  # subscribes to
+    serves: tuple[str, ...] = ()  # declares queryables on (and replies)
+    queries: tuple[str, ...] = ()  # queries (and gets replies)
+    watches: tuple[str, ...] = ()  # liveliness subscriber (and query) on
+
+
+def service_keys() -> dict[str, ServiceKeys]:
+    """Which keys each compose service may use, spelled by `tandem.comms.keys` (the
+    processes of sitl/procs/ use exactly these: a run behind the router's access-control
+    list built from it completes, tests/test_compose.py)."""
+    from tandem.analysis.logformat.schema import TOPICS
+    from tandem.comms import keys
+
+    saved = keys.run_id()
+    keys.set_run_id(None)  # compose runs without a run id
+    try:
+
+        def logs(*topics: str) -> tuple[str, ...]:
+            unknown = [t for t in topics if t not in TOPICS]
+            if unknown:
+                raise ValueError(f"no log topic {unknown}: update sitl/deploy/compose.py")
+            return tuple(keys.log(t) for t in topics)
+
+        recorder_asks = (keys.RECORDER_READY, keys.RECORDER_COMPLETE)
+        out = {
+            "radio": ServiceKeys(
+                puts=(keys.radio_rx("quad"), keys.radio_rx("ugv"), *logs("/radio/link"),
+                      keys.done("radio")),
+                subscribes=(keys.radio_tx("quad"), keys.radio_tx("ugv"), keys.done("*")),
+                serves=(keys.radio_ready("*"), keys.EPOCH), queries=recorder_asks,
+            ),
+            "recorder": ServiceKeys(
+                puts=(keys.done("recorder"),),
+                subscribes=(keys.LOG_ALL, keys.LOG_INTERNAL_ALL, keys.done("*")),
+                serves=recorder_asks, watches=(keys.alive("*"),),
+            ),
+            "quad-sim": ServiceKeys(
+                puts=(*logs("/quad/state", "/environment", "/contact", "/mavlink", "/params"),
+                      keys.done("quad-sim"), keys.params("quad")),
+                subscribes=(keys.log("/ugv/state"),),
+                queries=(keys.EPOCH, *recorder_asks),
+            ),
+            "ugv-sim": ServiceKeys(
+                puts=(*logs("/ugv/state", "/mavlink", "/params"), keys.done("ugv-sim"),
+                      keys.params("ugv")),
+                subscribes=(keys.done("quad-sim"),),
+                queries=(keys.EPOCH, *recorder_asks),
+            ),
+            "quad-ctrl": ServiceKeys(
+                puts=(keys.radio_tx("quad"),
+                      *logs("/quad/measured", "/quad/command", "/joint", "/landing",
+                            "/failsafe", "/mavlink", "/params"),
+                      keys.radio_used("quad"), keys.done("quad-ctrl")),
+                subscribes=(keys.radio_rx("quad"), keys.params("quad")),
+                queries=(keys.radio_ready("quad"), *recorder_asks),
+            ),
+            "ugv-ctrl": ServiceKeys(
+                puts=(keys.radio_tx("ugv"),
+                      *logs("/ugv/measured", "/ugv/command", "/failsafe", "/mavlink",
+                            "/params"),
+                      keys.radio_used("ugv"), keys.done("ugv-ctrl")),
+                subscribes=(keys.radio_rx("ugv"), keys.params("ugv")),
+                queries=(keys.radio_ready("ugv"), *recorder_asks),
+            ),
+        }  # fmt: skip
+        tokens = {name: keys.alive(name) for name in out}
+    finally:
+        keys.set_run_id(saved)
+    return {name: dataclasses.replace(k, puts=(*k.puts, tokens[name])) for name, k in out.items()}
+
+
+def _meeting(exprs: tuple[str, ...], others: list[str]) -> tuple[str, ...]:
+    """exprs, and the expressions of others that intersect one of them (in order, once)."""
+    import zenoh
+
+    mine = [zenoh.KeyExpr(e) for e in exprs]
+    extra = [o for o in others if any(zenoh.KeyExpr(o).intersects(m) for m in mine)]
+    return tuple(dict.fromkeys([*exprs, *extra]))
+
+
+def _rules(name: str, keys_of: dict[str, ServiceKeys]) -> list[dict]:
+    """The access-control rules of one service: each message kind allowed in the one
+    direction it flows (ingress: from the service to the router; egress: to it). A
+    publisher (a querier) is also told of the subscribers (queryables) its keys meet: a
+    Zenoh client sends a put only where it knows of a subscriber."""
+    k = keys_of[name]
+
+    def rule(what: str, messages: list[str], flow: str, exprs: tuple[str, ...]) -> list[dict]:
+        if not exprs:
+            return []
+        return [{"id": f"{name}: {what}", "permission": "allow", "flows": [flow],
+                 "messages": messages, "key_exprs": list(exprs)}]  # fmt: skip
+
+    token = tuple(e for e in k.puts if "/ctl/alive/" in e)
+    puts = tuple(e for e in k.puts if e not in token)
+    subscribers = _meeting(puts, [e for o in keys_of.values() for e in o.subscribes])
+    queryables = _meeting(k.queries, [e for o in keys_of.values() for e in o.serves])
+    return [
+        *rule("puts", ["put"], "ingress", puts),
+        *rule("learns its subscribers", ["declare_subscriber"], "egress", subscribers),
+        *rule("liveliness token", ["liveliness_token"], "ingress", token),
+        *rule("subscribes", ["declare_subscriber"], "ingress", k.subscribes),
+        *rule("receives", ["put"], "egress", k.subscribes),
+        *rule("serves", ["declare_queryable", "reply"], "ingress", k.serves),
+        *rule("is queried", ["query"], "egress", k.serves),
+        *rule("queries", ["query"], "ingress", k.queries),
+        *rule("learns its queryables", ["declare_queryable"], "egress", queryables),
+        *rule("gets replies", ["reply"], "egress", k.queries),
+        *rule("watches", ["declare_liveliness_subscriber", "liveliness_query"], "ingress",
+              k.watches),
+        *rule("sees tokens", ["liveliness_token", "reply"], "egress", k.watches),
+    ]  # fmt: skip
+
+
+def router_config(secrets_dir: str = str(SECRETS_IN), endpoint: str | None = None) -> dict:
+    """The compose router's Zenoh configuration: TLS only, with mutual certificates (the
+    CA of `docker/make-secrets.sh`), user/password authentication (its zenoh-users), and an
+    access-control list that denies everything but what each service's `service_keys`
+    need, to the service whose user name AND certificate name are the service's."""
+    d = PurePosixPath(secrets_dir)
+    keys_of = service_keys()
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [endpoint or f"tls/0.0.0.0:{ROUTER_PORT}"]},
+        # Docker's bridge network carries no multicast, and nothing outside the run should
+        # join it: clients are given the endpoint explicitly.
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {
+            "link": {
+                "protocols": ["tls"],
+                "tls": {
+                    "root_ca_certificate": str(d / "ca.pem"),
+                    "listen_certificate": str(d / "router.pem"),
+                    "listen_private_key": str(d / "router.key"),
+                    "enable_mtls": True,
+                },
+            },
+            "auth": {"usrpwd": {"dictionary_file": str(d / "zenoh-users")}},
+        },
+        "access_control": {
+            "enabled": True,
+            "default_permission": "deny",
+            "rules": [r for name in keys_of for r in _rules(name, keys_of)],
+            "subjects": [
+                {"id": name, "usernames": [name], "cert_common_names": [name]} for name in keys_of
+            ],
+            "policies": [
+                {"id": name, "rules": [r["id"] for r in _rules(name, keys_of)], "subjects": [name]}
+                for name in keys_of
+            ],
+        },
+    }
+
+
+def client_config(secrets_dir: str = str(SECRETS_IN), service: str | None = None) -> dict:
+    """A compose service's `--zenoh-config`: TLS to the router, its CA, the service's
+    certificate (mounted as client.pem/client.key; `service`: SERVICE.pem/.key instead, as
+    make-secrets.sh names them, for use outside a container)."""
+    d = PurePosixPath(secrets_dir)
+    stem = "client" if service is None else service
+    return {
+        "transport": {
+            "link": {
+                "tls": {
+                    "root_ca_certificate": str(d / "ca.pem"),
+                    "connect_certificate": str(d / f"{stem}.pem"),
+                    "connect_private_key": str(d / f"{stem}.key"),
+                    "enable_mtls": True,  # else Zenoh sends no client certificate
+                }
+            }
+        }
+    }
+
+
+_CONFIG_HEADERS = {
+    ROUTER_CONFIG_FILE: (
+        "// The Zenoh router of the docker compose SITL (docker/docker-compose.yml mounts it\n"
+        "// into the official eclipse/zenoh image as /etc/zenoh/zenoh-router.json5, and the\n"
+        "// secrets of docker/make-secrets.sh under /run/secrets). Every tandem process is a\n"
+        "// TLS client of it (tls/zenoh-router:7447) with its own certificate and password;\n"
+        "// the access-control list lets each one use only its own keys.\n"
+    ),
+    CLIENT_CONFIG_FILE: (
+        "// Every tandem service's --zenoh-config under docker compose\n"
+        "// (TANDEM_ZENOH_CONFIG_FILE): TLS to the router, verified with the CA; the\n"
+        "// service's own certificate (mTLS).\n"
+    ),
+}
+
+
+def config_text(name: str) -> str:
+    """The text of docker/zenoh-router.json5 or docker/zenoh-client.json5 (JSON is JSON5)."""
+    doc = router_config() if name == ROUTER_CONFIG_FILE else client_config()
+    return (_CONFIG_HEADERS[name] + "// Generated by `python -m tandem.sitl.deploy.compose "
+            "--write docker/docker-compose.yml`: do not edit.\n"
+            + _json(doc) + "\n")  # fmt: skip
+
+
+def _json(value, indent: str = "") -> str:
+    """JSON (which JSON5 reads) with a mapping's entries one a line and a list of plain
+    values, or a small mapping of them, on one line."""
+    inner = indent + "  "
+    if isinstance(value, dict) and value and not _flat(value):
+        items = [f"{inner}{json.dumps(k)}: {_json(v, inner)}" for k, v in value.items()]
+        return "{\n" + ",\n".join(items) + f"\n{indent}}}"
+    if isinstance(value, list) and value and not all(map(_flat, value)):
+        return "[\n" + ",\n".join(inner + _json(v, inner) for v in value) + f"\n{indent}]"
+    return json.dumps(value)
+
+
+def _flat(value) -> bool:
+    """A plain value, a list of them, or a mapping of at most 3 of those (one line)."""
+    if isinstance(value, dict):
+        return len(value) <= 3 and all(not isinstance(v, dict) and _flat(v) for v in value.values())
+    if isinstance(value, list):
+        return all(not isinstance(v, (dict, list)) for v in value)
+    return True
 
 
 _DEFAULT = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*):-([^}]*)\}")
@@ -284,7 +567,8 @@ def _wheres(path: str, a, e):
 
 
 def check_file(path: Path) -> str | None:
-    """None if the file is what the generator writes, else one line saying what differs."""
+    """None if the file, and the Zenoh configurations beside it, are what the generator
+    writes, else one line saying what differs (the compose file's first difference first)."""
     text = Path(path).read_text()
     try:
         actual = parse_yaml(text)
@@ -293,7 +577,17 @@ def check_file(path: Path) -> str | None:
     diff = first_difference(compose_document(), actual)
     if diff is None and text != compose_yaml():
         diff = "same content, different formatting"
-    return None if diff is None else f"{path}: {diff}"
+    if diff is not None:
+        return f"{path}: {diff}"
+    for name in (ROUTER_CONFIG_FILE, CLIENT_CONFIG_FILE):
+        beside = Path(path).with_name(name)
+        try:
+            same = beside.read_text() == config_text(name)
+        except OSError as exc:
+            return f"{beside}: cannot read it ({exc.strerror})"
+        if not same:
+            return f"{beside}: differs from what the generator writes"
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -302,7 +596,10 @@ def main(argv: list[str] | None = None) -> int:
         description="Write or check docker/docker-compose.yml from the process table.",
     )
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--write", type=Path, metavar="FILE", help="write the compose file")
+    g.add_argument(
+        "--write", type=Path, metavar="FILE",
+        help="write the compose file, and the Zenoh configurations beside it",
+    )  # fmt: skip
     g.add_argument(
         "--check", type=Path, metavar="FILE",
         help="exit 1 with one line if FILE differs from what --write would write",
@@ -310,6 +607,8 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.write:
         a.write.write_text(compose_yaml())
+        for name in (ROUTER_CONFIG_FILE, CLIENT_CONFIG_FILE):
+            a.write.with_name(name).write_text(config_text(name))
         return 0
     if a.check:
         try:
