@@ -81,6 +81,7 @@ __all__ = [
     "Geometry",
     "decimate",
     "euler_to_quaternion",
+    "flat_messages",
     "schema_data",
 ]
 
@@ -170,6 +171,21 @@ def decimate(rows: np.ndarray, last_frame: int, rate_hz: float = RATE_HZ) -> tup
     np.maximum(prev[1:], last_frame, out=prev[1:])
     keep = k > prev
     return rows[keep], int(max(last_frame, k[-1]))
+
+
+def flat_messages(topic: str, rows: np.ndarray) -> list[FoxgloveMessage]:
+    """Rows of a flat topic as its JSON messages (the schema's fields, `null` for what is
+    not finite), log time = t_s: what the live view sends of the flat topics."""
+    cols = TOPICS[topic].columns
+    head = ["{"] + [f',"{c}":' for c in cols[1:]]
+    head[0] = f'{{"{cols[0]}":'
+    out = []
+    for row in rows.tolist():
+        text = "".join(
+            h + (repr(v) if math.isfinite(v) else "null") for h, v in zip(head, row, strict=True)
+        )
+        out.append(FoxgloveMessage(topic, max(0, round(row[0] * 1e9)), (text + "}").encode()))
+    return out
 
 
 def _num(v: float) -> str:

@@ -33,6 +33,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         if name == "recorder":
             p.add_argument("--out", type=Path, required=True, help="output folder")
             p.add_argument("--force", action="store_true", help="overwrite an existing log")
+            p.add_argument(
+                "--foxglove",
+                metavar="HOST:PORT",
+                help="serve the run live over the Foxglove WebSocket protocol here",
+            )
         p.set_defaults(func=_main, process=name)
 
 
@@ -61,7 +66,7 @@ def _run(args: argparse.Namespace) -> int:
     if name == "recorder":
         from tandem.sitl.procs.recorder import recorder_main
 
-        return recorder_main(opts, args.out, args.force)
+        return recorder_main(opts, args.out, args.force, foxglove=args.foxglove)
     from tandem.sitl.procs import controller, sims
 
     return {

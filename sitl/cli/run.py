@@ -35,6 +35,8 @@ from tandem.sitl.sim.control_step import add_controller_arguments
 
 __all__ = ["register", "run_main"]
 
+_FOXGLOVE_PORT = 8765  # tandem.sitl.live_view.DEFAULT_PORT (not imported: foxglove-sdk loads late)
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the run and scenarios subcommands."""
@@ -81,6 +83,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         metavar="ID",
         help="SITL: the run's Zenoh key prefix tandem/ID/ (default: a random hex id)",
+    )
+    p.add_argument(
+        "--foxglove",
+        nargs="?",
+        const=_FOXGLOVE_PORT,
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="serve the run live to Foxglove over WebSocket on 127.0.0.1:PORT "
+        f"(default {_FOXGLOVE_PORT}; the recorder serves it in SITL)",
     )
     add_signing_argument(p)
     add_gains_argument(p)
@@ -173,15 +185,19 @@ def run_main(args: argparse.Namespace) -> int:
                             args.ugv_controller, radio=radio, gains=gains)  # fmt: skip
     except ScenarioError as exc:
         raise CliError(f"scenario {args.scenario}: {exc}") from None
+    if args.foxglove is not None:  # taken: one line before anything runs
+        _check_free("--foxglove", socket.SOCK_STREAM, _LOOPBACK, args.foxglove)
     if not args.inprocess:
         return _run_sitl(args, sc)
     if args.realtime:  # (--gcs, --zenoh, --ports, --run-id: SITL only, and ignored here)
         raise CliError("--realtime applies to the SITL engine only, not --inprocess")
     out = _out_dir(args, sc.name)
     log_path = out / "run.mcap"
+    live = _live_view(args.foxglove, sc) if args.foxglove is not None else None
     progress = _Progress(not args.quiet)
     # writes in a child process while we simulate: the flat topics and Foxglove's ones
     writer = BackgroundLogWriter(log_path, foxglove=True)
+    sink = writer if live is None else _Tee(writer, live)
     stopped: list[int] = []  # the signal that interrupted the run
     try:
         from tandem.analysis.logformat.schema import (
@@ -201,7 +217,10 @@ def run_main(args: argparse.Namespace) -> int:
                 # every row goes to the log; the record keeps what the summary (and the
                 # figures) read: a 3600 s run peaks at 0.24 GB, not 4.4 (bench_memory.py)
                 keep = _PLOT_TOPICS if args.plots else SUMMARY_TOPICS
-                rec = run_inprocess(sc, sink=writer, progress=progress, keep=keep)
+                # watched live: blocks of 1 s of sim time (~20 ms of wall), not 10 000 steps
+                flush = 10_000 if live is None else max(1, round(sc.physics_rate_hz))
+                rec = run_inprocess(sc, sink=sink, progress=progress, keep=keep,
+                                    flush_steps=flush)  # fmt: skip
         except KeyboardInterrupt:  # Ctrl-C, SIGTERM, SIGHUP: the log keeps what was written
             rec = None
             stopped[:] = stopped or [signal.SIGINT]
@@ -214,6 +233,8 @@ def run_main(args: argparse.Namespace) -> int:
             writer.metadata(METADATA_OUTCOME, outcome(rec))
     finally:
         writer.close()  # whatever happened, what was recorded stays readable
+        if live is not None:
+            live.close()
         progress.done()
     if rec is None:
         return _inprocess_interrupted(sc, out, time.perf_counter() - t0, detail, stopped[0])
@@ -234,6 +255,33 @@ def run_main(args: argparse.Namespace) -> int:
     else:
         _print_human(summary)
     return 0
+
+
+def _live_view(port: int, sc):
+    """The in-process run's live view on 127.0.0.1:PORT (`tandem.sitl.live_view`); its
+    address on stderr. CliError (one line) if it cannot start."""
+    from tandem.analysis.logformat.foxglove import Geometry
+    from tandem.sitl.live_view import LiveView, LiveViewError
+
+    try:
+        live = LiveView(_LOOPBACK, port, Geometry.from_scenario(sc.to_dict()))
+    except LiveViewError as exc:
+        raise CliError(str(exc)) from None
+    print(f"tandem run: live view on {live.url} (Foxglove: open connection, "
+          "Foxglove WebSocket)", file=sys.stderr, flush=True)  # fmt: skip
+    return live
+
+
+class _Tee:
+    """A sink that hands every block to the log writer, then to the live view."""
+
+    def __init__(self, writer, live) -> None:
+        self.writer, self.live = writer, live
+
+    def add_rows(self, topic: str, rows) -> int:
+        n = self.writer.add_rows(topic, rows)
+        self.live.add_rows(topic, rows)
+        return n
 
 
 @contextlib.contextmanager
@@ -396,8 +444,13 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
         raise CliError(f"scenario {args.scenario}: {exc}") from None
     out = _out_dir(args, sc.name)
     status = _Progress(not args.quiet)
+    live = None
+    if args.foxglove is not None:  # the recorder serves it (it has every row)
+        live = f"{_LOOPBACK}:{args.foxglove}"
+        print(f"tandem run: live view on ws://{live} once the recorder is up (Foxglove: "
+              "open connection, Foxglove WebSocket)", file=sys.stderr, flush=True)  # fmt: skip
     try:
-        wall = launch(opts, out, force=args.force,
+        wall = launch(opts, out, force=args.force, foxglove=live,
                       progress=lambda t: status(t, sc.duration_s))  # fmt: skip
     except LaunchError as exc:
         status.done()

@@ -101,9 +101,15 @@ class _Joiner:
         return pairs
 
 
-def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
+def recorder_main(
+    opts: SitlOptions, out_dir: Path, force: bool = False, foxglove: str | None = None
+) -> int:
     """Record the run into out_dir/run.mcap and out_dir/summary.json (see the module
-    docstring for how it ends and what it records of how the run ended)."""
+    docstring for how it ends and what it records of how the run ended).
+
+    foxglove: HOST:PORT where the run is served live as it is received
+    (`tandem.sitl.live_view`: bound before the recorder says it is ready, so a taken
+    port fails the run before it starts; CommsError, one line)."""
     sc = opts.resolve()
     stop = Stop()
     out_dir = Path(out_dir)
@@ -113,6 +119,7 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
         raise CommsError(f"{path} already exists (use --force to overwrite it)")
     engine = "sitl-realtime" if opts.realtime else "sitl-lockstep"
     wall0 = time.perf_counter()
+    live = _live_view(foxglove, sc) if foxglove else None
     writer = LogWriter(path, foxglove=True)  # the flat topics and Foxglove's well-known ones
     writer.metadata(METADATA_SCENARIO, sc.to_dict())
     writer.metadata(METADATA_DESIGN, sc.design.to_dict())
@@ -162,12 +169,16 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
     def warn(text: str) -> None:
         """A warning of the recorder: its log, and /foxglove/log at the latest sim time."""
         log.warning("recorder: %s", text)
-        writer.add_event(max(writer.last_time_s.values(), default=0.0), LEVEL_WARNING,
-                         "recorder", text)  # fmt: skip
+        t_s = max(writer.last_time_s.values(), default=0.0)
+        writer.add_event(t_s, LEVEL_WARNING, "recorder", text)
+        if live is not None:
+            live.event(t_s, LEVEL_WARNING, "recorder", text)
 
     def put(topic: str, arr: np.ndarray) -> None:
         pending[topic].append(arr)
         held[topic] += len(arr)
+        if live is not None:  # as it comes (the log takes blocks every FLUSH_S)
+            live.add_rows(topic, arr)
 
     def relative(pairs) -> None:
         if pairs is None:
@@ -290,12 +301,15 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
             warn(f"run cut short at t = {rec.end_time_s:.3f} s: {rec.ended_by}"
                  + (f" ({end.detail})" if end.detail else ""))  # fmt: skip
         else:
-            writer.add_event(rec.end_time_s, LEVEL_INFO, "recorder",
-                             f"run ended: {rec.ended_by or 'duration'} at t = "
-                             f"{rec.end_time_s:.3f} s")  # fmt: skip
+            text = f"run ended: {rec.ended_by or 'duration'} at t = {rec.end_time_s:.3f} s"
+            writer.add_event(rec.end_time_s, LEVEL_INFO, "recorder", text)
+            if live is not None:
+                live.event(rec.end_time_s, LEVEL_INFO, "recorder", text)
         writer.metadata(METADATA_OUTCOME, outcome(rec, end.detail))
     finally:
         writer.close()
+        if live is not None:
+            live.close()
         session.put(keys.done("recorder"), json.dumps({"log": str(path)}))
         ready_q.undeclare()
         complete_q.undeclare()
@@ -314,6 +328,19 @@ def recorder_main(opts: SitlOptions, out_dir: Path, force: bool = False) -> int:
     summary["process_cpu_s"] = cpu  # CPU time of each process (the radio's at its end)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return 0
+
+
+def _live_view(address: str, sc):
+    """The live view on HOST:PORT (`tandem.sitl.live_view`); CommsError if it cannot start."""
+    from tandem.analysis.logformat.foxglove import Geometry
+    from tandem.sitl.live_view import LiveView, LiveViewError, parse_address
+
+    try:
+        live = LiveView(*parse_address(address), Geometry.from_scenario(sc.to_dict()))
+    except LiveViewError as exc:
+        raise CommsError(str(exc)) from None
+    log.info("recorder: live view on %s", live.url)
+    return live
 
 
 def _on_token(inbox: queue.SimpleQueue):
