@@ -260,3 +260,24 @@ def test_the_run_secret_is_removed_however_the_run_ends(tmp_path, how):
     expected = {"SIGTERM": 128 + signal.SIGTERM, "SIGINT": 128 + signal.SIGINT}.get(how, 1)
     assert proc.returncode == expected, err[-2000:]
     assert not secret.parent.exists()
+
+
+def test_a_secret_left_by_a_killed_launcher_is_deleted_by_the_next_run(tmp_path):
+    """SIGKILL of `tandem run` leaves its secret (nothing of it runs to delete it; its
+    processes end by themselves); the next run of the same user deletes it."""
+    proc = subprocess.Popen(_run_cmd(tmp_path / "killed", 600.0), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+    try:
+        secret = Path(_option(_radio_command(proc), "--zenoh-auth"))
+        assert secret.exists()
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert secret.exists()  # left behind
+    nxt = subprocess.run(_run_cmd(tmp_path / "next", 1.0), capture_output=True, text=True,
+                         timeout=120, check=False)  # fmt: skip
+    assert nxt.returncode == 0, nxt.stderr[-2000:]
+    assert not secret.parent.exists()

@@ -42,7 +42,7 @@ temporary directory), hands it to every process
 user, every other process logs in with it) and removes the directory when the run ends,
 however it ends (the same `finally` that stops the processes; only a SIGKILL of the
 launcher leaves it, readable by its user alone, for a run whose processes end by
-themselves).
+themselves: the next `tandem run` of that user deletes it).
 """
 
 from __future__ import annotations
@@ -51,6 +51,7 @@ import contextlib
 import dataclasses
 import json
 import os
+import re
 import secrets
 import shutil
 import signal
@@ -236,10 +237,13 @@ class RunSecret:
     """A run's Zenoh user/password, in `DIR/zenoh-auth` (DIR of mode 0700, the file 0600).
 
     `create()` writes it; `remove()` deletes DIR (idempotent, and safe to call when
-    `create` was cut short: DIR's name is chosen, and kept, before DIR exists).
+    `create` was cut short: DIR's name is chosen, and kept, before DIR exists). DIR's name
+    carries the launcher's pid (`tandem-zenoh-PID-RANDOM`): `create` also deletes this
+    user's directories whose launcher is gone, which only a SIGKILL of a launcher leaves.
     """
 
     FILE = "zenoh-auth"
+    PREFIX = "tandem-zenoh-"
 
     def __init__(self) -> None:
         self.dir: Path | None = None
@@ -255,7 +259,9 @@ class RunSecret:
     def create(self) -> Path:
         """Write a fresh secret (one `user:password` line); return the file's path.
         OSError if the directory cannot be made."""
-        self.dir = self.base_dir() / f"tandem-zenoh-{secrets.token_hex(8)}"
+        base = self.base_dir()
+        self._sweep(base)
+        self.dir = base / f"{self.PREFIX}{os.getpid()}-{secrets.token_hex(8)}"
         os.mkdir(self.dir, 0o700)  # fails if it exists: never someone else's directory
         path = self.dir / self.FILE
         user, password = f"tandem-{secrets.token_hex(4)}", secrets.token_urlsafe(24)
@@ -267,6 +273,27 @@ class RunSecret:
     def remove(self) -> None:
         if self.dir is not None:
             shutil.rmtree(self.dir, ignore_errors=True)
+
+    @classmethod
+    def _sweep(cls, base: Path) -> None:
+        """Delete this user's secret directories under base whose launcher pid is gone."""
+        with contextlib.suppress(OSError):
+            for entry in os.scandir(base):
+                m = re.fullmatch(rf"{cls.PREFIX}(\d{{1,9}})-[0-9a-f]{{16}}", entry.name)
+                if m is None:
+                    continue
+                pid = m[1]
+                with contextlib.suppress(OSError):
+                    if entry.stat(follow_symlinks=False).st_uid != os.getuid():
+                        continue
+                    try:
+                        os.kill(int(pid), 0)
+                        continue  # its launcher (or a process with its pid) still runs
+                    except ProcessLookupError:
+                        pass
+                    except PermissionError:
+                        continue
+                    shutil.rmtree(entry.path, ignore_errors=True)
 
 
 def _with_secret(opts: SitlOptions, secret: RunSecret) -> SitlOptions:
