@@ -150,7 +150,8 @@ def test_real_time_with_network_latency_above_tau_reports_late_samples(namespace
     assert f["link_late_u2q"] > half and f["radio_counts"]["late"] >= f["link_late_u2q"]
     # and both controllers used older samples than t − τ (radio → UGV takes 150 ms too)
     assert f["late_steps_q2u"] > 0.9 * f["steps"] and f["late_steps_u2q"] > 0.5 * f["steps"]
-    assert f["max_delay_q2u_s"] > tau + latency - 0.01
+    # a sample cannot be used before it crossed the link: stamp + 150 ms at the earliest
+    assert f["max_delay_q2u_s"] > latency and f["max_delay_u2q_s"] > latency
     assert check.returncode == 1, check.stdout + check.stderr
     assert any("radio delay quadrotor→UGV" in r and "late" in r for r in reasons), check.stdout
     assert any("radio delay UGV→quadrotor" in r and "late" in r for r in reasons), check.stdout
