@@ -157,6 +157,12 @@ def build_and_check_wheel(src: Path, tmp: Path) -> None:
                 assert in_wheel in names, f"{folder}/{rel} not in the wheel"
     shipped = [n for n in names if n.startswith("tandem/sitl/scenarios/") and n.endswith(".toml")]
     assert sorted(n.rsplit("/", 1)[1] for n in shipped) == scenarios
+    # the data files read at run time (scenarios, the dialect, Foxglove's JSON schemas)
+    for name, folder in st["package-dir"].items():
+        for data in sorted((src / folder).rglob("*")):
+            if data.suffix in {".json", ".xml", ".toml"} and SKIP_DIRS.isdisjoint(data.parts):
+                rel = data.relative_to(src / folder).as_posix()
+                assert f"{name.replace('.', '/')}/{rel}" in names, f"{folder}/{rel} not shipped"
 
     venv = tmp / "venv"
     _ok(_run([sys.executable, "-m", "venv", venv], tmp))
@@ -194,6 +200,11 @@ def build_and_check_wheel(src: Path, tmp: Path) -> None:
     assert "usage: tandem" in r.stdout
     r = _ok(_run([tandem, "scenarios", "--json"], work, env))
     assert sorted(f"{s['name']}.toml" for s in json.loads(r.stdout)) == scenarios
+    # a run from the wheel alone (its log carries the Foxglove schemas read from the package)
+    run = [tandem, "run", "seed-delay-1s", "--inprocess", "--duration", "1", "--quiet",
+           "--out", tmp / "wheel-run"]  # fmt: skip
+    _ok(_run(run, work, env, timeout=120))
+    assert (tmp / "wheel-run" / "run.mcap").stat().st_size > 0
 
 
 @pytest.mark.slow

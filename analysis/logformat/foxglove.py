@@ -38,7 +38,7 @@ level, rotated by its heading about z; frame "deck" the deck top, `top_m` above 
 its x along the UGV's length. Quaternions are (x, y, z, w), unit.
 
 Map: `LocationFix` puts each vehicle's origin at the latitude, longitude and altitude
-that `tandem.comms.frames.ned_to_global` gives about the home (`DEFAULT_HOME`, the
+that `tandem.vehicles.geodesy.ned_to_global` gives about the home (`DEFAULT_HOME`, the
 same as the ground-station link's GLOBAL_POSITION_INT); `heading` is the NED yaw
 (clockwise from north), position covariance unknown (type 0).
 
@@ -47,8 +47,8 @@ verbatim from https://github.com/foxglove/foxglove-sdk/tree/main/schemas/jsonsch
 (commit ca8a1ced73b2737d03e2e3f282b57359a1a4cb72; MIT licence, © Foxglove Technologies
 Inc; see foxglove_schemas/README.md).
 
-The one import from `tandem.comms` is `tandem.comms.frames` (pure functions and the
-home): the map must use the ground station's projection, written once.
+The projection and the home come from `tandem.vehicles.geodesy`, the module the
+ground-station link uses too: written once.
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ from typing import ClassVar, NamedTuple
 import numpy as np
 
 from tandem.analysis.logformat.schema import TOPICS
-from tandem.comms.frames import DEFAULT_HOME, ned_to_global
+from tandem.vehicles.geodesy import DEFAULT_HOME, ned_to_global
 
 __all__ = [
     "LEVEL_ERROR",
