@@ -217,8 +217,8 @@ def test_mavproxy_lists_params_and_keeps_the_link_of_a_slow_lockstep_run(tmp_pat
             for sysid in (QUAD, UGV):
                 vehicle = VEHICLE[sysid]
                 names = [p.name for p in PARAMS[vehicle]]
-                mark = say(f"vehicle {sysid}")
-                out.wait_for(f"Received {len(names)} parameters", 0 if sysid == QUAD else mark)
+                say(f"vehicle {sysid}")
+                out.wait_for(f"Received {len(names)} parameters")  # auto-fetched, or on switching
                 mark = say("param show *")
                 last = out.wait_for(max(names), mark)  # shown in alphabetical order
                 listed[vehicle] = out.lines[mark : last + 1]
