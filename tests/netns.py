@@ -205,12 +205,14 @@ class TwoHosts:
         return sh("ip", "netns", "exec", ns, *cmd, check=check)
 
     def popen(self, ns: str, cmd: list[str], log_path: Path,
-              stdout=subprocess.DEVNULL) -> subprocess.Popen:  # fmt: skip
-        """Start cmd in namespace ns in its own process group, stderr to log_path."""
+              stdout=subprocess.DEVNULL, env: dict | None = None) -> subprocess.Popen:  # fmt: skip
+        """Start cmd in namespace ns in its own process group, stderr to log_path (env:
+        variables added to ours)."""
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
         with open(log_path, "w") as err:
             return subprocess.Popen(["ip", "netns", "exec", ns, *cmd], stdout=stdout,
                                     stderr=err, text=True, start_new_session=True,
-                                    env=dict(os.environ, PYTHONUNBUFFERED="1"))  # fmt: skip
+                                    env=env)  # fmt: skip
 
     def ping(self, count: int = 20, interval_s: float = 0.05) -> list[float]:
         """Round-trip times (s) of ICMP echoes from b to a across the link (lost ones left
@@ -219,10 +221,12 @@ class TwoHosts:
                     str(count + 1), "--interval", repr(interval_s))  # fmt: skip
         return json.loads(p.stdout)[1:]
 
-    def run_sitl(self, opts, out: Path, timeout_s: float) -> dict[str, int]:
+    def run_sitl(self, opts, out: Path, timeout_s: float,
+                 radio_lead_s: float | None = None) -> dict[str, int]:  # fmt: skip
         """The SITL processes of `tandem.sitl.deploy.process_table` split as the two-host
         recipe does: the radio (hosting the Zenoh router on opts.endpoint, which must be
         on A_IP), the recorder, quad-sim and quad-ctrl in a; ugv-sim and ugv-ctrl in b.
+        radio_lead_s: the radio's release lead ($TANDEM_RADIO_LEAD_S; None: its default).
         Waits for the recorder (at most timeout_s, else TimeoutError after ending them
         all), then for the rest; returns each process' exit status. stderr of each in
         out/NAME.log."""
@@ -234,8 +238,11 @@ class TwoHosts:
         late = None
         try:
             for spec in specs:
+                env = None
+                if spec.name == "radio" and radio_lead_s is not None:
+                    env = {"TANDEM_RADIO_LEAD_S": repr(radio_lead_s)}
                 procs[spec.name] = self.popen(where.get(spec.name, self.a), spec.command(),
-                                              out / f"{spec.name}.log")  # fmt: skip
+                                              out / f"{spec.name}.log", env=env)  # fmt: skip
             for name in ("recorder", *(n for n in procs if n != "recorder")):
                 late = name
                 procs[name].wait(timeout=timeout_s if name == "recorder" else 30)

@@ -54,11 +54,13 @@ def _opts(**kw):
     return SitlOptions(scenario=SCENARIO, endpoint=ENDPOINT, **kw)
 
 
-def _run(hosts: TwoHosts, out: Path, duration_s: float, **kw) -> tuple[dict, float]:
+def _run(hosts: TwoHosts, out: Path, duration_s: float, radio_lead_s: float | None = None,
+         **kw) -> tuple[dict, float]:  # fmt: skip
     """Run the processes across the namespaces; every one must exit 0. → (link, wall_s)."""
     out.mkdir()
     t0 = time.monotonic()
-    codes = hosts.run_sitl(_opts(duration_s=duration_s, **kw), out, 3 * duration_s + 60)
+    codes = hosts.run_sitl(_opts(duration_s=duration_s, **kw), out, 3 * duration_s + 60,
+                           radio_lead_s=radio_lead_s)  # fmt: skip
     wall = time.monotonic() - t0
     bad = {n: c for n, c in codes.items() if c != 0}
     logs = "\n".join(f"--- {n}\n" + (out / f"{n}.log").read_text()[-1500:] for n in bad)
@@ -105,7 +107,9 @@ def test_real_time_with_50_ms_of_network_latency_delivers_every_sample_at_tau(
     duration = 10.0
     with TwoHosts(0.050, 0.010, log_dir=tmp_path) as hosts:
         rtt = hosts.ping(20)
-        link, wall = _run(hosts, tmp_path / "run", duration, realtime=True)
+        # the radio passes samples on 150 ms before they are due (the 20 ms default covers
+        # loopback only): more than the 60 ms one-way latency, so the receiver has them
+        link, wall = _run(hosts, tmp_path / "run", duration, radio_lead_s=0.150, realtime=True)
         where = hosts.describe()
     f = radio_figures(tmp_path / "run")
     print(f"\nreal time {duration:g} s, τ = {f['tau_s']:g} s, across {where}; measured RTT "

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from tandem.sitl.cli.main import CliError
 from tandem.sitl.procs.options import add_common_arguments, options_from_args
 
 __all__ = ["register"]
@@ -29,6 +30,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                 "--listen",
                 metavar="ENDPOINT",
                 help="host the Zenoh endpoint here (router mode; embedded default)",
+            )
+            p.add_argument(
+                "--release-lead",
+                type=float,
+                metavar="S",
+                help="real time: pass each sample on S before stamp + τ (0 ≤ S ≤ τ; the "
+                "receiver still uses it at stamp + τ): cover the one-way network latency "
+                "to a controller on another host (default: $TANDEM_RADIO_LEAD_S, else 0.02)",
             )
         if name == "recorder":
             p.add_argument("--out", type=Path, required=True, help="output folder")
@@ -60,9 +69,14 @@ def _run(args: argparse.Namespace) -> int:
     opts = options_from_args(args)
     name = args.process
     if name == "radio":
-        from tandem.sitl.procs.radio import radio_main
+        from tandem.sitl.procs.radio import radio_main, release_lead_s
 
-        return radio_main(opts, args.listen, None)  # impairments: opts (common arguments)
+        try:
+            lead_s = release_lead_s(args.release_lead, opts.resolve().delay_s)
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+        # impairments: opts (common arguments)
+        return radio_main(opts, args.listen, None, lead_s=lead_s)
     if name == "recorder":
         from tandem.sitl.procs.recorder import recorder_main
 

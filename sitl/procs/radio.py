@@ -78,14 +78,41 @@ _EPOCH_LEAD_S = 0.5  # the epoch is set this far after the first query
 # waiting in the receiver's buffer when the receiver's step at stamp + τ comes (the
 # wake-up of a process here can take milliseconds); the receiver uses it at exactly
 # stamp + τ of sim time, never earlier. Measured: with 2 ms, 3 % of samples were used
-# a step or more late.
+# a step or more late. Across a network the lead must also cover the one-way latency
+# between the radio and the receiver (`--release-lead`, $TANDEM_RADIO_LEAD_S): with the
+# 20 ms default, 50 ± 10 ms of latency made every quadrotor→UGV sample 20–290 ms late
+# (tests/test_netns.py); the radio never passes a sample on before its stamp.
 RELEASE_LEAD_S = 0.02
+RELEASE_LEAD_ENV = "TANDEM_RADIO_LEAD_S"
 
 
-def radio_main(opts: SitlOptions, listen: str | None, impairments: Impairments | None) -> int:
+def release_lead_s(given: float | None, delay_s: float) -> float:
+    """--release-lead, else $TANDEM_RADIO_LEAD_S, else RELEASE_LEAD_S (s); ValueError (one
+    line) unless 0 ≤ lead ≤ τ."""
+    import math
+    import os
+
+    text = os.environ.get(RELEASE_LEAD_ENV) if given is None else None
+    where = f"${RELEASE_LEAD_ENV}" if text else "--release-lead"
+    try:
+        lead = float(text) if text else (RELEASE_LEAD_S if given is None else float(given))
+    except ValueError:
+        raise ValueError(f"{where} {text!r}: not a number of seconds") from None
+    if not (math.isfinite(lead) and 0.0 <= lead <= delay_s):
+        raise ValueError(f"{where} {lead:g} s: must be between 0 and the delay τ = {delay_s:g} s")
+    return lead
+
+
+def radio_main(
+    opts: SitlOptions,
+    listen: str | None,
+    impairments: Impairments | None,
+    lead_s: float = RELEASE_LEAD_S,
+) -> int:
     """Run the radio until the recorder is done (or a signal).
 
     impairments: replace the scenario's `[radio]` table (None: the scenario's).
+    lead_s: real time, how long before stamp + τ a sample is passed on (`release_lead_s`).
     """
     sc = opts.resolve()
     imp = sc.radio if impairments is None else impairments
@@ -150,9 +177,7 @@ def radio_main(opts: SitlOptions, listen: str | None, impairments: Impairments |
         while not stop.requested:
             timeout = 0.2
             if opts.realtime and buf.next_time() is not None and epoch:
-                timeout = max(
-                    0.0, min(timeout, epoch[0] + buf.next_time() - RELEASE_LEAD_S - time.time())
-                )
+                timeout = max(0.0, min(timeout, epoch[0] + buf.next_time() - lead_s - time.time()))
             try:
                 kind, who, data = inbox.get(timeout=timeout)
             except queue.Empty:
@@ -192,7 +217,7 @@ def radio_main(opts: SitlOptions, listen: str | None, impairments: Impairments |
                 info = {"counts": buf.counts, "frames": rx.as_dict()}
                 publish_done(session, "radio", info, [logs])
             if opts.realtime and epoch:
-                _deliver(buf, rx, pubs, logs, epoch[0], t_start, sc.delay_s)
+                _deliver(buf, rx, pubs, logs, epoch[0], t_start, sc.delay_s, lead_s)
         return 0
     except KeyboardInterrupt:
         return 0
@@ -329,9 +354,10 @@ def _rejected(st: StateStats) -> int:
 
 
 def _deliver(buf: RadioBuffer, rx: _Frames, pubs, logs: LogStreams, epoch: float,
-             t_start: float, delay_s: float) -> None:  # fmt: skip
-    """Real time: pass on every sample whose time has come, one message per direction."""
-    due = buf.pop_due(time.time() - epoch + RELEASE_LEAD_S)
+             t_start: float, delay_s: float, lead_s: float) -> None:  # fmt: skip
+    """Real time: pass on every sample whose time has come (lead_s before stamp + τ), one
+    message per direction."""
+    due = buf.pop_due(time.time() - epoch + lead_s)
     if not due:
         return
     wall = time.monotonic() - t_start

@@ -37,10 +37,13 @@ import numpy as np
 from tests.netns import A_IP, TwoHosts, link_counts, radio_figures, unavailable
 
 SCENARIO = "seed-delay-1s"
-CASES = {  # name: (one-way delay s, jitter s, loss, τ override s or None, realtime)
-    "lockstep": (0.050, 0.010, 0.01, None, False),
-    "rt50": (0.050, 0.010, 0.0, None, True),
-    "above": (0.150, 0.0, 0.0, 0.1, True),
+# name: (one-way delay s, jitter s, loss, τ override s or None, realtime, the radio's
+# release lead s or None for its 20 ms default)
+CASES = {
+    "lockstep": (0.050, 0.010, 0.01, None, False, None),
+    "rt50": (0.050, 0.010, 0.0, None, True, 0.150),
+    "rt50-default-lead": (0.050, 0.010, 0.0, None, True, None),  # late: the lead is too short
+    "above": (0.150, 0.0, 0.0, 0.1, True, None),
 }
 
 
@@ -58,7 +61,7 @@ def run_case(name: str, duration_s: float, root: Path) -> bool:
     from tandem.analysis.logformat.reader import read_log
     from tandem.sitl.procs.options import SitlOptions
 
-    delay, jitter, loss, tau, realtime = CASES[name]
+    delay, jitter, loss, tau, realtime, lead = CASES[name]
     out = root / name
     out.mkdir()
     with TwoHosts(delay, jitter, loss, log_dir=out) as hosts:
@@ -66,7 +69,7 @@ def run_case(name: str, duration_s: float, root: Path) -> bool:
         opts = SitlOptions(scenario=SCENARIO, endpoint=f"tcp/{A_IP}:7447", realtime=realtime,
                            duration_s=duration_s, delay_s=tau)  # fmt: skip
         t0 = time.monotonic()
-        codes = hosts.run_sitl(opts, out, 3 * duration_s + 60)
+        codes = hosts.run_sitl(opts, out, 3 * duration_s + 60, radio_lead_s=lead)
         wall = time.monotonic() - t0
         link = link_counts(hosts)
         where = hosts.describe()
@@ -107,6 +110,8 @@ def run_case(name: str, duration_s: float, root: Path) -> bool:
         ok = ok and all(same.values())
     elif name == "rt50":
         ok = ok and f["rows"] == f["steps"] and max(err.values()) < 1e-9
+    elif name == "rt50-default-lead":  # on time at the radio, late at the UGV's controller
+        ok = ok and f["late_steps_q2u"] > 0
     else:
         ok = ok and f["link_late_u2q"] > 0 and f["late_steps_q2u"] > 0 and verdict != "consistent"
     print(f"   as required: {'yes' if ok else 'NO'}")
