@@ -25,8 +25,18 @@ received: the log is complete up to the cut (every physics step it got, /relativ
 up to the last step both sims sent), then summary.json with completed false. (A process
 that is still running when the recorder ends, without `tandem run` to stop it, goes on
 alone: docker compose, hung processes.) Without any
-cause the run ran its course ("duration"). The summary's `port_drops` table
-(`port_drops`) says what each MAVLink port of the run accepted and dropped.
+cause the run ran its course ("duration"), unless a vehicle stream never got a row
+(`NO_DATA_TOPICS`, e.g. an access-control list that kept the vehicles' log puts from
+the recorder): then ended_by "no_data", completed false, and the detail names the
+topics that never arrived (`tandem run` exits 1 with it). The summary's `port_drops`
+table (`port_drops`) says what each MAVLink port of the run accepted and dropped.
+
+What it drops is counted, per topic (`Rejected`: the summary's and the outcome record's
+`rejected` table): a payload on a log key that is not whole float64 rows of the topic's
+columns ("not_whole_rows"), rows whose t_s is not finite and non-negative ("bad_time":
+the log cannot hold them, and the joins key on t_s), a batch received again ("repeat"),
+a done message that is not a JSON object ("bad_done"). One warning line per topic at its
+first rejection, then at every `REJECT_WARN_EVERY`th.
 """
 
 from __future__ import annotations
@@ -57,7 +67,15 @@ from tandem.sitl.procs.common import Stop, open_bus, say_ready, watch_launcher_w
 from tandem.sitl.procs.options import PROCESS_CODE, RADIO_USED_COLUMNS, SitlOptions
 from tandem.sitl.sim.summary import NATURAL_ENDS, outcome, record_of_rows, summarize
 
-__all__ = ["PORTS", "PRODUCERS", "VEHICLES", "port_drops", "recorder_main"]
+__all__ = [
+    "NO_DATA_TOPICS",
+    "PORTS",
+    "PRODUCERS",
+    "VEHICLES",
+    "Rejected",
+    "port_drops",
+    "recorder_main",
+]
 
 log = logging.getLogger(__name__)
 
@@ -73,6 +91,42 @@ DRAIN_MAX_S = 1.0  # ... or for at most this long (a process still running keeps
 _TICK_S = 0.05  # the loop's longest wait for a message
 RECENT_BATCHES = 8  # a batch equal to one of the last this many of its key is a repeat
 _ALIVE, _WORD = "\0alive", "\0word"  # inbox keys of a liveliness change, a launcher word
+REJECT_WARN_EVERY = 1000  # a topic's rejected batches: warn at the first, then every this many
+# a stream each vehicle process publishes every step: none of it, nothing to judge
+NO_DATA_TOPICS = {"/quad/state": "quad-sim", "/ugv/state": "ugv-sim",
+                  "/quad/command": "quad-ctrl", "/ugv/command": "ugv-ctrl"}  # fmt: skip
+
+
+class Rejected:
+    """What the recorder dropped, per topic: {topic: {"batches", "rows", "bytes",
+    "reasons": {reason: batches}}} (`table`); rows counts the rows of rejected batches
+    that were whole rows (a payload of partial rows has none). `add` returns the topic's
+    batch count when a warning is due (its first, then every `every`th), else None."""
+
+    def __init__(self, every: int = REJECT_WARN_EVERY) -> None:
+        self.every = every
+        self.table: dict[str, dict] = {}
+
+    def add(self, topic: str, reason: str, nbytes: int, rows: int = 0) -> int | None:
+        r = self.table.setdefault(topic, {"batches": 0, "rows": 0, "bytes": 0, "reasons": {}})
+        r["batches"] += 1
+        r["rows"] += rows
+        r["bytes"] += nbytes
+        r["reasons"][reason] = r["reasons"].get(reason, 0) + 1
+        n = r["batches"]
+        return n if n == 1 or n % self.every == 0 else None
+
+
+def _valid_rows(data: bytes, ncols: int) -> tuple[np.ndarray | None, str, int]:
+    """(rows, "", 0) of a log payload (`tandem.comms.bus.decode_rows`), or (None, reason,
+    rows in it): "not_whole_rows", or "bad_time" (a t_s not finite and non-negative)."""
+    arr = decode_rows(data, ncols)
+    if arr is None:
+        return None, "not_whole_rows", 0
+    t = arr[:, 0]
+    if not np.all(np.isfinite(t) & (t >= 0.0)):
+        return None, "bad_time", len(arr)
+    return arr, "", 0
 
 
 class _Joiner:
@@ -161,7 +215,8 @@ def recorder_main(
     held = dict.fromkeys(TOPICS, 0)
     done: dict[str, dict] = {}
     recent: dict[str, collections.deque] = {}  # the last batches of each key, as received
-    duplicates: dict[str, int] = {}  # batches received again, dropped
+    rejected = Rejected()  # batches dropped (repeats, garbage), per topic
+    log_prefix, internal_prefix = keys.log(""), keys.LOG_INTERNAL_ALL[: -len("**")]
     end = _Ending()
     deck_top = sc.deck.top_m
     steps_per_s = sc.physics_rate_hz
@@ -173,6 +228,18 @@ def recorder_main(
         writer.add_event(t_s, LEVEL_WARNING, "recorder", text)
         if live is not None:
             live.event(t_s, LEVEL_WARNING, "recorder", text)
+
+    def reject(key: str, reason: str, nbytes: int, nrows: int = 0) -> None:
+        if key.startswith(log_prefix):
+            topic = key[len(log_prefix) :]  # "/quad/state"
+        elif key.startswith(internal_prefix):
+            topic = key[len(internal_prefix) :]  # "radio_used/quad"
+        else:
+            topic = key.rsplit("/", 1)[-1]  # a done message: the process's name
+        n = rejected.add(topic, reason, nbytes, nrows)
+        if n is not None:
+            warn(f"{topic}: dropped a batch of {nbytes} bytes ({reason}); "
+                 f"{n} batch{'es' if n > 1 else ''} of this topic dropped so far")  # fmt: skip
 
     def put(topic: str, arr: np.ndarray) -> None:
         pending[topic].append(arr)
@@ -213,21 +280,31 @@ def recorder_main(
         elif key == _WORD:
             end.word(data.get("ended_by"), data.get("detail"))
         elif key.startswith(keys.DONE):
-            info = json.loads(data or b"{}")
+            try:
+                info = json.loads(data or b"{}")
+            except ValueError:  # JSONDecodeError, UnicodeDecodeError
+                info = None
+            rows_info = info.get("rows", {}) if isinstance(info, dict) else None
+            if not isinstance(rows_info, dict) or not all(
+                isinstance(n, int) for n in rows_info.values()
+            ):
+                reject(key, "bad_done", len(data or b""))
+                return
             name = key.rsplit("/", 1)[-1]
             done[name] = info
             end.done(name, info)
-            for k, n in info.get("rows", {}).items():
+            for k, n in rows_info.items():
                 expected[k] = expected.get(k, 0) + n
         elif key in ncols:
             seen = recent.setdefault(key, collections.deque(maxlen=RECENT_BATCHES))
             if data in seen:  # a batch published twice (rows carry t: never legitimate)
-                duplicates[key] = duplicates.get(key, 0) + 1
+                reject(key, "repeat", len(data), len(data) // (8 * ncols[key]))
+                return
+            arr, reason, nrows = _valid_rows(data, ncols[key])
+            if arr is None:  # (not kept in `seen`: garbage must not push real batches out)
+                reject(key, reason, len(data), nrows)
                 return
             seen.append(data)
-            arr = decode_rows(data, ncols[key])
-            if arr is None:
-                return
             received[key] = received.get(key, 0) + len(arr)
             if key in (used_ugv, used_quad):
                 radio(rad.add("a" if key == used_ugv else "b", arr))
@@ -295,9 +372,17 @@ def recorder_main(
             rows[t] = rows[t][np.argsort(rows[t][:, 0], kind="stable")]
         rec = record_of_rows(sc, engine, rows, time.perf_counter() - wall0)
         rec.ended_by = end.ended_by()
-        if duplicates:
-            warn(f"batches received twice, dropped: {duplicates}")
-        if end.cause is not None:
+        missing = [t for t in NO_DATA_TOPICS if not len(rows[t])]
+        if rec.ended_by is None and missing:  # nothing to judge: not a run that ran its course
+            rec.ended_by = "no_data"
+            end.detail = _no_data_detail(missing, rows)
+        if rejected.table:
+            warn("dropped, per topic: " + ", ".join(
+                f"{t} {r['batches']} batches ({r['bytes']} bytes)"
+                for t, r in rejected.table.items()))  # fmt: skip
+        if rec.ended_by == "no_data":
+            warn(f"run ended with no data: {end.detail}")
+        elif rec.ended_by is not None:
             warn(f"run cut short at t = {rec.end_time_s:.3f} s: {rec.ended_by}"
                  + (f" ({end.detail})" if end.detail else ""))  # fmt: skip
         else:
@@ -305,7 +390,8 @@ def recorder_main(
             writer.add_event(rec.end_time_s, LEVEL_INFO, "recorder", text)
             if live is not None:
                 live.event(rec.end_time_s, LEVEL_INFO, "recorder", text)
-        writer.metadata(METADATA_OUTCOME, outcome(rec, end.detail))
+        writer.metadata(METADATA_OUTCOME, {**outcome(rec, end.detail),
+                                           "rejected": rejected.table})  # fmt: skip
     finally:
         writer.close()
         if live is not None:
@@ -317,7 +403,8 @@ def recorder_main(
             s.undeclare()
         session.close()
     ports = port_drops(done, rows["/mavlink"])
-    summary = summarize(rec, str(path), detail=end.detail, port_drops=ports)
+    summary = summarize(rec, str(path), detail=end.detail, port_drops=ports,
+                        rejected=rejected.table)  # fmt: skip
     loop = done.get("quad-sim", {}).get("loop_wall_s")
     summary["loop_wall_s"] = loop  # the sims' stepping alone, without start-up
     if loop:
@@ -328,6 +415,14 @@ def recorder_main(
     summary["process_cpu_s"] = cpu  # CPU time of each process (the radio's at its end)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return 0
+
+
+def _no_data_detail(missing: list[str], rows: dict[str, np.ndarray]) -> str:
+    """The one line of a run with no row of some vehicle stream (`NO_DATA_TOPICS`)."""
+    names = ", ".join(f"{t} ({NO_DATA_TOPICS[t]})" for t in missing)
+    got = ", ".join(f"{t} {len(r)}" for t, r in rows.items() if len(r)) or "none"
+    return (f"no row of {names} reached the recorder (rows that did: {got}): nothing to "
+            "judge; were the vehicles' log puts blocked (an access-control list)?")  # fmt: skip
 
 
 def _live_view(address: str, sc):

@@ -11,7 +11,9 @@ same values: `outcome`):
   controller or the ugv-sim, for --peer-timeout wall seconds, and ended the run),
   "bus_lost" (several processes vanished from Zenoh at once and nobody said why: the
   recorder lost its Zenoh router), "not_ready:NAME" (`tandem run`: NAME was not ready
-  within 60 s). A run does not stop at touchdown: no "touchdown".
+  within 60 s), "no_data" (the SITL recorder got no row of a vehicle process's stream,
+  e.g. an access-control list blocked its log puts: nothing to judge; the detail names
+  the topics). A run does not stop at touchdown: no "touchdown".
 - `completed`: ended_by is "duration" or "diverged" (`NATURAL_ENDS`): the run ran its
   course; false: cut short, and the log holds what was recorded up to the cut.
 - `ended_detail`: one line saying who saw what (e.g. "quad-ctrl was killed by SIGKILL"),
@@ -19,6 +21,9 @@ same values: `outcome`):
 - `port_drops`: the SITL's MAVLink ports, each with what it accepted and dropped
   (`tandem.sitl.procs.recorder.port_drops`); {} for the in-process engine, which has no
   ports.
+- `rejected`: what the SITL recorder dropped, per topic (`tandem.sitl.procs.recorder.
+  Rejected`: batches, rows, bytes, reasons); {} when nothing was (and for the in-process
+  engine, which receives nothing).
 """
 
 from __future__ import annotations
@@ -38,7 +43,7 @@ if TYPE_CHECKING:
 __all__ = ["ENDED_BY", "NATURAL_ENDS", "ended_by", "outcome", "record_of_rows", "summarize"]
 
 ENDED_BY = ("duration", "diverged", "interrupted", "process_died:NAME", "peer_silent:NAME",
-            "bus_lost", "not_ready:NAME")  # fmt: skip
+            "bus_lost", "not_ready:NAME", "no_data")  # fmt: skip
 NATURAL_ENDS = ("duration", "diverged")
 
 
@@ -78,11 +83,12 @@ def outcome(rec: RunRecord, detail: str | None = None) -> dict:
 
 def summarize(
     rec: RunRecord, log_path: str | None, *, detail: str | None = None,
-    port_drops: dict | None = None,
+    port_drops: dict | None = None, rejected: dict | None = None,
 ) -> dict:  # fmt: skip
     """Summary dict of a `RunRecord` (see the README for each key).
 
-    detail: `ended_detail`; port_drops: the SITL's per-port table (None: {}, no ports).
+    detail: `ended_detail`; port_drops: the SITL's per-port table (None: {}, no ports);
+    rejected: the SITL recorder's dropped batches per topic (None: {}).
     A run cut short before its first /relative row has null error statistics.
     """
     sc = rec.scenario
@@ -143,5 +149,6 @@ def summarize(
         "aborts": rec.aborts,
         "below_deck_outside_footprint": rec.below_deck_outside_footprint,
         "port_drops": {} if port_drops is None else port_drops,
+        "rejected": {} if rejected is None else rejected,
         "log": log_path,
     }
