@@ -43,9 +43,9 @@ sim time, JSON of varying length, derived from the rows and written in their own
 from __future__ import annotations
 
 import atexit
+import collections
 import contextlib
 import json
-import queue
 import struct
 import threading
 from collections.abc import Mapping
@@ -614,6 +614,11 @@ _ROWS, _META, _FLUSH, _CLOSE, _ERROR = b"R", b"M", b"F", b"C", b"E"
 _TOPIC_NAMES = tuple(TOPICS)
 _PIPE_BYTES = 1 << 20  # asked of the kernel for the data pipe (fewer wake-ups)
 _CHILD = "from tandem.analysis.logformat.writer import _serve; _serve()"
+# blocks (one add_rows or metadata call each) the parent holds for the child at most; a
+# caller that would queue more waits. A lockstep in-process run queues a flush's ~16
+# blocks (≤ 1.1 MB each) at a time, and the child keeps up: 8 at most in 120 s and in
+# 3600 s (measured); 64 bounds the parent's extra memory at ~70 MB when it does not.
+QUEUE_BLOCKS = 64
 
 
 class BackgroundLogWriter:
@@ -621,19 +626,22 @@ class BackgroundLogWriter:
 
     `add_rows` checks the rows (the same ValueErrors as `LogWriter`), copies them and
     returns at once; a thread of this process passes them down a pipe, so a busy
-    child never blocks the caller. `flush` waits until the child has written and
-    flushed everything sent before it; `close` waits for the whole file and raises
-    RuntimeError (with the child's traceback) if the child failed. The file is
-    byte-for-byte what `LogWriter` writes from the same calls. If this process
-    exits without `close`, the file is still finished (at exit, or by the child
-    when its input closes).
+    child does not block the caller, up to a point: with `max_blocks` blocks (calls of
+    `add_rows` and `metadata`) queued and not yet in the pipe, the caller waits for room
+    (back-pressure: a child that falls behind slows the caller down instead of letting
+    its memory grow without bound). `max_queued` is the most blocks ever queued. `flush`
+    waits until the child has written and flushed everything sent before it; `close`
+    waits for the whole file and raises RuntimeError (with the child's traceback) if the
+    child failed. The file is byte-for-byte what `LogWriter` writes from the same calls.
+    If this process exits without `close`, the file is still finished (at exit, or by
+    the child when its input closes).
 
     The child is a fresh interpreter (`sys.executable`, this process's `sys.path`),
     started at once: its ~0.2 s of imports overlap with the caller's work.
     """
 
     def __init__(self, path: Path, chunk_bytes: int = CHUNK_BYTES, level: int = 1,
-                 foxglove: bool = False) -> None:  # fmt: skip
+                 foxglove: bool = False, max_blocks: int = QUEUE_BLOCKS) -> None:  # fmt: skip
         import os
         import subprocess
         import sys
@@ -657,7 +665,12 @@ class BackgroundLogWriter:
             env=env,
         )
         _grow_pipe(self._proc.stdin.fileno())
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        if max_blocks < 1:
+            raise ValueError(f"max_blocks must be at least 1, got {max_blocks}")
+        self._queue: collections.deque = collections.deque()  # sent in order; None: the end
+        self._room = threading.Condition()  # guards _queue: an item queued, or taken
+        self.max_blocks = max_blocks
+        self.max_queued = 0  # the most blocks queued at once
         self._send_error: Exception | None = None
         self.last_time_s: dict[str, float] = {}  # topic → the t_s of its last row queued
         self._failure = ""
@@ -669,7 +682,7 @@ class BackgroundLogWriter:
     def _send_loop(self) -> None:
         out = self._proc.stdin
         try:
-            while (item := self._queue.get()) is not None:
+            while (item := self._take()) is not None:
                 if self._send_error is not None:
                     continue  # the child is gone: drop the rest, close() reports why
                 try:
@@ -686,7 +699,25 @@ class BackgroundLogWriter:
             raise ValueError(f"{self.path}: the log writer is closed")
         if self._send_error is not None:
             raise RuntimeError(f"{self.path}: the log writer process is gone: {self._reply()}")
-        self._queue.put((_MSG.pack(kind, topic, m, len(payload)), payload))
+        self._enqueue((_MSG.pack(kind, topic, m, len(payload)), payload), wait=True)
+
+    def _enqueue(self, item, wait: bool) -> None:
+        """Queue an item for the sender; wait: first until fewer than max_blocks are queued
+        (the sender takes items whatever happens: a broken pipe makes it drop them)."""
+        with self._room:
+            while wait and len(self._queue) >= self.max_blocks:
+                self._room.wait()
+            self._queue.append(item)
+            self.max_queued = max(self.max_queued, len(self._queue))
+            self._room.notify_all()
+
+    def _take(self):
+        with self._room:
+            while not self._queue:
+                self._room.wait()
+            item = self._queue.popleft()
+            self._room.notify_all()
+            return item
 
     def metadata(self, name: str, value: dict) -> None:
         """A metadata record holding `value` as JSON under the key "json"."""
@@ -724,8 +755,8 @@ class BackgroundLogWriter:
         if self._closed:
             return
         atexit.unregister(self.close)
-        self._queue.put((_MSG.pack(_CLOSE, 0, 0, 0),))
-        self._queue.put(None)
+        self._enqueue((_MSG.pack(_CLOSE, 0, 0, 0),), wait=False)  # (at most 2 over the bound)
+        self._enqueue(None, wait=False)
         self._closed = True
         self._sender.join()
         err = self._reply()

@@ -35,7 +35,9 @@ What it drops is counted, per topic (`Rejected`: the summary's and the outcome r
 `rejected` table): a payload on a log key that is not whole float64 rows of the topic's
 columns ("not_whole_rows"), rows whose t_s is not finite and non-negative ("bad_time":
 the log cannot hold them, and the joins key on t_s), a batch received again ("repeat"),
-a done message that is not a JSON object ("bad_done"). One warning line per topic at its
+rows put on the key of a topic the recorder derives itself, /relative or /radio
+("derived_topic": no process publishes them), a done message that is not a JSON object
+with integer row counts ("bad_done"). One warning line per topic at its
 first rejection, then at every `REJECT_WARN_EVERY`th.
 """
 
@@ -206,7 +208,8 @@ def recorder_main(
         keys.RECORDER_COMPLETE,
         lambda q: q.reply(keys.RECORDER_COMPLETE, "yes" if complete() else "no"),
     )
-    ncols = {keys.log(name): len(t.columns) for name, t in TOPICS.items()}
+    derived = {keys.log("/relative"), keys.log("/radio")}  # joined here, published by none
+    ncols = {keys.log(n): len(t.columns) for n, t in TOPICS.items() if keys.log(n) not in derived}
     used_ugv, used_quad = keys.radio_used("ugv"), keys.radio_used("quad")
     for vehicle in ("quad", "ugv"):
         ncols[keys.radio_used(vehicle)] = len(RADIO_USED_COLUMNS)
@@ -295,6 +298,8 @@ def recorder_main(
             end.done(name, info)
             for k, n in rows_info.items():
                 expected[k] = expected.get(k, 0) + n
+        elif key in derived:
+            reject(key, "derived_topic", len(data))
         elif key in ncols:
             seen = recent.setdefault(key, collections.deque(maxlen=RECENT_BATCHES))
             if data in seen:  # a batch published twice (rows carry t: never legitimate)
