@@ -616,8 +616,8 @@ _PIPE_BYTES = 1 << 20  # asked of the kernel for the data pipe (fewer wake-ups)
 _CHILD = "from tandem.analysis.logformat.writer import _serve; _serve()"
 # blocks (one add_rows or metadata call each) the parent holds for the child at most; a
 # caller that would queue more waits. A lockstep in-process run queues a flush's ~16
-# blocks (≤ 1.1 MB each) at a time, and the child keeps up: 8 at most in 120 s and in
-# 3600 s (measured); 64 bounds the parent's extra memory at ~70 MB when it does not.
+# blocks (≤ 1.1 MB each) at a time, and the child keeps up: 8 queued at most in 120 s, 9
+# in 3600 s (measured); 64 bounds the parent's extra memory at ~70 MB when it does not.
 QUEUE_BLOCKS = 64
 
 
@@ -708,7 +708,8 @@ class BackgroundLogWriter:
             while wait and len(self._queue) >= self.max_blocks:
                 self._room.wait()
             self._queue.append(item)
-            self.max_queued = max(self.max_queued, len(self._queue))
+            if wait:  # (close's two items, beyond the bound, are not blocks)
+                self.max_queued = max(self.max_queued, len(self._queue))
             self._room.notify_all()
 
     def _take(self):
