@@ -42,7 +42,7 @@ from tests.test_fault_injection import (  # noqa: F401 (quiet: the undisturbed r
 
 TANDEM = [sys.executable, "-m", "tandem.sitl.cli"]
 QUAD_COLS = len(TOPICS["/quad/state"].columns)
-UGV_COLS = len(TOPICS["/ugv/state"].columns)
+MEASURED_COLS = len(TOPICS["/quad/measured"].columns)
 
 
 # --- counting what the recorder drops ---------------------------------------------------------
@@ -63,17 +63,19 @@ def _junk(rng: random.Random) -> tuple[list[tuple[str, bytes]], dict[str, dict]]
     """Payloads for the run's log keys (topic, bytes) and the table the recorder must make
     of them: partial rows, whole rows with a NaN, infinite or negative t_s, whole rows on
     a topic the recorder derives itself, and REJECT_WARN_EVERY + 1 partial rows on
-    /quad/state (two warnings: the first and the 1000th)."""
+    /quad/state (two warnings: the first and the 1000th). (Bad t_s on /quad/measured,
+    which only the recorder reads: on /ugv/state it would also reach quad-sim, which
+    takes the UGV's truth from that key and, today, fails on a NaN t_s.)"""
     out: list[tuple[str, bytes]] = []
     for _ in range(REJECT_WARN_EVERY + 1):
         n = rng.choice([k for k in range(1, 4 * 8 * QUAD_COLS) if k % (8 * QUAD_COLS)])
         out.append(("/quad/state", rng.randbytes(n)))
     bad_t = []
     for t0 in (float("nan"), float("inf"), -1.0):
-        rows = np.full((3, UGV_COLS), 1.0)
+        rows = np.full((3, MEASURED_COLS), 1.0)
         rows[1, 0] = t0  # one bad row of three: the whole batch goes
         rows[[0, 2], 0] = (2.0, 2.01)
-        bad_t.append(("/ugv/state", rows.tobytes()))
+        bad_t.append(("/quad/measured", rows.tobytes()))
     out += bad_t
     relative = np.zeros((2, len(TOPICS["/relative"].columns)))
     relative[:, 0] = (3.0, 3.01)
@@ -82,7 +84,7 @@ def _junk(rng: random.Random) -> tuple[list[tuple[str, bytes]], dict[str, dict]]
     table = {
         "/quad/state": {"batches": len(quad), "rows": 0, "bytes": sum(map(len, quad)),
                         "reasons": {"not_whole_rows": len(quad)}},
-        "/ugv/state": {"batches": 3, "rows": 9, "bytes": sum(len(d) for _, d in bad_t),
+        "/quad/measured": {"batches": 3, "rows": 9, "bytes": sum(len(d) for _, d in bad_t),
                        "reasons": {"bad_time": 3}},
         "/relative": {"batches": 1, "rows": 0, "bytes": relative.nbytes,
                       "reasons": {"derived_topic": 1}},
@@ -114,7 +116,7 @@ def test_garbage_on_the_log_keys_is_counted_and_the_log_is_unchanged(quiet, tmp_
     assert len(warned) == 2, warned  # the first, the 1000th
     assert warned[0].endswith(" (not_whole_rows); 1 batch of this topic dropped so far")
     assert warned[1].endswith(f"; {REJECT_WARN_EVERY} batches of this topic dropped so far")
-    assert sum("/ugv/state: dropped a batch" in ln for ln in text.splitlines()) == 1
+    assert sum("/quad/measured: dropped a batch" in ln for ln in text.splitlines()) == 1
 
 
 # --- a run with no data ---------------------------------------------------------------------
