@@ -20,7 +20,7 @@ ground-station ports (`port_drops`: `rx_bad_signature` from session 1, `rx_unsig
 from session 2), none replayed, and its /mavlink rows carry them in `rx_bad`. (Session
 3's `signing setup` also sends SETUP_SIGNING, unsigned, but before MAVProxy has heard
 anyone, so its udpin link sends it nowhere; the vehicles' key comes from the file.)
-MAVProxy's udpin link (pymavlink 2.4.4x) writes to every address it has heard, so each
+MAVProxy's udpin link (pymavlink 2.4.50) writes to every address it has heard, so each
 request reaches both vehicles: the one it is not for ignores it, or rejects it first.
 
 What MAVProxy accepted is seen on a tap: MAVProxy forwards every message it accepted
@@ -67,6 +67,7 @@ GCS_PROCESS = {QUAD: 5, UGV: 6}  # /mavlink process codes of the sims' GCS ports
 CAPABILITIES = mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
 SHOWN_ACK = "Got COMMAND_ACK: REQUEST_AUTOPILOT_CAPABILITIES: ACCEPTED"
 REASONS = ("rx_unsigned", "rx_bad_signature", "rx_replayed")
+NO_ANSWER = {QUAD: (0, 0), UGV: (0, 0)}  # (PARAM_VALUEs, COMMAND_ACKs) through MAVProxy
 
 
 class _MavProxy:
@@ -185,12 +186,14 @@ def test_mavproxy_with_the_passphrase_sees_both_vehicles_and_gets_answers(tmp_pa
             mp.out.wait_for("Setup signing key")
             heard_s = _heard(tap, start, timeout_s=40.0)  # the run is starting too
             found["other"] = {"heard_s": heard_s, "answers": _asked(mp, tap, start)}
+            assert found["other"]["answers"] == NO_ANSWER, found["other"]
             mp.stop()
             wall["other"] = time.monotonic() - t_start
             # 2. no passphrase: hears the signed vehicles, its requests are not answered
             start = len(tap.received)
             mp = _MavProxy(port, tap.port, tmp_path, "")
             found["none"] = {"heard_s": _heard(tap, start), "answers": _asked(mp, tap, start)}
+            assert found["none"]["answers"] == NO_ANSWER, found["none"]
             mp.stop()
             wall["none"] = time.monotonic() - t_start
             # 3. the run's passphrase, signed frames only: every parameter, ACKs
@@ -234,7 +237,6 @@ def test_mavproxy_with_the_passphrase_sees_both_vehicles_and_gets_answers(tmp_pa
     for session in ("other", "none"):
         print(f"{session}: heard both in {found[session]['heard_s']:.2f} s, "
               f"(PARAM_VALUE, COMMAND_ACK) through: {found[session]['answers']}")  # fmt: skip
-        assert found[session]["answers"] == {QUAD: (0, 0), UGV: (0, 0)}, (session, found)
     same = found["same"]
     for sysid in (QUAD, UGV):
         mine = same[sysid]
