@@ -42,6 +42,7 @@ __all__ = [
     "open_session",
     "read_auth_file",
     "read_zenoh_config",
+    "usrpwd_settings",
 ]
 
 log = logging.getLogger(__name__)
@@ -99,12 +100,17 @@ class BusConfig:
             self._config_text)  # fmt: skip
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("scouting/gossip/enabled", "false")
+        # the endpoint is the one link, whatever the configuration file says: the router
+        # connects nowhere (no bridge out of the run), a client listens nowhere (Zenoh
+        # clients do listen on configured endpoints, reachable past the router)
         if self.router:
             conf.insert_json5("mode", '"router"')
             conf.insert_json5("listen/endpoints", json.dumps([self.endpoint]))
+            conf.insert_json5("connect/endpoints", "[]")
         else:
             conf.insert_json5("mode", '"client"')
             conf.insert_json5("connect/endpoints", json.dumps([self.endpoint]))
+            conf.insert_json5("listen/endpoints", "[]")
             # bounded: open_session retries attempt after attempt until its deadline
             conf.insert_json5("connect/timeout_ms", str(max(1, round(attempt_s * 1000))))
             # ... every 20 ms at first within an attempt (Zenoh's default waits 1 s before
@@ -154,6 +160,31 @@ _CONFIG_FILES = (
     "transport/link/tls/listen_private_key", "transport/link/tls/connect_certificate",
     "transport/link/tls/connect_private_key", "transport/auth/usrpwd/dictionary_file",
 )  # fmt: skip
+# ... of which these hold secrets: readable by their owner only, as an auth file
+_SECRET_FILES = (
+    "transport/link/tls/listen_private_key", "transport/link/tls/connect_private_key",
+    "transport/auth/usrpwd/dictionary_file",
+)  # fmt: skip
+_USRPWD = ("user", "password", "dictionary_file")
+
+
+def _open_to_others(path) -> int | None:
+    """The permission bits of path if its group or others have any, else None."""
+    import stat
+
+    mode = os.stat(path).st_mode
+    return stat.S_IMODE(mode) if mode & (stat.S_IRWXG | stat.S_IRWXO) else None
+
+
+def usrpwd_settings(conf: zenoh.Config) -> dict[str, str]:
+    """The transport/auth/usrpwd settings a configuration has: {"user": ..., "password":
+    ..., "dictionary_file": ...}, those it sets only."""
+    out = {}
+    for key in _USRPWD:
+        value = json.loads(conf.get_json(f"transport/auth/usrpwd/{key}"))
+        if value is not None:
+            out[key] = value
+    return out
 
 
 def _read_config_text(path: str) -> str:
@@ -177,6 +208,12 @@ def _read_config_text(path: str) -> str:
         file = Path(value)  # Zenoh takes a relative path from the working directory
         if not file.is_file() or not os.access(file, os.R_OK):
             raise CommsError(f"Zenoh config {path}: {key} {value}: no such readable file")
+        if key in _SECRET_FILES and (mode := _open_to_others(file)) is not None:
+            raise CommsError(f"Zenoh config {path}: {key} {value}: readable by others "
+                             f"(mode {mode:o}); chmod 600 it")  # fmt: skip
+    if "password" in usrpwd_settings(conf) and (mode := _open_to_others(path)) is not None:
+        raise CommsError(f"Zenoh config {path}: holds transport/auth/usrpwd/password and is "
+                         f"readable by others (mode {mode:o}); chmod 600 it")  # fmt: skip
     return text
 
 
@@ -217,7 +254,8 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
             return zenoh.open(cfg.zenoh_config(min(CONNECT_ATTEMPT_S, max(0.001, left))))
         except zenoh.ZError as exc:
             if cfg.router or "Timeout" not in str(exc):  # not worth retrying
-                raise CommsError(f"cannot {role} Zenoh endpoint {cfg.endpoint}: {exc}") from None
+                why = " ".join(str(exc).split())  # one line
+                raise CommsError(f"cannot {role} Zenoh endpoint {cfg.endpoint}: {why}") from None
         if attempt == 0:
             log.debug("no Zenoh router at %s yet; trying for %g s", cfg.endpoint,
                       cfg.connect_timeout_s)  # fmt: skip

@@ -5,12 +5,14 @@ none of the run's keys and reaches no one with its puts."""
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import signal
 import stat
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -19,6 +21,7 @@ import pytest
 import zenoh
 
 from tandem.analysis.logformat.reader import read_log
+from tandem.sitl.deploy.launcher import RunSecret
 from tests.conftest import free_tcp_port, run_processes
 
 pytestmark = pytest.mark.timeout(240)
@@ -147,11 +150,14 @@ class _Intruder(threading.Thread):
     its own puts are delivered to it locally), queries the run's control keys and puts
     junk on every key of the run."""
 
-    def __init__(self, endpoint: str, run_id: str) -> None:
+    def __init__(self, endpoint: str, run_id: str, secret: Path) -> None:
         super().__init__(daemon=True)
-        self.endpoint, self.run_id = endpoint, run_id
+        self.endpoint, self.run_id, self.secret = endpoint, run_id, secret
         self.stop = threading.Event()
         self.refused = self.joined = self.puts = self.replies = 0
+        # refusals right after which a client WITH the secret joined: the run's router
+        # was up, so the refusal was the run's (and not of an endpoint no longer there)
+        self.live_rounds = 0
         self.seen: list[str] = []
         self.error: BaseException | None = None
 
@@ -175,8 +181,12 @@ class _Intruder(threading.Thread):
                 try:
                     zenoh.open(self._conf("client")).close()
                     self.joined += 1
+                    refused = False
                 except zenoh.ZError:
                     self.refused += 1
+                    refused = True
+                if refused and self._router_up():
+                    self.live_rounds += 1
                 for key in keys:
                     peer.put(key, b"\x00" * 64)
                     self.puts += 1
@@ -188,6 +198,15 @@ class _Intruder(threading.Thread):
         except BaseException as exc:  # reported by the test
             self.error = exc
 
+    def _router_up(self) -> bool:
+        """Whether a client with the run's secret joins (the secret gone: the run ended)."""
+        try:
+            user, _, password = self.secret.read_text().strip().partition(":")
+            _client(self.endpoint, user, password).close()
+        except (OSError, zenoh.ZError):
+            return False
+        return True
+
 
 def _result(out: Path) -> dict:
     summary = json.loads((out / "summary.json").read_text())
@@ -198,7 +217,8 @@ def test_a_default_run_refuses_a_client_without_its_secret(tmp_path):
     """During a default `tandem run` (no auth option), a local Zenoh client without the
     run's secret is refused, a peer session connecting to the run's endpoint sees none of
     its keys and its puts reach no one: the run's /quad/state and result equal those of
-    the same run without the intruder; the secret's file (0600, in a 0700 directory) is
+    the same run without the intruder (at least one of its refusals while a client with
+    the secret joins: the run's router was up); the secret's file (0600, in a 0700 directory) is
     gone once the run ended."""
     duration_s = 20.0
     quiet = subprocess.run(_run_cmd(tmp_path / "quiet", duration_s), capture_output=True,
@@ -213,7 +233,7 @@ def test_a_default_run_refuses_a_client_without_its_secret(tmp_path):
         secret = Path(_option(radio, "--zenoh-auth"))
         assert stat.S_IMODE(secret.parent.stat().st_mode) == 0o700
         assert stat.S_IMODE(secret.stat().st_mode) == 0o600
-        intruder = _Intruder(endpoint, run_id)
+        intruder = _Intruder(endpoint, run_id, secret)
         intruder.start()
         _, err = proc.communicate(timeout=120)
     finally:
@@ -226,6 +246,7 @@ def test_a_default_run_refuses_a_client_without_its_secret(tmp_path):
     assert proc.returncode == 0, err[-2000:]
     assert intruder.error is None, repr(intruder.error)
     assert intruder.refused >= 1 and intruder.joined == 0
+    assert intruder.live_rounds >= 1, "the intruder never tried while the run's router was up"
     assert intruder.puts >= len(_keys(run_id))
     assert intruder.seen == [] and intruder.replies == 0
     assert not secret.parent.exists()
@@ -281,3 +302,104 @@ def test_a_secret_left_by_a_killed_launcher_is_deleted_by_the_next_run(tmp_path)
                          timeout=120, check=False)  # fmt: skip
     assert nxt.returncode == 0, nxt.stderr[-2000:]
     assert not secret.parent.exists()
+
+
+# --- the per-run secret's directory: where, and which stale ones a run deletes ------------
+
+HOLD_LOCK = (
+    "import fcntl, os, sys\n"
+    "fd = os.open(sys.argv[1], os.O_RDONLY)\n"
+    "fcntl.flock(fd, fcntl.LOCK_EX)\n"
+    "print('locked', flush=True)\n"
+    "sys.stdin.read()\n"
+)
+
+
+def _dead_pid() -> int:
+    """The pid of a process that has ended (and been reaped)."""
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def _secret_dir(base: Path, pid: int, content: str = "tandem-x:y\n") -> Path:
+    d = base / f"{RunSecret.PREFIX}{pid}-{os.urandom(8).hex()}"
+    d.mkdir(mode=0o700)
+    (d / RunSecret.FILE).write_text(content)
+    return d
+
+
+def test_a_run_deletes_only_its_users_secret_directories_that_no_launcher_holds(
+    tmp_path, monkeypatch
+):
+    """The sweep `RunSecret.create` does: deleted, a directory of this user named for a
+    launcher pid that no longer runs whose lock no one holds; kept, one whose lock another
+    process holds (a launcher in another pid namespace: its pid means nothing here), one
+    whose pid runs, another user's, a symbolic link of that name (and what it points to),
+    a file of that name, a name that is not ours. The new directory is locked while the
+    run goes and gone after `remove`."""
+    base = tmp_path / "runtime"
+    base.mkdir(mode=0o700)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(base))
+    assert RunSecret.base_dir() == base
+    dead = _dead_pid()
+    stale = _secret_dir(base, dead)
+    held = _secret_dir(base, dead)
+    live = _secret_dir(base, os.getpid())
+    theirs = _secret_dir(base, dead)
+    if os.getuid() == 0:
+        os.chown(theirs, 65534, 65534)
+    target = tmp_path / "elsewhere"
+    target.mkdir()
+    (target / "keep").write_text("x")
+    link = base / f"{RunSecret.PREFIX}{dead}-{'a' * 16}"
+    link.symlink_to(target)
+    file = base / f"{RunSecret.PREFIX}{dead}-{'b' * 16}"
+    file.write_text("x")
+    other = base / f"{RunSecret.PREFIX}not-ours"
+    other.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", HOLD_LOCK, str(held)],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)  # fmt: skip
+    secret = RunSecret()
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        path = secret.create()
+        assert not stale.exists()
+        kept = [held, live, link, file, other] + ([theirs] if os.getuid() == 0 else [])
+        assert [p for p in kept if not os.path.lexists(p)] == []
+        assert (target / "keep").read_text() == "x"
+        assert path.parent.parent == base and path.read_text().count(":") == 1
+        assert stat.S_IMODE(path.parent.stat().st_mode) == 0o700
+        assert stat.S_IMODE(path.stat().st_mode) == 0o600
+        # the new directory is its launcher's: locked, so another run's sweep keeps it
+        # even where its pid means nothing (here: the pid is ours, so look at the lock)
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            with pytest.raises(BlockingIOError):
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        finally:
+            os.close(fd)
+    finally:
+        holder.communicate("")  # it ends, its lock with it
+        secret.remove()
+    assert not path.parent.exists()
+    assert RunSecret.sweep(base) == [held.name]  # its holder gone: stale now
+    assert live.exists() and link.is_symlink() and file.exists() and other.exists()
+
+
+def test_the_secret_goes_under_xdg_runtime_dir_only_if_it_is_the_users_and_private(
+    tmp_path, monkeypatch
+):
+    runtime = tmp_path / "runtime"
+    runtime.mkdir(mode=0o700)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(runtime))
+    assert RunSecret.base_dir() == runtime
+    runtime.chmod(0o777)  # anyone may write there: not a safe place for it
+    assert RunSecret.base_dir() == Path(tempfile.gettempdir())
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "missing"))
+    assert RunSecret.base_dir() == Path(tempfile.gettempdir())
+    if os.getuid() == 0:
+        runtime.chmod(0o700)
+        os.chown(runtime, 65534, 65534)  # another user's
+        monkeypatch.setenv("XDG_RUNTIME_DIR", str(runtime))
+        assert RunSecret.base_dir() == Path(tempfile.gettempdir())

@@ -275,20 +275,24 @@ def test_the_compose_access_control_list_gives_each_service_only_its_own_keys(se
     controller cannot put on the quadrotor's radio key, receive the quadrotor's radio
     samples, or ask the radio about the quadrotor; the quadrotor's controller can (the
     same puts, subscriptions and queries, so a refusal is the list's, not the test's); a
-    client whose password and certificate are of different services may do nothing."""
+    client whose password and certificate are of different services may do nothing; the
+    radio may ask the recorder only whether it is complete."""
     endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
     router = zenoh.open(compose_router_config(secrets, endpoint))
     peers: list[_Peer] = []
     subs = []
     try:
-        radio, quad, ugv = (_Peer(endpoint, secrets, n) for n in ("radio", "quad-ctrl", "ugv-ctrl"))
+        names = ("radio", "quad-ctrl", "ugv-ctrl", "recorder")
+        radio, quad, ugv, recorder = (_Peer(endpoint, secrets, n) for n in names)
         mixed = _Peer(endpoint, secrets, "quad-ctrl", cert="ugv-ctrl")
-        peers += [radio, quad, ugv, mixed]
+        peers += [radio, quad, ugv, recorder, mixed]
         subs += [radio.subscribe("tandem/radio/tx/quad"), radio.subscribe("tandem/radio/tx/ugv")]
         subs += [quad.subscribe("tandem/radio/rx/quad"), ugv.subscribe("tandem/radio/rx/quad"),
                  mixed.subscribe("tandem/radio/rx/quad")]  # fmt: skip
         subs.append(radio.session.declare_queryable(
             "tandem/ctl/radio_ready/*", lambda q: q.reply(q.key_expr, "yes")))  # fmt: skip
+        for k in ("tandem/ctl/recorder_ready", "tandem/ctl/recorder_complete"):
+            subs.append(recorder.session.declare_queryable(k, lambda q: q.reply(q.key_expr, "yes")))
         time.sleep(0.3)  # the declarations reach the router (no handshake to wait on)
         ugv.session.put("tandem/radio/tx/quad", b"forged by ugv-ctrl")
         mixed.session.put("tandem/radio/tx/quad", b"forged by a mixed identity")
@@ -306,9 +310,217 @@ def test_the_compose_access_control_list_gives_each_service_only_its_own_keys(se
         assert ugv.ask("tandem/ctl/radio_ready/ugv") == ["yes"]
         assert ugv.ask("tandem/ctl/radio_ready/quad") == []
         assert mixed.ask("tandem/ctl/radio_ready/quad") == []
+        # the radio asks whether the recorder is complete, never whether it is ready
+        assert quad.ask("tandem/ctl/recorder_ready") == ["yes"]
+        assert radio.ask("tandem/ctl/recorder_complete") == ["yes"]
+        assert radio.ask("tandem/ctl/recorder_ready") == []
     finally:
         for sub in subs:
             sub.undeclare()
         for p in peers:
             p.session.close()
         router.close()
+
+
+# --- what a configuration may not do ----------------------------------------------------
+
+
+def _private(path: Path, text: str) -> Path:
+    path.write_text(text)
+    path.chmod(0o600)
+    return path
+
+
+def _tandem(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([*TANDEM, *args], capture_output=True, text=True, timeout=60,
+                          check=False, env=env)  # fmt: skip
+
+
+def _usrpwd(**kw) -> str:
+    return json.dumps({"transport": {"auth": {"usrpwd": kw}}})
+
+
+def test_secrets_a_config_names_or_holds_must_be_private(tmp_path, secrets):
+    """A private key or a dictionary file the configuration names, or the configuration
+    itself when it holds a password, readable by others: one line, exit 2."""
+    key = tmp_path / "open.key"
+    key.write_bytes((secrets / "quad-ctrl.key").read_bytes())
+    key.chmod(0o644)
+    users = tmp_path / "users"
+    users.write_text("tandem:pw\n")
+    users.chmod(0o640)
+    cases = {
+        "key": (json.dumps({"transport": {"link": {"tls": {"connect_private_key": str(key)}}}}),
+                f"connect_private_key {key}: readable by others (mode 644); chmod 600 it"),
+        "users": (_usrpwd(dictionary_file=str(users)),
+                  f"dictionary_file {users}: readable by others (mode 640); chmod 600 it"),
+        "password": (_usrpwd(user="tandem", password="pw"),
+                     "holds transport/auth/usrpwd/password and is readable by others"),
+    }  # fmt: skip
+    for name, (text, message) in cases.items():
+        cfg = tmp_path / f"{name}.json5"
+        cfg.write_text(text)
+        cfg.chmod(0o644)
+        r = _tandem("radio", SCENARIO, "--zenoh-config", str(cfg))
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and message in lines[0], (name, r.stderr)
+    cfg.chmod(0o600)  # the password one, private: accepted (the radio then runs: not here)
+    from tandem.comms.bus import read_zenoh_config
+
+    read_zenoh_config(str(cfg))
+
+
+def test_tandem_run_refuses_a_usrpwd_config_that_would_lock_its_processes_out(tmp_path):
+    """tandem run gives the same --zenoh-config to its router (the radio) and to every
+    process: a part of transport/auth/usrpwd, a user its dictionary lacks, or both it and
+    --zenoh-auth, is one line and exit 2 before anything starts."""
+    users = _private(tmp_path / "users", "tandem:right\n")
+    auth = _private(tmp_path / "auth", "tandem:right\n")
+    cases = {
+        "no dictionary": (_usrpwd(user="tandem", password="right"), (),
+                          "transport/auth/usrpwd lacks dictionary_file"),
+        "no user": (_usrpwd(dictionary_file=str(users)), (),
+                    "transport/auth/usrpwd lacks user and password"),
+        "not in the dictionary": (
+            _usrpwd(user="tandem", password="wrong", dictionary_file=str(users)), (),
+            f"user tandem with its password is not in dictionary_file {users}"),
+        "and --zenoh-auth": (
+            _usrpwd(user="tandem", password="right", dictionary_file=str(users)),
+            ("--zenoh-auth", str(auth)), "both set the user/password: give one of them"),
+    }  # fmt: skip
+    for name, (text, extra, message) in cases.items():
+        cfg = _private(tmp_path / "zenoh.json5", text)
+        r = _tandem("run", SCENARIO, "--duration", "2", "--out", str(tmp_path / "run"),
+                    "--zenoh-config", str(cfg), *extra)  # fmt: skip
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and message in lines[0], (name, r.stderr)
+        assert not (tmp_path / "run").exists()
+
+
+def test_a_whole_usrpwd_config_replaces_the_per_run_secret_and_a_part_does_not(tmp_path):
+    from tandem.sitl.deploy.launcher import RunSecret, _with_secret
+    from tandem.sitl.procs.options import SitlOptions
+
+    users = _private(tmp_path / "users", "tandem:right\n")
+    whole = _private(
+        tmp_path / "whole.json5",
+        _usrpwd(user="tandem", password="right", dictionary_file=str(users)),
+    )
+    part = _private(tmp_path / "part.json5", _usrpwd(user="tandem", password="right"))
+    secret = RunSecret()
+    try:
+        opts = SitlOptions(SCENARIO, zenoh_config=str(whole))
+        assert _with_secret(opts, secret) is opts and secret.dir is None
+        got = _with_secret(SitlOptions(SCENARIO, zenoh_config=str(part)), secret)
+        assert got.zenoh_auth is not None and Path(got.zenoh_auth).parent == secret.dir
+    finally:
+        secret.remove()
+
+
+def test_a_config_cannot_add_links_beside_the_endpoint(tmp_path):
+    """A --zenoh-config's listen/connect endpoints are not used: a client listens nowhere
+    (Zenoh clients do listen on configured endpoints) and the router connects nowhere."""
+    from tandem.comms.bus import BusConfig, open_session
+
+    extra_port, other_port = free_tcp_port(), free_tcp_port()
+    cfg = tmp_path / "links.json5"
+    links = {"listen": {"endpoints": [f"tcp/127.0.0.1:{extra_port}"]},
+             "connect": {"endpoints": [f"tcp/127.0.0.1:{other_port}"]}}  # fmt: skip
+    cfg.write_text(json.dumps(links))
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router_cfg = BusConfig(endpoint=endpoint, router=True, config_file=str(cfg))
+    assert json.loads(router_cfg.zenoh_config().get_json("connect/endpoints")) == []
+    router = open_session(router_cfg)
+    try:
+        client_cfg = BusConfig(endpoint=endpoint, config_file=str(cfg))
+        assert json.loads(client_cfg.zenoh_config().get_json("listen/endpoints")) == []
+        session = open_session(client_cfg)
+        try:
+            import socket
+
+            with socket.socket() as s, pytest.raises(ConnectionRefusedError):
+                s.connect(("127.0.0.1", extra_port))
+        finally:
+            session.close()
+    finally:
+        router.close()
+
+
+# --- docker/make-secrets.sh -----------------------------------------------------------------
+
+
+def _make(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(["sh", str(MAKE_SECRETS), *args], capture_output=True, text=True,
+                          timeout=120, check=False, env=env)  # fmt: skip
+
+
+def _contents(d: Path) -> dict[str, tuple[int, bytes]]:
+    return {p.name: (stat_mode(p), p.read_bytes()) for p in sorted(d.iterdir()) if p.is_file()}
+
+
+def stat_mode(p: Path) -> int:
+    import stat
+
+    return stat.S_IMODE(p.stat().st_mode)
+
+
+def test_make_secrets_modes_refusals_and_a_failure_that_leaves_dir_as_it_was(tmp_path):
+    """make-secrets.sh (run by sh, dash here): DIR 0700, keys and passwords 0600,
+    certificates 0644, each service's password the router's; a DIR that holds anything is
+    refused (untouched, its mode too) without -f; an openssl failure is one line, exit 2,
+    and leaves DIR as it was (the secrets it had, nothing half-made); -f replaces them."""
+    if shutil.which("openssl") is None:
+        pytest.skip("needs the openssl command")
+    d = tmp_path / "secrets"
+    r = _make("-d", str(d))
+    assert r.returncode == 0, r.stderr
+    first = _contents(d)
+    assert stat_mode(d) == 0o700 and sorted(p.name for p in d.iterdir()) == sorted(first)
+    for name, (mode, _) in first.items():
+        assert mode == (0o644 if name.endswith(".pem") else 0o600), name
+    users = (d / "zenoh-users").read_text().splitlines()
+    assert [(d / f"{s}.auth").read_text().strip() for s in compose.SERVICES] == users
+    assert len({u.split(":")[1] for u in users}) == len(compose.SERVICES)
+    # refused without -f
+    again = _make("-d", str(d))
+    assert again.returncode == 2 and len(again.stderr.strip().splitlines()) == 1
+    assert "is not empty (use -f" in again.stderr and _contents(d) == first
+    other = tmp_path / "other"
+    other.mkdir(mode=0o755)
+    (other / "notes.txt").write_text("mine")
+    assert _make("-d", str(other)).returncode == 2 and stat_mode(other) == 0o755
+    # an openssl that fails once the CA is made: DIR keeps its secrets, nothing else
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    fake = bin_dir / "openssl"
+    fake.write_text('#!/bin/sh\nif [ "$1" = x509 ]; then echo "x509: simulated failure" >&2;'
+                    f' exit 1; fi\nexec {shutil.which("openssl")} "$@"\n')  # fmt: skip
+    fake.chmod(0o755)
+    env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}"}
+    failed = _make("-d", str(d), "-f", env=env)
+    lines = failed.stderr.strip().splitlines()
+    assert failed.returncode == 2 and len(lines) == 1, failed.stderr
+    assert "openssl x509 failed: x509: simulated failure" in lines[0]
+    assert _contents(d) == first and [p.name for p in d.iterdir() if p.is_dir()] == []
+    # -f: every secret replaced, with the same names and modes
+    forced = _make("-d", str(d), "-f")
+    assert forced.returncode == 0, forced.stderr
+    new = _contents(d)
+    assert {n: m for n, (m, _) in new.items()} == {n: m for n, (m, _) in first.items()}
+    assert all(new[n][1] != first[n][1] for n in new), "a secret was not replaced"
+    assert sorted(p.name for p in d.iterdir()) == sorted(first)
+
+
+@pytest.mark.parametrize(
+    ("args", "env", "message"),
+    [
+        (["-n", "host,IP:10.0.0.9"], {}, "-n 'host,IP:10.0.0.9': a DNS name or an IP address"),
+        ([], {"TANDEM_SECRETS_DAYS": "0"}, "TANDEM_SECRETS_DAYS must be a positive number"),
+        (["extra"], {}, "usage:"),
+    ],
+)
+def test_make_secrets_bad_input_is_one_line_and_exit_2(tmp_path, args, env, message):
+    r = _make("-d", str(tmp_path / "s"), *args, env={**os.environ, **env})
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and message in lines[0], r.stderr
+    assert not (tmp_path / "s").exists()

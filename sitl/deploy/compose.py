@@ -263,7 +263,9 @@ def service_keys() -> dict[str, ServiceKeys]:
                 puts=(keys.radio_rx("quad"), keys.radio_rx("ugv"), *logs("/radio/link"),
                       keys.done("radio")),
                 subscribes=(keys.radio_tx("quad"), keys.radio_tx("ugv"), keys.done("*")),
-                serves=(keys.radio_ready("*"), keys.EPOCH), queries=recorder_asks,
+                # (publish_done asks whether the recorder is complete; the radio never
+                # waits for the recorder to be ready)
+                serves=(keys.radio_ready("*"), keys.EPOCH), queries=(keys.RECORDER_COMPLETE,),
             ),
             "recorder": ServiceKeys(
                 puts=(keys.done("recorder"),),

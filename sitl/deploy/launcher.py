@@ -34,7 +34,8 @@ then the radio, which hosts the Zenoh endpoint everyone talks through (SIGINT, G
 SIGKILL). A second signal skips the waits.
 
 The Zenoh bus is authenticated by default: unless the options name an auth file
-(`--zenoh-auth`) or a Zenoh configuration that sets its own (`--zenoh-config`), `launch`
+(`--zenoh-auth`) or a Zenoh configuration that sets its own (`--zenoh-config`: the
+router's dictionary file and the processes' user and password), `launch`
 writes a per-run secret (`RunSecret`: a random user and password, `secrets`) to a file
 of mode 0600 in a fresh directory of mode 0700 under $XDG_RUNTIME_DIR (else the
 temporary directory), hands it to every process
@@ -42,19 +43,22 @@ temporary directory), hands it to every process
 user, every other process logs in with it) and removes the directory when the run ends,
 however it ends (the same `finally` that stops the processes; only a SIGKILL of the
 launcher leaves it, readable by its user alone, for a run whose processes end by
-themselves: the next `tandem run` of that user deletes it).
+themselves: the next `tandem run` of that user deletes it, once no launcher holds its
+lock, `RunSecret`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import fcntl
 import json
 import os
 import re
 import secrets
 import shutil
 import signal
+import stat
 import subprocess
 import sys
 import tempfile
@@ -238,34 +242,49 @@ class RunSecret:
 
     `create()` writes it; `remove()` deletes DIR (idempotent, and safe to call when
     `create` was cut short: DIR's name is chosen, and kept, before DIR exists). DIR's name
-    carries the launcher's pid (`tandem-zenoh-PID-RANDOM`): `create` also deletes this
-    user's directories whose launcher is gone, which only a SIGKILL of a launcher leaves.
+    carries the launcher's pid (`tandem-zenoh-PID-RANDOM`) and the launcher holds an
+    exclusive `flock` on DIR from just after it made DIR until it removes it (the kernel
+    drops it when the launcher dies, and no child inherits it). `create` first deletes
+    this user's directories that only a SIGKILL of a launcher leaves: of this user (owner,
+    not a symbolic link), whose pid no longer runs here and whose lock nobody holds (a
+    launcher in another pid namespace sharing the directory holds its lock). A directory
+    swept in the instant between a launcher's `mkdir` and its `flock` makes that launcher
+    fail to write its file: a one-line LaunchError, never a run without its secret.
     """
 
     FILE = "zenoh-auth"
     PREFIX = "tandem-zenoh-"
+    _NAME = re.compile(r"tandem-zenoh-(\d{1,9})-[0-9a-f]{16}")
 
     def __init__(self) -> None:
         self.dir: Path | None = None
+        self._lock_fd = -1
 
     @staticmethod
     def base_dir() -> Path:
-        """$XDG_RUNTIME_DIR (a per-user tmpfs) if it is a directory, else the temp dir."""
+        """$XDG_RUNTIME_DIR (a per-user tmpfs) if it is a directory of this user that no
+        one else may write (as the XDG spec requires), else the temp dir."""
         runtime = os.environ.get("XDG_RUNTIME_DIR", "")
-        if runtime and Path(runtime).is_dir():
-            return Path(runtime)
+        if runtime:
+            with contextlib.suppress(OSError):
+                st = os.stat(runtime)
+                if (stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid()
+                        and not st.st_mode & (stat.S_IWGRP | stat.S_IWOTH)):  # fmt: skip
+                    return Path(runtime)
         return Path(tempfile.gettempdir())
 
     def create(self) -> Path:
         """Write a fresh secret (one `user:password` line); return the file's path.
-        OSError if the directory cannot be made."""
+        OSError if the directory or the file cannot be made."""
         base = self.base_dir()
-        self._sweep(base)
+        self.sweep(base)
         self.dir = base / f"{self.PREFIX}{os.getpid()}-{secrets.token_hex(8)}"
         os.mkdir(self.dir, 0o700)  # fails if it exists: never someone else's directory
+        self._lock_fd = os.open(self.dir, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW)
+        fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         path = self.dir / self.FILE
         user, password = f"tandem-{secrets.token_hex(4)}", secrets.token_urlsafe(24)
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
         with os.fdopen(fd, "w") as f:
             f.write(f"{user}:{password}\n")
         return path
@@ -273,33 +292,59 @@ class RunSecret:
     def remove(self) -> None:
         if self.dir is not None:
             shutil.rmtree(self.dir, ignore_errors=True)
+        if self._lock_fd >= 0:
+            os.close(self._lock_fd)
+            self._lock_fd = -1
 
     @classmethod
-    def _sweep(cls, base: Path) -> None:
-        """Delete this user's secret directories under base whose launcher pid is gone."""
-        with contextlib.suppress(OSError):
-            for entry in os.scandir(base):
-                m = re.fullmatch(rf"{cls.PREFIX}(\d{{1,9}})-[0-9a-f]{{16}}", entry.name)
-                if m is None:
+    def sweep(cls, base: Path) -> list[str]:
+        """Delete this user's secret directories under base that no launcher holds (the
+        class docstring); return the names deleted."""
+        gone: list[str] = []
+        try:
+            entries = list(os.scandir(base))
+        except OSError:
+            return gone
+        for entry in entries:
+            m = cls._NAME.fullmatch(entry.name)
+            if m is None or _pid_runs(int(m[1])):
+                continue
+            try:  # O_NOFOLLOW: a symbolic link of that name is not followed, nor deleted
+                fd = os.open(entry.path, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW)
+            except OSError:
+                continue
+            try:
+                if os.fstat(fd).st_uid != os.getuid():
                     continue
-                pid = m[1]
-                with contextlib.suppress(OSError):
-                    if entry.stat(follow_symlinks=False).st_uid != os.getuid():
-                        continue
-                    try:
-                        os.kill(int(pid), 0)
-                        continue  # its launcher (or a process with its pid) still runs
-                    except ProcessLookupError:
-                        pass
-                    except PermissionError:
-                        continue
-                    shutil.rmtree(entry.path, ignore_errors=True)
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except OSError:
+                    continue  # its launcher holds it
+                shutil.rmtree(entry.path, ignore_errors=True)  # (never follows a link)
+                gone.append(entry.name)
+            finally:
+                os.close(fd)
+        return gone
+
+
+def _pid_runs(pid: int) -> bool:
+    """Whether a process with this pid runs (in this pid namespace); a pid we may not
+    signal runs."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return pid > 0
 
 
 def _with_secret(opts: SitlOptions, secret: RunSecret) -> SitlOptions:
     """opts with a per-run auth file, unless they name one (`--zenoh-auth`) or their Zenoh
-    configuration (`--zenoh-config`) sets its own user/password authentication (a user, or
-    the router's dictionary file). LaunchError if it cannot be written."""
+    configuration (`--zenoh-config`) sets the whole of its own user/password
+    authentication (the router's dictionary file and the user and password every process
+    logs in with; a part of it is overridden by the per-run secret, `tandem run` refuses
+    it). LaunchError if the secret cannot be written."""
     if opts.zenoh_auth is not None or _config_has_usrpwd(opts.zenoh_config):
         return opts
     try:
@@ -312,11 +357,10 @@ def _with_secret(opts: SitlOptions, secret: RunSecret) -> SitlOptions:
 def _config_has_usrpwd(path: str | None) -> bool:
     if path is None:
         return False
-    from tandem.comms.bus import read_zenoh_config
+    from tandem.comms.bus import read_zenoh_config, usrpwd_settings
 
-    conf = read_zenoh_config(path)  # checked by tandem run already: no error here
-    return any(json.loads(conf.get_json(f"transport/auth/usrpwd/{k}")) is not None
-               for k in ("user", "dictionary_file"))  # fmt: skip
+    # checked by tandem run already (no error here)
+    return set(usrpwd_settings(read_zenoh_config(path))) == {"user", "password", "dictionary_file"}
 
 
 VEHICLES = ("quad-sim", "ugv-sim", "quad-ctrl", "ugv-ctrl")

@@ -262,6 +262,54 @@ def zenoh_config_file(given: str | None) -> str | None:
     return path
 
 
+def check_auth_sources(auth: str | None, config: str | None) -> None:
+    """CommsError (one line) if both the auth file and the Zenoh configuration set the
+    user/password (the auth file's would silently replace the configuration's)."""
+    from tandem.comms.bus import read_zenoh_config, usrpwd_settings
+    from tandem.comms.errors import CommsError
+
+    if auth is None or config is None:
+        return
+    if usrpwd_settings(read_zenoh_config(config)):
+        raise CommsError(f"Zenoh auth file {auth} and transport/auth/usrpwd of Zenoh config "
+                         f"{config} both set the user/password: give one of them")  # fmt: skip
+
+
+def check_run_usrpwd(config: str | None) -> None:
+    """`tandem run`: CommsError (one line) if the Zenoh configuration sets a part of the
+    user/password authentication only, or a user and password its dictionary lacks. The
+    run's router (the radio) and every process read the same file: with a dictionary_file
+    and no user the processes cannot log in, with a user and no dictionary_file the router
+    admits no one; either way the run would wait for its router and fail."""
+    from pathlib import Path
+
+    from tandem.comms.bus import read_zenoh_config, usrpwd_settings
+    from tandem.comms.errors import CommsError
+
+    if config is None:
+        return
+    got = usrpwd_settings(read_zenoh_config(config))
+    if not got:
+        return  # a per-run secret
+    missing = [k for k in ("dictionary_file", "user", "password") if k not in got]
+    if missing:
+        raise CommsError(f"Zenoh config {config}: transport/auth/usrpwd lacks "
+                         f"{' and '.join(missing)}; tandem run's router and processes share "
+                         "it: give dictionary_file, user and password, or none of them (a "
+                         "per-run secret)")  # fmt: skip
+    users, user = got["dictionary_file"], got["user"]
+    try:
+        lines = Path(users).read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        why = getattr(exc, "strerror", None) or exc
+        raise CommsError(f"Zenoh config {config}: dictionary_file {users}: cannot read it: "
+                         f"{why}") from None  # fmt: skip
+    if f"{user}:{got['password']}" not in (ln.strip() for ln in lines):
+        raise CommsError(f"Zenoh config {config}: transport/auth/usrpwd user {user} with its "
+                         f"password is not in dictionary_file {users}: the run's processes "
+                         "could not log in")  # fmt: skip
+
+
 def zenoh_security_extra(args: argparse.Namespace) -> dict:
     """The SitlOptions fields of `tandem run`'s Zenoh security options (--zenoh-auth,
     --zenoh-config), checked before anything runs (CommsError, one line)."""
@@ -272,6 +320,9 @@ def zenoh_security_extra(args: argparse.Namespace) -> dict:
     config = zenoh_config_file(getattr(args, "zenoh_config", None))
     if config is not None:
         extra["zenoh_config"] = config
+    check_auth_sources(auth, config)
+    if auth is None:
+        check_run_usrpwd(config)
     return extra
 
 
@@ -357,6 +408,7 @@ def options_from_args(a: argparse.Namespace) -> SitlOptions:
     )
     from tandem.sitl.procs.common import set_bus_auth
 
+    check_auth_sources(opts.zenoh_auth, opts.zenoh_config)
     set_bus_auth(opts.zenoh_auth, opts.zenoh_config)
     check_peer_link(opts)
     _check_gcs(opts.gcs, resolve=getattr(a, "process", None) in ("quad-sim", "ugv-sim"))
