@@ -70,13 +70,17 @@ def test_only_a_client_with_the_secret_joins_the_run(tmp_path, auth_file):
         assert good is not None, "the client with the secret never joined"
         seen: list[str] = []
         sub = good.declare_subscriber("tandem/**", lambda s: seen.append(str(s.key_expr)))
-        time.sleep(1.0)
+        deadline = time.monotonic() + 30  # (the run publishes once every process is ready)
+        while not any("/log/" in k for k in seen) and time.monotonic() < deadline:
+            time.sleep(0.05)
         sub.undeclare()
         good.close()
         assert any("/log/" in k for k in seen), seen[:5]
         for user, password in ((None, None), ("tandem", "wrong"), ("intruder", "x")):
             with pytest.raises(zenoh.ZError):
                 _client(endpoint, user, password).close()
+        # ... refused by the run's router, still up: the secret still joins
+        _client(endpoint, "tandem", "correct-horse-battery").close()
         _, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:

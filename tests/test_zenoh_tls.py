@@ -293,25 +293,33 @@ def test_the_compose_access_control_list_gives_each_service_only_its_own_keys(se
             "tandem/ctl/radio_ready/*", lambda q: q.reply(q.key_expr, "yes")))  # fmt: skip
         for k in ("tandem/ctl/recorder_ready", "tandem/ctl/recorder_complete"):
             subs.append(recorder.session.declare_queryable(k, lambda q: q.reply(q.key_expr, "yes")))
-        time.sleep(0.3)  # the declarations reach the router (no handshake to wait on)
-        ugv.session.put("tandem/radio/tx/quad", b"forged by ugv-ctrl")
-        mixed.session.put("tandem/radio/tx/quad", b"forged by a mixed identity")
-        ugv.session.put("tandem/radio/tx/ugv", b"ugv-ctrl's own")
-        quad.session.put("tandem/radio/tx/quad", b"quad-ctrl's own")
-        assert _until(lambda: len(radio.got) >= 2)
-        radio.session.put("tandem/radio/rx/quad", b"for quad-ctrl")
-        assert _until(lambda: quad.got)
+        # the forged and the allowed puts together, again until the allowed ones arrive (a
+        # put sent before a subscriber's declaration reached the sender is lost): the
+        # forged ones were then sent where a subscriber was known, and refused
+        own = {("tandem/radio/tx/quad", b"quad-ctrl's own"),
+               ("tandem/radio/tx/ugv", b"ugv-ctrl's own")}  # fmt: skip
+
+        def puts() -> bool:
+            ugv.session.put("tandem/radio/tx/quad", b"forged by ugv-ctrl")
+            mixed.session.put("tandem/radio/tx/quad", b"forged by a mixed identity")
+            ugv.session.put("tandem/radio/tx/ugv", b"ugv-ctrl's own")
+            quad.session.put("tandem/radio/tx/quad", b"quad-ctrl's own")
+            radio.session.put("tandem/radio/rx/quad", b"for quad-ctrl")
+            time.sleep(0.05)
+            return own <= set(radio.got) and bool(quad.got)
+
+        assert _until(puts, 10.0), (radio.got, quad.got)
+        puts()  # once more, every declaration known
         time.sleep(0.5)  # anything else that was let through has arrived by now
-        assert sorted(radio.got) == [("tandem/radio/tx/quad", b"quad-ctrl's own"),
-                                     ("tandem/radio/tx/ugv", b"ugv-ctrl's own")]  # fmt: skip
-        assert quad.got == [("tandem/radio/rx/quad", b"for quad-ctrl")]
+        assert set(radio.got) == own
+        assert set(quad.got) == {("tandem/radio/rx/quad", b"for quad-ctrl")}
         assert ugv.got == [] and mixed.got == []
-        assert quad.ask("tandem/ctl/radio_ready/quad") == ["yes"]
+        assert _until(lambda: quad.ask("tandem/ctl/radio_ready/quad") == ["yes"])
         assert ugv.ask("tandem/ctl/radio_ready/ugv") == ["yes"]
         assert ugv.ask("tandem/ctl/radio_ready/quad") == []
         assert mixed.ask("tandem/ctl/radio_ready/quad") == []
         # the radio asks whether the recorder is complete, never whether it is ready
-        assert quad.ask("tandem/ctl/recorder_ready") == ["yes"]
+        assert _until(lambda: quad.ask("tandem/ctl/recorder_ready") == ["yes"])
         assert radio.ask("tandem/ctl/recorder_complete") == ["yes"]
         assert radio.ask("tandem/ctl/recorder_ready") == []
     finally:
