@@ -302,8 +302,8 @@ def test_lockstep_run_lists_refuses_answers_home_and_stays_bit_identical(tmp_pat
     sc = load_scenario("seed-delay-1s")
     gs, quiet_gs = RawGroundStation(), RawGroundStation()
     with (
-        TandemRun(tmp_path / "busy", "seed-delay-1s", "--duration", "10", gcs_port=gs.port) as busy,
-        TandemRun(tmp_path / "quiet", "seed-delay-1s", "--duration", "10",
+        TandemRun(tmp_path / "busy", "seed-delay-1s", "--duration", "60", gcs_port=gs.port) as busy,
+        TandemRun(tmp_path / "quiet", "seed-delay-1s", "--duration", "60",
                   gcs_port=quiet_gs.port) as quiet,
     ):  # fmt: skip
         stop = threading.Event()

@@ -218,7 +218,14 @@ def quad_report(
 
 
 class QuadControllerProtocol(Protocol):
-    """The quadrotor's onboard controller."""
+    """The quadrotor's onboard controller.
+
+    Optional: `retune(section: str, name: str, value: float) -> None` changes one scenario
+    parameter from the next step on (a ground station's PARAM_SET in a real-time SITL run,
+    forwarded by the sim: `tandem.sitl.procs.vehicle_params` names which); it raises
+    ValueError for what it does not take, and then changes nothing. Without it the
+    vehicle's controller-side parameters are read-only.
+    """
 
     vehicle: ClassVar[str]  # "quad"
 
@@ -228,7 +235,7 @@ class QuadControllerProtocol(Protocol):
 
 
 class UgvControllerProtocol(Protocol):
-    """The UGV's onboard controller."""
+    """The UGV's onboard controller (optional `retune`: as QuadControllerProtocol)."""
 
     vehicle: ClassVar[str]  # "ugv"
 

@@ -66,7 +66,7 @@ MAGIC = b"\x89MCAP0\r\n"
 # Topics whose messages are events, not samples at a rate: they have no "gaps" (and only
 # the flat topics of the schema, events aside, define where a truncated log stops being
 # intact: the Foxglove ones, derived from them, are written later)
-EVENT_TOPICS = ("/landing", "/contact", "/foxglove/log")
+EVENT_TOPICS = ("/landing", "/contact", "/params", "/foxglove/log")
 
 _REC_HEAD = 9  # opcode (1) + record length (8)
 _MSG_FIXED = 22  # channel (2) + sequence (4) + log time (8) + publish time (8)
