@@ -242,7 +242,8 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
     """Open a Zenoh session; a failure (endpoint in use, bad endpoint) is a CommsError.
 
     A client keeps trying, CONNECT_ATTEMPT_S at a time, for cfg.connect_timeout_s, then
-    fails with "cannot reach the Zenoh router at ENDPOINT within S s". Between attempts
+    fails with "cannot reach the Zenoh router at ENDPOINT within S s" (naming a refused
+    login or certificate as the other cause when it has either). Between attempts
     Python runs its signal handlers, so SIGINT/SIGTERM (`tandem.sitl.procs.common.Stop`
     raises KeyboardInterrupt) end the wait within an attempt.
     """
@@ -260,8 +261,11 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
             log.debug("no Zenoh router at %s yet; trying for %g s", cfg.endpoint,
                       cfg.connect_timeout_s)  # fmt: skip
         if time.monotonic() >= deadline:
+            # Zenoh says "Timeout" for a router that refused the login or the certificate too
+            why = (" (or it refused this process's user/password or TLS certificate)"
+                   if cfg.auth_file is not None or cfg.config_file is not None else "")  # fmt: skip
             raise CommsError(f"cannot reach the Zenoh router at {cfg.endpoint} within "
-                             f"{cfg.connect_timeout_s:g} s") from None  # fmt: skip
+                             f"{cfg.connect_timeout_s:g} s{why}") from None  # fmt: skip
 
 
 class RowPublisher:

@@ -407,3 +407,25 @@ def test_the_secret_goes_under_xdg_runtime_dir_only_if_it_is_the_users_and_priva
         os.chown(runtime, 65534, 65534)  # another user's
         monkeypatch.setenv("XDG_RUNTIME_DIR", str(runtime))
         assert RunSecret.base_dir() == Path(tempfile.gettempdir())
+
+
+def test_a_refused_login_is_named_in_the_one_line_error(tmp_path, auth_file):
+    """Zenoh reports a router that refused the password as a timeout: the error says
+    that the router may have refused the process's credentials."""
+    from tandem.comms.bus import BusConfig, open_session
+    from tandem.comms.errors import CommsError
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = open_session(BusConfig(endpoint=endpoint, router=True, auth_file=str(auth_file)))
+    wrong = tmp_path / "wrong"
+    wrong.write_text("tandem:not-the-password\n")
+    wrong.chmod(0o600)
+    try:
+        open_session(BusConfig(endpoint=endpoint, auth_file=str(auth_file))).close()
+        with pytest.raises(CommsError) as err:
+            open_session(BusConfig(endpoint=endpoint, connect_timeout_s=1.0,
+                                   auth_file=str(wrong)))  # fmt: skip
+    finally:
+        router.close()
+    because = "(or it refused this process's user/password or TLS certificate)"
+    assert str(err.value) == f"cannot reach the Zenoh router at {endpoint} within 1 s {because}"
