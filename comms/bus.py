@@ -80,8 +80,9 @@ class BusConfig:
     # Zenoh user/password authentication (`read_auth_file`): the router admits only the
     # users of this file; a client logs in with its first entry. None: no authentication
     auth_file: str | None = None
-    # a Zenoh JSON5 configuration (`read_zenoh_config`) under what this object sets; None:
-    # Zenoh's defaults
+    # a Zenoh JSON5 configuration (`read_zenoh_config`) under what this object sets (mode,
+    # the endpoint as the one link, scouting off, the connection timing, the auth file's
+    # user/password); None: Zenoh's defaults
     config_file: str | None = None
 
     @functools.cached_property
@@ -165,6 +166,12 @@ _SECRET_FILES = (
     "transport/link/tls/listen_private_key", "transport/link/tls/connect_private_key",
     "transport/auth/usrpwd/dictionary_file",
 )  # fmt: skip
+# ... and these values are secrets themselves: the file holding one is readable by its
+# owner only
+_SECRET_VALUES = (
+    "transport/auth/usrpwd/password", "transport/link/tls/listen_private_key_base64",
+    "transport/link/tls/connect_private_key_base64",
+)  # fmt: skip
 _USRPWD = ("user", "password", "dictionary_file")
 
 
@@ -211,9 +218,10 @@ def _read_config_text(path: str) -> str:
         if key in _SECRET_FILES and (mode := _open_to_others(file)) is not None:
             raise CommsError(f"Zenoh config {path}: {key} {value}: readable by others "
                              f"(mode {mode:o}); chmod 600 it")  # fmt: skip
-    if "password" in usrpwd_settings(conf) and (mode := _open_to_others(path)) is not None:
-        raise CommsError(f"Zenoh config {path}: holds transport/auth/usrpwd/password and is "
-                         f"readable by others (mode {mode:o}); chmod 600 it")  # fmt: skip
+    held = [k for k in _SECRET_VALUES if json.loads(conf.get_json(k)) is not None]
+    if held and (mode := _open_to_others(path)) is not None:
+        raise CommsError(f"Zenoh config {path}: holds {held[0]} and is readable by others "
+                         f"(mode {mode:o}); chmod 600 it")  # fmt: skip
     return text
 
 

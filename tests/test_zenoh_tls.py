@@ -350,7 +350,8 @@ def _usrpwd(**kw) -> str:
 
 def test_secrets_a_config_names_or_holds_must_be_private(tmp_path, secrets):
     """A private key or a dictionary file the configuration names, or the configuration
-    itself when it holds a password, readable by others: one line, exit 2."""
+    itself when it holds a password or a private key, readable by others: one line, exit
+    2."""
     key = tmp_path / "open.key"
     key.write_bytes((secrets / "quad-ctrl.key").read_bytes())
     key.chmod(0o644)
@@ -362,6 +363,9 @@ def test_secrets_a_config_names_or_holds_must_be_private(tmp_path, secrets):
                 f"connect_private_key {key}: readable by others (mode 644); chmod 600 it"),
         "users": (_usrpwd(dictionary_file=str(users)),
                   f"dictionary_file {users}: readable by others (mode 640); chmod 600 it"),
+        "inline key": (json.dumps({"transport": {"link": {"tls": {
+                           "connect_private_key_base64": "c2VjcmV0"}}}}),
+                       "holds transport/link/tls/connect_private_key_base64 and is readable"),
         "password": (_usrpwd(user="tandem", password="pw"),
                      "holds transport/auth/usrpwd/password and is readable by others"),
     }  # fmt: skip

@@ -95,7 +95,7 @@ class SitlOptions:
     # Zenoh user/password authentication: a `user:password` file, mode 0600
     # (`tandem.comms.bus.read_auth_file`; else $TANDEM_ZENOH_AUTH_FILE; neither: none)
     zenoh_auth: str | None = None
-    # a Zenoh JSON5 configuration under what tandem sets (mode, endpoint, scouting): TLS,
+    # a Zenoh JSON5 configuration under what tandem sets (mode, the one endpoint, scouting): TLS,
     # user/password, access control (`tandem.comms.bus.read_zenoh_config`; else
     # $TANDEM_ZENOH_CONFIG_FILE; neither: Zenoh's defaults)
     zenoh_config: str | None = None
@@ -226,7 +226,9 @@ def add_zenoh_auth_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-config", default=None, metavar="FILE",
                    help="a Zenoh JSON5 configuration (TLS certificates for tls/HOST:PORT "
                    "endpoints, user/password, access_control) under what tandem sets: mode, "
-                   "endpoint, scouting (default: $TANDEM_ZENOH_CONFIG_FILE)")  # fmt: skip
+                   "the one endpoint (its own listen/connect endpoints are not used), "
+                   "scouting; private keys, dictionary files and a FILE holding a password "
+                   "must be mode 0600 (default: $TANDEM_ZENOH_CONFIG_FILE)")  # fmt: skip
 
 
 def zenoh_auth_file(given: str | None) -> str | None:
