@@ -462,11 +462,13 @@ def launch(
             _tell(outcome_w, exc)
             raise
         finally:
-            _stop_all(list(children.values()), signals)
-            secret.remove()
-            for fd in (lifeline_r, lifeline_w, outcome_r, outcome_w):
-                if fd >= 0:
-                    os.close(fd)
+            try:
+                _stop_all(list(children.values()), signals)
+            finally:  # the secret goes even if stopping failed
+                secret.remove()
+                for fd in (lifeline_r, lifeline_w, outcome_r, outcome_w):
+                    if fd >= 0:
+                        os.close(fd)
 
 
 def _wait_ready(child: _Child, children: dict[str, _Child]) -> None:
