@@ -25,7 +25,9 @@ exactly, never earlier. A sample that arrives after its due step is *late*: coun
 released at the next step if it is newer than every sample released so far (the
 receiver then uses it with a delay above τ, which its radio_used row shows), dropped
 otherwise (the controller already holds a newer one). Duplicates of a held or released
-step are counted and dropped.
+step are counted and dropped, and so is a sample of a step more than `max_ahead` steps
+beyond the current one (`future`: a peer in step with us cannot be that far ahead; a
+forged frame for a far step would otherwise be held for ever).
 """
 
 from __future__ import annotations
@@ -85,9 +87,10 @@ class PeerBuffer:
     before step j)."""
 
     delay_steps: int
+    max_ahead: int = 10_000  # steps beyond the current one a sample may be for (then `future`)
     counts: dict = field(default_factory=lambda: {
         "received": 0, "on_time": 0, "late": 0, "late_used": 0, "late_dropped": 0,
-        "duplicates": 0})  # fmt: skip
+        "duplicates": 0, "future": 0})  # fmt: skip
     step: int = -1  # the last step released
     newest: int = -1  # the newest peer step released
     _held: dict = field(default_factory=dict)  # peer step → sample
@@ -95,12 +98,16 @@ class PeerBuffer:
     _seen: set = field(default_factory=set)  # peer steps released (recent ones)
 
     def add(self, seq: int, sample) -> str:
-        """One arrival of the peer's step `seq`; returns "on_time", "late" or "duplicate"."""
+        """One arrival of the peer's step `seq`; returns "on_time", "late", "duplicate" or
+        "future"."""
         c = self.counts
         c["received"] += 1
         if seq in self._held or seq in self._seen:
             c["duplicates"] += 1
             return "duplicate"
+        if seq > max(self.step, 0) + self.delay_steps + self.max_ahead:
+            c["future"] += 1
+            return "future"
         if seq + self.delay_steps > self.step:  # its step has not come yet
             c["on_time"] += 1
             self._held[seq] = sample

@@ -529,3 +529,24 @@ def test_log_info_into_a_closed_pipe_is_quiet(quiet):
     proc = subprocess.run(["bash", "-c", script], capture_output=True, text=True, timeout=60,
                           check=False)  # fmt: skip
     assert proc.stderr == "status 141\n" and proc.stdout == ""
+
+
+def test_forged_samples_for_far_steps_are_counted_not_held(quiet, tmp_path):
+    """CRC-valid samples of the quadrotor for steps no peer can have reached, put straight
+    on the UGV's delivery key by a client with the run's secret: ugv-ctrl counts and drops
+    them (its memory stays bounded: a held one would stay for the whole run) and the run
+    is the one it is alone."""
+    net = Net.free()
+    with started(tmp_path / "run", *net.args()) as run, Watch(net) as w:
+        w.wait(lambda: "quad" in w.tx, "a radio tx message", run)
+        w.wait_sim_time(1.0, run)
+        (msgid, sysid, compid, fields), *_ = parse_states(w.tx["quad"])
+        far = [(fields[0], 2_000_000_000 + k, *fields[2:]) for k in range(2000)]
+        for k in range(0, len(far), 100):
+            w.session.put(net.key("radio/rx/ugv"), pack_states(msgid, far[k : k + 100], sysid,
+                          compid), congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+        assert run.finish() == 0, run.stderr()[-3000:]
+        w.wait(lambda: "ugv-ctrl" in w.done, "ugv-ctrl's done message", run, 10)
+    assert w.done["ugv-ctrl"]["radio_future"] == 2000
+    assert_complete(run.rows(), DURATION_S)
+    assert_same_trajectory(run.rows(), quiet.rows)

@@ -97,7 +97,18 @@ def test_duplicates_of_held_and_of_released_steps_are_dropped_and_counted():
     assert b.add(0, "again") == "duplicate"  # released
     assert b.release(3) == ()
     assert b.counts == {"received": 3, "on_time": 1, "late": 0, "late_used": 0,
-                        "late_dropped": 0, "duplicates": 2}  # fmt: skip
+                        "late_dropped": 0, "duplicates": 2, "future": 0}  # fmt: skip
+
+
+def test_samples_for_far_future_steps_are_not_held():
+    """A forged frame for a step the peer cannot have reached is counted, never held: a
+    stream of them leaves the buffer's memory bounded."""
+    b = PeerBuffer(delay_steps=2, max_ahead=100)
+    assert b.add(102, "edge") == "on_time"  # 0 + 2 + 100: still possible
+    for k in range(1000):
+        assert b.add(10**9 + k, "forged") == "future"
+    assert b.counts["future"] == 1000 and b.holding() == "102..102"
+    assert [b.release(j) for j in range(103, 105)] == [(), ("edge",)]
 
 
 def test_a_long_run_of_on_time_samples_is_each_used_exactly_at_its_step():

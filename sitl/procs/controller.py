@@ -89,6 +89,10 @@ SETUP_TIMEOUT_S = 30.0
 PEER_LINK_BATCH = 10  # frames per peer-link datagram at most (10 TANDEM_QUAD_STATE: 970 B)
 _LATE_WARNINGS = 10  # late peer-link samples logged one by one, then every 1000th
 _DELIVERED_WINDOW = 1 << 16  # radio samples remembered as delivered (duplicates dropped)
+# a radio sample (or slot) more than this many steps beyond the farthest a peer can be ahead
+# (2N: it waits for our samples) is not held: a forged frame for a far step would sit in
+# memory for ever (counted as `radio_future`)
+_FUTURE_STEPS = 10_000
 
 
 def _quad_measurement(st: StateMsg) -> QuadMeasurement:
@@ -253,10 +257,14 @@ class RadioIn:
     a sample when it is delivered.
     """
 
-    def __init__(self, sub, decode, dtc: float, timeout_s: float, slots=None) -> None:
+    def __init__(self, sub, decode, dtc: float, timeout_s: float, slots=None,
+                 delay_steps: int = 0) -> None:  # fmt: skip
         self.sub, self.decode, self.dtc, self.timeout_s = sub, decode, dtc, timeout_s
         self.rows: dict[int, tuple] = {}  # by the sender's step (seq)
         self.duplicates = 0
+        self.future = 0  # samples and slots dropped for a step too far ahead (forged)
+        self._ahead = 2 * delay_steps + _FUTURE_STEPS  # steps beyond ours a peer's can be
+        self._step = 0  # our current control step
         self._delivered: set[int] = set()  # seqs delivered lately (a repeat is a duplicate)
         self._newest = -1  # the newest seq delivered
         # receiver step → its samples, from slot frames (RadioDecoder.slots)
@@ -264,10 +272,14 @@ class RadioIn:
 
     def _take(self, arr) -> None:
         rows, delivered = self.rows, self._delivered
+        horizon = self._step + self._ahead
         for row in arr.tolist() if isinstance(arr, np.ndarray) else arr:
             seq = int(row[0])
             if seq in rows or seq in delivered:
                 self.duplicates += 1
+                continue
+            if seq > horizon:
+                self.future += 1
                 continue
             rows[seq] = row
 
@@ -291,7 +303,12 @@ class RadioIn:
         step j − n; or, with radio impairments, the samples of the slot the radio closed
         step j with (late ones, then the sample j − n unless it is lost or late)."""
         seq = j - n
+        self._step = j
         rows, slots = self.rows, self.slots
+        if len(slots) > self._ahead:  # slots for far steps (forged): bounded memory
+            for k in [k for k in slots if k < j or k > j + self._ahead]:
+                del slots[k]
+                self.future += 1
         while seq not in rows and j not in slots:
             item = self.sub.recv(self.timeout_s)
             if item is None:
@@ -319,6 +336,7 @@ class RadioIn:
 
     def released(self, t_s: float, tau_s: float) -> tuple:
         """Real time: every sample delivered so far with stamp ≤ t − τ, oldest first."""
+        self._step = math.floor(t_s / self.dtc + 1e-9)
         while (item := self.sub.try_recv()) is not None:
             self._take(item[1])
         limit = math.floor((t_s - tau_s) / self.dtc + 1e-9)  # never a sample stamped later
@@ -432,7 +450,8 @@ def controller_main(opts: SitlOptions, v: _Vehicle) -> int:
                               peer_timeout_s=opts.peer_timeout_s)  # fmt: skip
         emit = {topic: logs.pubs[topic].add for topic in v.topics}
         step = QuadStep(quad_ctrl, emit) if v.me == "quad" else UgvStep(ugv_ctrl, emit)
-        radio = RadioIn(rx, _delivered, sc.control_dt_s, opts.peer_timeout_s, rx_decode.slots)
+        radio = RadioIn(rx, _delivered, sc.control_dt_s, opts.peer_timeout_s, rx_decode.slots,
+                        delay_steps=N)  # fmt: skip
         if opts.realtime:
             params_in = ParamsIn(session, v.me, step.controller, logs)
         pending = params_in.pending if params_in is not None else ()
@@ -475,6 +494,7 @@ def controller_main(opts: SitlOptions, v: _Vehicle) -> int:
         tx.flush()
         info = {
             "counters": link.counters.as_dict(), "radio_duplicates": radio.duplicates,
+            "radio_future": radio.future,
             "radio_rx": {**rx_decode.as_dict(), "bad_messages": rx.bad},
             "radio_tx_frames": tx.sent_frames,
         }  # fmt: skip
