@@ -23,6 +23,7 @@ import logging
 import math
 import os
 import queue
+import socket
 import time
 from dataclasses import dataclass, field
 
@@ -53,6 +54,11 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 CONNECT_TIMEOUT_S = 30.0  # how long a client waits for the router by default
 CONNECT_TIMEOUT_ENV = "TANDEM_ZENOH_CONNECT_TIMEOUT_S"  # overrides that default
 CONNECT_ATTEMPT_S = 0.25  # one zenoh.open attempt: signals wait at most this long
+# ... unless the router's TCP port answers: then an attempt lasts up to this, for opening a
+# session takes a TCP handshake and two Zenoh round trips (300 ms at 100 ms RTT, longer than
+# CONNECT_ATTEMPT_S: tests/test_netns.py), and it ends as soon as the session is open
+CONNECT_ATTEMPT_REACHABLE_S = 5.0
+PROBE_TIMEOUT_S = 1.0  # the TCP probe of the router's port (one round trip)
 
 
 def _default_connect_timeout() -> float:
@@ -69,9 +75,10 @@ class BusConfig:
     """How a process joins the Zenoh network.
 
     A client waits at most `connect_timeout_s` (wall) for the router (default 30 s, or
-    $TANDEM_ZENOH_CONNECT_TIMEOUT_S), in attempts of 0.25 s: `zenoh.open` holds off
-    Python's signal handlers while it runs, so a process waiting for a router that never
-    comes still ends on SIGTERM within an attempt (never `connect/timeout_ms = -1`).
+    $TANDEM_ZENOH_CONNECT_TIMEOUT_S), in attempts of 0.25 s (up to 5 s once the router's
+    TCP port answers): `zenoh.open` holds off Python's signal handlers while it runs, so a
+    process waiting for a router that never comes still ends on SIGTERM within an attempt
+    (never `connect/timeout_ms = -1`).
     """
 
     endpoint: str = DEFAULT_ENDPOINT  # the router's endpoint
@@ -246,10 +253,26 @@ def read_zenoh_config(path: str) -> zenoh.Config:
     return zenoh.Config.from_json5(_read_config_text(path))
 
 
+def _tcp_reachable(endpoint: str, timeout_s: float) -> bool:
+    """Whether a tcp/ or tls/ endpoint's port accepts a TCP connection within timeout_s
+    (False for other protocols and on any error)."""
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.split("#", 1)[0].split("?", 1)[0].rpartition(":")
+    if proto not in ("tcp", "tls") or not host or timeout_s <= 0:
+        return False
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            return True
+    except (OSError, ValueError):
+        return False
+
+
 def open_session(cfg: BusConfig) -> zenoh.Session:
     """Open a Zenoh session; a failure (endpoint in use, bad endpoint) is a CommsError.
 
-    A client keeps trying, CONNECT_ATTEMPT_S at a time, for cfg.connect_timeout_s, then
+    A client keeps trying, CONNECT_ATTEMPT_S at a time (CONNECT_ATTEMPT_REACHABLE_S once
+    the router's TCP port answers: the handshake over a slow network), for
+    cfg.connect_timeout_s, then
     fails with "cannot reach the Zenoh router at ENDPOINT within S s" (naming a refused
     login or certificate as the other cause when it has either). Between attempts
     Python runs its signal handlers, so SIGINT/SIGTERM (`tandem.sitl.procs.common.Stop`
@@ -260,7 +283,11 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
     for attempt in itertools.count():
         left = deadline - time.monotonic()
         try:
-            return zenoh.open(cfg.zenoh_config(min(CONNECT_ATTEMPT_S, max(0.001, left))))
+            attempt_s = CONNECT_ATTEMPT_S
+            if not cfg.router and _tcp_reachable(cfg.endpoint, min(PROBE_TIMEOUT_S, left)):
+                attempt_s = CONNECT_ATTEMPT_REACHABLE_S
+            left = deadline - time.monotonic()
+            return zenoh.open(cfg.zenoh_config(min(attempt_s, max(0.001, left))))
         except zenoh.ZError as exc:
             if cfg.router or "Timeout" not in str(exc):  # not worth retrying
                 why = " ".join(str(exc).split())  # one line
