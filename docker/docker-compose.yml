@@ -61,6 +61,7 @@ services:
       TANDEM_READY_FILE: /tmp/ready
       TANDEM_ZENOH_AUTH_FILE: /run/secrets/zenoh-auth
       TANDEM_ZENOH_CONFIG_FILE: /etc/tandem/zenoh-client.json5
+      TANDEM_RADIO_LEAD_S: ${TANDEM_RADIO_LEAD_S:-}
     healthcheck:
       test:
       - CMD

@@ -67,6 +67,8 @@ def test_committed_file_follows_the_process_table():
             "TANDEM_READY_FILE": compose.READY_FILE,
             "TANDEM_ZENOH_AUTH_FILE": "/run/secrets/zenoh-auth",
             "TANDEM_ZENOH_CONFIG_FILE": compose.CLIENT_CONFIG,
+            # the radio's release lead: empty (its default) unless the host sets it
+            **({"TANDEM_RADIO_LEAD_S": "${TANDEM_RADIO_LEAD_S:-}"} if spec.name == "radio" else {}),
         }
         assert svc["restart"] == "no"
         # its own certificate, key and password (make-secrets.sh's names), and the CA, all

@@ -166,6 +166,9 @@ def _service(spec: ProcessSpec) -> dict:
             "TANDEM_READY_FILE": READY_FILE,
             "TANDEM_ZENOH_AUTH_FILE": str(SECRETS_IN / "zenoh-auth"),
             "TANDEM_ZENOH_CONFIG_FILE": CLIENT_CONFIG,
+            # the radio's real-time release lead (tandem radio --release-lead): across a
+            # network, more than the one-way latency to the far controllers (empty: its default)
+            **({"TANDEM_RADIO_LEAD_S": "${TANDEM_RADIO_LEAD_S:-}"} if spec.name == "radio" else {}),
         },
         "healthcheck": {
             "test": ["CMD", "test", "-f", READY_FILE],
