@@ -18,16 +18,25 @@ time** whatever the sim does (a lockstep sim blocked on a slow controller still 
 live link), answers requests (it polls the socket; the sim no longer calls `poll`), and
 sends HOME_POSITION and GPS_GLOBAL_ORIGIN when a new ground station appears and every
 `HOME_PERIOD_S` of wall time (ArduPilot streams them at a low rate too). The thread
-touches only the socket and the parameter table, never the simulation: lockstep results
-do not depend on it.
+touches only the socket, the parser, the parameter table and the counters, never the
+simulation: lockstep results do not depend on it. Thread safety: sends from both threads
+take one lock (the MAVLink object's sequence numbers and signing timestamp, the socket,
+the tx counters) that is never held across anything that can wait (the socket is
+non-blocking); only the thread parses, answers and counts what arrives (`poll` refuses
+once it runs); accepted PARAM_SETs reach the sim through a deque (`take_param_changes`).
+`close` stops and joins the thread; so does an atexit hook for an endpoint never closed.
 
 Parameters (`GcsParam`): sent as MAV_PARAM_TYPE_REAL32 (integers as exact floats: with
 MAV_AUTOPILOT_GENERIC there is no agreed integer encoding, MAVSDK reads int32 bytewise
 and MAVProxy casts). PARAM_SET of a writable parameter in range is applied to the table,
 answered with PARAM_VALUE of the new value (to every ground station) and queued for the
-sim (`take_param_changes`); a refused one (read-only, out of range, not an integer, or
-every set while `refuse_param_set` holds a reason, e.g. lockstep) is answered with
-PARAM_VALUE of the unchanged value and a STATUSTEXT (severity WARNING) giving the reason.
+sim (`take_param_changes`); a refused one (read-only, every set while
+`refuse_param_set` holds a reason, e.g. lockstep, a param_type other than REAL32, not
+finite, out of range, not an integer) is answered with PARAM_VALUE of the unchanged value
+and a STATUSTEXT (severity WARNING) giving the reason; a PARAM_SET of a name the vehicle
+does not have gets the STATUSTEXT only (``param_set_unknown``). PARAM_REQUEST_READ takes
+param_index when it is >= 0, else param_id; an unknown one is counted
+(``param_read_unknown``) and not answered.
 
 Home: HOME_POSITION and GPS_GLOBAL_ORIGIN carry `home` (the NED origin); they are sent
 on request too (MAV_CMD_REQUEST_MESSAGE with param1 = the message id, or
@@ -59,6 +68,7 @@ the rest waits in the socket for the next poll (or is dropped by the kernel).
 
 from __future__ import annotations
 
+import atexit
 import errno
 import importlib.metadata
 import logging
@@ -103,6 +113,7 @@ PARAM_ID_MAX_CHARS = 16  # PARAM_VALUE.param_id is char[16]
 STATUSTEXT_CHUNK_CHARS = 50  # STATUSTEXT.text is char[50]; longer texts go in chunks
 HOME_PERIOD_S = 5.0  # s of wall time between HOME_POSITION/GPS_GLOBAL_ORIGIN (wall clock)
 WALL_POLL_S = 0.02  # s: the wall-clock thread polls the socket this often
+WALL_JOIN_S = 2.0  # s: close() waits at most this long for the thread (it polls every 20 ms)
 FLOAT32_EXACT_INT = 2**24  # integers up to this are exact in a REAL32 parameter
 # A flood cannot starve the sim loop: bounded work per poll (~0.5 ms at worst), the rest
 # waits for the next poll. pymavlink's parser costs ~0.1 µs a byte of junk, ~10 µs a frame.
@@ -223,6 +234,11 @@ def _shortest_float32(value: float) -> float:
         if struct.pack("<f", candidate) == packed:
             return candidate
     return value
+
+
+def _num(value: float) -> str:
+    """A number as a refusal shows it: up to 9 significant digits (all a REAL32 has)."""
+    return f"{value:.9g}"
 
 
 def _flight_sw_version() -> int:
@@ -437,7 +453,8 @@ class GcsEndpoint:
     def start_wall_clock(self) -> None:
         """Heartbeats every `heartbeat_period_s` of wall time, requests answered and the
         home sent, from a thread of this endpoint (see the module docstring); `update`
-        then sends no heartbeat, and nobody else may call `poll`. Stopped by `close`."""
+        then sends no heartbeat, and `poll` may no longer be called (CommsError). Stopped
+        and joined by `close`, and at interpreter exit if nobody closed the endpoint."""
         if self._closed:
             raise CommsError(f"GCS endpoint sysid {self.sysid} is closed")
         if self._wall is not None:
@@ -448,7 +465,19 @@ class GcsEndpoint:
         self._wall = threading.Thread(
             target=self._wall_loop, name=f"gcs-{self.sysid}-wall", daemon=True
         )
+        # an endpoint left open must not have its thread run (and log) while the
+        # interpreter finalizes: atexit runs before that, after the main thread ended
+        atexit.register(self._stop_wall)
         self._wall.start()
+
+    def _stop_wall(self) -> bool:
+        """Stop the wall-clock thread and wait for it; whether it has ended."""
+        wall = self._wall
+        if wall is None or wall is threading.current_thread():
+            return True
+        self._wall_stop.set()
+        wall.join(timeout=WALL_JOIN_S)
+        return not wall.is_alive()
 
     def _wall_loop(self) -> None:
         next_hb = next_home = time.monotonic()
@@ -463,10 +492,12 @@ class GcsEndpoint:
                     self._home_due = False
                     self._send_home(self._destinations)
                     next_home = now + HOME_PERIOD_S
-                self.poll()
+                self._poll()
             except CommsError:
                 return  # closed under us
             except Exception:  # the thread must never die silently and leave a dead link
+                if self._closed or stop.is_set():
+                    return
                 logger.exception("sysid %d: wall-clock GCS service", self.sysid)
             stop.wait(WALL_POLL_S)
 
@@ -487,7 +518,16 @@ class GcsEndpoint:
 
         Bounded work: at most `MAX_DATAGRAMS_PER_POLL` datagrams and about
         `MAX_BYTES_PER_POLL` parsed bytes; what is left is read by the next poll.
+
+        Raises:
+            CommsError: the endpoint is closed, or its wall-clock thread polls (the
+                parser and the parameter table have one reader).
         """
+        if self._wall is not None:
+            raise CommsError(f"GCS endpoint sysid {self.sysid}: the wall-clock thread polls")
+        self._poll()
+
+    def _poll(self) -> None:
         if self._closed:
             raise CommsError(f"GCS endpoint sysid {self.sysid} is closed")
         recvfrom = self._sock.recvfrom
@@ -511,15 +551,23 @@ class GcsEndpoint:
                 return
 
     def close(self) -> None:
-        """Close the socket (idempotent)."""
-        if not self._closed:
-            if self._wall is not None:
-                self._wall_stop.set()
-                self._wall.join(timeout=2.0)
-            with self._send_lock:
-                self._closed = True
-                self._sock.close()
-            logger.info("GCS endpoint sysid %d closed; %s", self.sysid, dict(self.counters))
+        """Stop and join the wall-clock thread, close the socket (idempotent)."""
+        if self._closed:
+            return
+        atexit.unregister(self._stop_wall)
+        if not self._stop_wall():
+            logger.warning("sysid %d: the wall-clock thread did not end within %g s",
+                           self.sysid, WALL_JOIN_S)  # fmt: skip
+        # a sender holds the lock only to pack and send (never blocking); after a signal
+        # interrupted one, do not wait for ever
+        locked = self._send_lock.acquire(timeout=WALL_JOIN_S)
+        try:
+            self._closed = True
+            self._sock.close()
+        finally:
+            if locked:
+                self._send_lock.release()
+        logger.info("GCS endpoint sysid %d closed; %s", self.sysid, dict(self.counters))
 
     def __enter__(self) -> GcsEndpoint:
         return self
@@ -554,27 +602,34 @@ class GcsEndpoint:
         return k * period_s - _SCHEDULE_EPS_S
 
     def _send(self, msg: mavlink2.MAVLink_message, to: tuple[tuple[str, int], ...]) -> None:
-        with self._send_lock:  # sequence numbers, signing and counters: one sender at a time
+        """Pack (sequence number, signature) and send to each of `to`, counted.
+
+        Both threads send: the lock covers the MAVLink object's sequence number and
+        signing timestamp, the socket and the tx counters, and nothing that can wait: the
+        socket is non-blocking (a full buffer or an unreachable address is an error
+        counted at once), and a failure is logged after the lock is released."""
+        failed = None
+        with self._send_lock:
             if self._closed:
                 raise CommsError(f"GCS endpoint sysid {self.sysid} is closed")
-            self._send_locked(msg, to)
-
-    def _send_locked(self, msg: mavlink2.MAVLink_message, to: tuple[tuple[str, int], ...]) -> None:
-        tx = self._tx
-        if self._signed is not None:
-            self._signed.before_send()
-        buf = msg.pack(tx)
-        tx.seq = (tx.seq + 1) & 0xFF
-        sendto = self._sock.sendto
-        for addr in to:
-            try:
-                sendto(buf, addr)
-            except OSError as exc:  # nobody listening (ICMP), buffer full, ...
-                self.counters["tx_errors"] += 1
-                logger.debug("sysid %d: send %s to %s: %s", self.sysid, msg.msgname, addr, exc)
-            else:
-                self.counters["tx_messages"] += 1
-                self.counters["tx." + msg.msgname] += 1
+            tx = self._tx
+            if self._signed is not None:
+                self._signed.before_send()
+            buf = msg.pack(tx)
+            tx.seq = (tx.seq + 1) & 0xFF
+            sendto = self._sock.sendto
+            counters = self.counters
+            for addr in to:
+                try:
+                    sendto(buf, addr)
+                except OSError as exc:  # nobody listening (ICMP), buffer full, no route ...
+                    counters["tx_errors"] += 1
+                    failed = (addr, exc)
+                else:
+                    counters["tx_messages"] += 1
+                    counters["tx." + msg.msgname] += 1
+        if failed is not None:
+            logger.debug("sysid %d: send %s to %s: %s", self.sysid, msg.msgname, *failed)
 
     def _send_heartbeat(self, tel: Telemetry | None) -> None:
         armed = tel is not None and tel.armed
@@ -761,31 +816,37 @@ class GcsEndpoint:
             return
         self._send(self._param_value(pid), (addr,))
 
-    def _refusal(self, spec: GcsParam, value: float) -> str | None:
-        """Why a PARAM_SET of `value` is refused (None: accepted)."""
+    def _refusal(self, spec: GcsParam, value: float, param_type: int) -> str | None:
+        """Why a PARAM_SET of `value` sent as `param_type` is refused (None: accepted)."""
         if not spec.writable:
             return f"{spec.name} is read-only: {spec.why_read_only}"
         if self.refuse_param_set is not None:
             return f"{spec.name} not set: {self.refuse_param_set}"
+        if param_type != mavlink2.MAV_PARAM_TYPE_REAL32:
+            # every parameter is REAL32 (module docstring): another type's bytes, read as
+            # a float, would be some other number (an INT32 3 bytewise is 4e-45)
+            return f"{spec.name} not set: param_type {param_type} is not REAL32 (9)"
         if not math.isfinite(value):
             return f"{spec.name} not set: {value!r} is not a finite number"
         if not spec.lo_value <= value <= spec.hi_value:
-            return (
-                f"{spec.name} not set: {value:g} is outside [{spec.lo_value:g}, {spec.hi_value:g}]"
-            )
+            return (f"{spec.name} not set: {_num(value)} is outside [{_num(spec.lo_value)}, "
+                    f"{_num(spec.hi_value)}]")  # fmt: skip
         if spec.integer and (value != round(value) or abs(value) >= FLOAT32_EXACT_INT):
-            return f"{spec.name} not set: {value:g} is not an integer"
+            return f"{spec.name} not set: {_num(value)} is not an integer"
         return None
 
     def _on_param_set(self, msg: mavlink2.MAVLink_message, addr: tuple[str, int]) -> None:
-        pid = msg.param_id
-        if pid not in self._params:
+        pid = msg.param_id  # up to 16 characters (no NUL when 16), as pymavlink decodes it
+        to = self._destinations if addr in self._destinations else (*self._destinations, addr)
+        if pid not in self._params:  # no value to answer with: the reason only
             self.counters["param_set_unknown"] += 1
-            logger.debug("sysid %d: PARAM_SET of unknown %r ignored", self.sysid, pid)
+            logger.debug("sysid %d: PARAM_SET of unknown %r refused", self.sysid, pid)
+            shown = pid.encode("ascii", "replace").decode("ascii")
+            self._send_statustext(f"{shown} not set: no such parameter",
+                                  mavlink2.MAV_SEVERITY_WARNING, (addr,))  # fmt: skip
             return
         value = _shortest_float32(float(msg.param_value))
-        to = self._destinations if addr in self._destinations else (*self._destinations, addr)
-        reason = self._refusal(self._specs[pid], value)
+        reason = self._refusal(self._specs[pid], value, msg.param_type)
         if reason is None:
             old = self._params[pid]
             self._params[pid] = value

@@ -201,10 +201,14 @@ _UGV_RETUNABLE = {"failsafe": ("grace_s", "blend_s")}
 
 
 def _retuned(obj: Any, section: str, name: str, value: float, allowed: dict) -> Any:
-    """`obj` (a frozen parameter dataclass) with `name` = value, checked by the class."""
+    """`obj` (a frozen parameter dataclass) with `name` = value, checked by the class (and
+    finite here: the classes' `< 0` checks would let NaN through)."""
     if name not in allowed.get(section, ()):
         raise ValueError(f"{section}.{name} cannot be changed at run time")
-    return replace(obj, **{name: float(value)})
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{section}.{name} must be finite, got {value!r}")
+    return replace(obj, **{name: value})
 
 
 def _no_params(name: str, params: dict[str, Any] | None) -> None:
@@ -348,8 +352,8 @@ class QuadController:
         """Change one scenario parameter from the next step on (a ground station's
         PARAM_SET in real time): section "landing" (any LandingParams field but trigger),
         "failsafe" (grace_s, blend_s, hold_pole_radps) or "estimator"
-        (attitude_crossover_radps). ValueError for anything else, or a value the
-        parameter class refuses; nothing changes then."""
+        (attitude_crossover_radps). ValueError for anything else, a value that is not
+        finite, or one the parameter class refuses; nothing changes then."""
         if section == "landing":
             sup = self.supervisor
             sup.params = _retuned(sup.params, section, name, value, _QUAD_RETUNABLE)
@@ -404,7 +408,8 @@ class UgvController:
     def retune(self, section: str, name: str, value: float) -> None:
         """Change one scenario parameter from the next step on (a ground station's
         PARAM_SET in real time): section "failsafe" (grace_s, blend_s). ValueError for
-        anything else, or a value the parameter class refuses; nothing changes then."""
+        anything else, a value that is not finite, or one the parameter class refuses;
+        nothing changes then."""
         fs = _retuned(self.failsafe.params, section, name, value, _UGV_RETUNABLE)
         self.failsafe.set_params(fs)
 

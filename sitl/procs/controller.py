@@ -385,31 +385,66 @@ def _delivered(sample):
 
 class ParamsIn:
     """The ground station's parameter changes the sim forwarded (real time): queued by a
-    short Zenoh callback, applied with the controller's `retune` at a control step."""
+    short Zenoh callback, applied with the controller's `retune` at a control step.
+
+    The sim checked each against the scenario's range (`vehicle_params.param_range`);
+    anything on the key is checked again here, since anyone who may put there could
+    send it: a JSON object naming a controller-side parameter of this vehicle, with
+    finite old and new values, the new one within the table's range. What fails is one
+    warning and changes nothing. At most `MAX_PENDING` wait between two control steps
+    (a flood cannot grow the queue); the rest are dropped and counted (`dropped`)."""
+
+    MAX_PENDING = 64
 
     def __init__(self, session, me: str, controller, logs: LogStreams) -> None:
         self.me, self.controller, self.logs = me, controller, logs
         self.code = VEHICLE_CODE[me]
         self.pending: deque[bytes] = deque()
-        self.sub = session.declare_subscriber(
-            keys.params(me), lambda sample: self.pending.append(sample.payload.to_bytes())
-        )
+        self.dropped = 0
+        self.sub = session.declare_subscriber(keys.params(me), self._arrived)
+
+    def _arrived(self, sample) -> None:  # Zenoh's callback thread
+        if len(self.pending) < self.MAX_PENDING:
+            self.pending.append(sample.payload.to_bytes())
+        else:
+            self.dropped += 1
+
+    def _change(self, raw: bytes) -> tuple[int, str, str, float, float]:
+        """(param_index, section, field, old, new) of one forwarded change; ValueError
+        saying what is wrong with it."""
+        ch = json.loads(raw)
+        if not isinstance(ch, dict) or not isinstance(ch.get("name"), str):
+            raise ValueError("not an object with a parameter name")
+        try:
+            index, p = param_by_name(self.me, ch["name"])
+        except KeyError as exc:
+            raise ValueError(str(exc)) from None
+        if p.side != "controller" or p.section is None or p.field is None:
+            raise ValueError(f"{p.name} is not applied by the controller")
+        old, new = ch.get("old"), ch.get("new")
+        if not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                   for v in (old, new)):  # fmt: skip
+            raise ValueError("old and new must be finite numbers")
+        if not p.lo_value <= new <= p.hi_value:
+            raise ValueError(f"{new!r} is outside [{p.lo_value:g}, {p.hi_value:g}]")
+        return index, p.section, p.field, float(old), float(new)
 
     def apply(self, t_s: float, step: int) -> None:
         """Apply what arrived (call only when `pending` is not empty)."""
+        if self.dropped:
+            log.warning("%s: %d parameter changes dropped (more than %d between two steps)",
+                        self.me, self.dropped, self.MAX_PENDING)  # fmt: skip
+            self.dropped = 0
         while self.pending:
             raw = self.pending.popleft()
             try:
-                ch = json.loads(raw)
-                index, p = param_by_name(self.me, ch["name"])
-                self.controller.retune(p.section, p.field, float(ch["new"]))
-            except (ValueError, KeyError, TypeError, AttributeError) as exc:
+                index, section, field, old, new = self._change(raw)
+                self.controller.retune(section, field, new)
+            except (ValueError, TypeError, AttributeError, OverflowError, RecursionError) as exc:
                 log.warning("%s: parameter change %r not applied: %s", self.me, raw[:200], exc)
                 continue
-            self.logs.add("/params", (t_s, step, self.code, index, float(ch["old"]),
-                                      float(ch["new"])))  # fmt: skip
-            log.info("%s: %s %s -> %s at step %d", self.me, ch["name"], ch["old"], ch["new"],
-                     step)  # fmt: skip
+            self.logs.add("/params", (t_s, step, self.code, index, old, new))
+            log.info("%s: %s.%s %g -> %g at step %d", self.me, section, field, old, new, step)
 
     def close(self) -> None:
         self.sub.undeclare()

@@ -31,6 +31,7 @@ sends its done message with ended_by "peer_silent:PEER" and exits with status
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -164,11 +165,18 @@ def quad_sim_main(opts: SitlOptions) -> int:
     """The quadrotor simulator: model (1), wind, drag, sensors, deck contact, MAVLink."""
     sc = opts.resolve()
     stop = Stop()
-    link, gcs, session = _open(opts, sc, QUAD_SYSID, "quad", opts.quad_port)
+    with contextlib.ExitStack() as stack:  # everything opened is closed, however it ends
+        return _quad_sim(opts, sc, stop, stack)
+
+
+def _quad_sim(opts: SitlOptions, sc, stop: Stop, stack: contextlib.ExitStack) -> int:
+    link, gcs, session = _open(stack, opts, sc, QUAD_SYSID, "quad", opts.quad_port)
     batch = batch_rows(sc) * sc.physics_per_control
     topics = ["/quad/state", "/environment", "/contact", "/mavlink"]
     logs = LogStreams(session, topics + (["/params"] if opts.realtime else []), batch)
+    stack.callback(logs.close)
     truth = RowSubscriber(session, keys.log("/ugv/state"), len(TOPICS["/ugv/state"].columns))
+    stack.callback(truth.close)
     plant = QuadPlant(sc)
     changes = _ParamChanges(gcs, "quad", session, logs, plant, quad_sigmas)
     ugv_rows: dict[int, list] = {}
@@ -239,12 +247,6 @@ def quad_sim_main(opts: SitlOptions) -> int:
     except KeyboardInterrupt:
         logs.flush()
         return 0
-    finally:
-        logs.close()
-        truth.close()
-        link.close()
-        gcs.close()
-        session.close()
 
 
 def _retunable(sc, vehicle: str) -> bool:
@@ -254,26 +256,24 @@ def _retunable(sc, vehicle: str) -> bool:
     return callable(getattr(controller_class(ref, vehicle, spec.search_path), "retune", None))
 
 
-def _open(opts: SitlOptions, sc, sysid: int, vehicle: str, port: int):
+def _open(stack: contextlib.ExitStack, opts: SitlOptions, sc, sysid: int, vehicle: str,
+          port: int):  # fmt: skip
     """A sim's controller link, GCS endpoint (the vehicle's parameters; signed with
-    --signing-key, link id = its system id; on the wall clock) and Zenoh session; what was
-    opened is closed again if a later one fails."""
+    --signing-key, link id = its system id; on the wall clock) and Zenoh session, each
+    closed by `stack` (the GCS endpoint's close stops and joins its thread)."""
     link = SimLink(sysid, (opts.host, port), opts.peer_timeout_s)
-    gcs = None
-    try:
-        gcs = GcsEndpoint(
-            sysid, "quadrotor" if vehicle == "quad" else "rover", remote=opts.gcs_address,
-            bind=(opts.host, 0), signing=signing_from(opts.signing_key, sysid),
-            params=gcs_params(sc, vehicle, opts.realtime, _retunable(sc, vehicle)),
-            refuse_param_set=None if opts.realtime else LOCKSTEP_REFUSAL,
-        )  # fmt: skip
-        gcs.start_wall_clock()
-        return link, gcs, open_bus(opts.endpoint)
-    except BaseException:
-        if gcs is not None:
-            gcs.close()
-        link.close()
-        raise
+    stack.callback(link.close)
+    gcs = GcsEndpoint(
+        sysid, "quadrotor" if vehicle == "quad" else "rover", remote=opts.gcs_address,
+        bind=(opts.host, 0), signing=signing_from(opts.signing_key, sysid),
+        params=gcs_params(sc, vehicle, opts.realtime, _retunable(sc, vehicle)),
+        refuse_param_set=None if opts.realtime else LOCKSTEP_REFUSAL,
+    )  # fmt: skip
+    stack.callback(gcs.close)
+    gcs.start_wall_clock()
+    session = open_bus(opts.endpoint)
+    stack.callback(session.close)
+    return link, gcs, session
 
 
 def _quad_telemetry(qs: list[float], landed: bool) -> Telemetry:
@@ -312,14 +312,21 @@ def ugv_sim_main(opts: SitlOptions) -> int:
     """The UGV simulator: model (6), pose sensor, MAVLink."""
     sc = opts.resolve()
     stop = Stop()
-    link, gcs, session = _open(opts, sc, UGV_SYSID, "ugv", opts.ugv_port)
+    with contextlib.ExitStack() as stack:  # everything opened is closed, however it ends
+        return _ugv_sim(opts, sc, stop, stack)
+
+
+def _ugv_sim(opts: SitlOptions, sc, stop: Stop, stack: contextlib.ExitStack) -> int:
+    link, gcs, session = _open(stack, opts, sc, UGV_SYSID, "ugv", opts.ugv_port)
     batch = batch_rows(sc) * sc.physics_per_control
     logs = LogStreams(session, ["/ugv/state", "/mavlink"] + (["/params"] if opts.realtime
                                                               else []), batch)  # fmt: skip
+    stack.callback(logs.close)
     # the quad-sim reads our true pose for the deck contact until its very end: keep the
     # session open until it is done (a session closed at once can lose its last batch)
     quad_done = threading.Event()
     done_sub = session.declare_subscriber(keys.done("quad-sim"), lambda _s: quad_done.set())
+    stack.callback(done_sub.undeclare)
     plant = UgvPlant(sc)
     changes = _ParamChanges(gcs, "ugv", session, logs, plant, ugv_sigmas)
     t = 0.0
@@ -376,12 +383,6 @@ def ugv_sim_main(opts: SitlOptions) -> int:
     except KeyboardInterrupt:
         logs.flush()
         return 0
-    finally:
-        done_sub.undeclare()
-        logs.close()
-        link.close()
-        gcs.close()
-        session.close()
 
 
 def _ugv_telemetry(us: list[float], vc) -> Telemetry:

@@ -45,6 +45,7 @@ __all__ = [
     "apply_sim_param",
     "gcs_params",
     "param_by_name",
+    "param_range",
     "readme_table",
 ]
 
@@ -65,7 +66,8 @@ class VehicleParam:
     none); side: who applies a PARAM_SET ("sim", "controller", "fixed"); section, field:
     the scenario's dataclass field it is (section None: a run-level value); value: its
     value in a resolved scenario; lo_value, hi_value: the accepted range of a set;
-    integer: a whole number.
+    integer: a whole number; limits: the scenario's narrower bounds, if any (see
+    `param_range`), said in limits_note.
     """
 
     name: str
@@ -78,6 +80,20 @@ class VehicleParam:
     lo_value: float = -math.inf
     hi_value: float = math.inf
     integer: bool = False
+    limits: Callable[[Any], tuple[float, float]] | None = None
+    limits_note: str = ""
+
+
+def param_range(sc: Any, p: VehicleParam) -> tuple[float, float]:
+    """The range (lo, hi) a set of `p` must fall in for the resolved scenario `sc`:
+    [lo_value, hi_value], narrowed by `limits` (the bounds the scenario implies, e.g.
+    the deck's size), always holding the scenario's own value."""
+    lo, hi = p.lo_value, p.hi_value
+    if p.limits is not None:
+        lo_sc, hi_sc = p.limits(sc)
+        lo, hi = max(lo, lo_sc), min(hi, hi_sc)
+    value = p.value(sc)
+    return min(lo, value), max(hi, value)
 
 
 def _f(section: str, field: str) -> Callable[[Any], float]:
@@ -145,7 +161,8 @@ QUAD_PARAMS: tuple[VehicleParam, ...] = (
                  lambda sc: 0.0 if sc.landing.trigger == "safe" else 1.0, integer=True),
     VehicleParam("LND_APPR_ALT", "m", "controller", "approach altitude",
                  _f("landing", "approach_altitude_m"), "landing", "approach_altitude_m",
-                 0.5, 100.0),
+                 0.5, 100.0, limits=lambda sc: (sc.deck.top_m, math.inf),
+                 limits_note="at least the deck top"),
     VehicleParam("LND_DESC_T_S", "s", "controller", "timed trigger: descent time",
                  _f("landing", "descent_time_s"), "landing", "descent_time_s", 0.0, 86400.0),
     VehicleParam("LND_DESC_ERR", "m", "controller",
@@ -159,11 +176,16 @@ QUAD_PARAMS: tuple[VehicleParam, ...] = (
                  _f("landing", "settle_s"), "landing", "settle_s", 0.0, 600.0),
     VehicleParam("LND_ABORT_MRG", "m", "controller",
                  "abort once the estimate is this close to the deck edge",
-                 _f("landing", "abort_margin_m"), "landing", "abort_margin_m", 0.0, 1.0),
+                 _f("landing", "abort_margin_m"), "landing", "abort_margin_m", 0.0, 1.0,
+                 limits=lambda sc: (0.0, 0.5 * min(sc.deck.length_m, sc.deck.width_m)),
+                 limits_note="at most half the deck's smaller side (beyond it no point "
+                 "is on the deck)"),
     VehicleParam("LND_FILT_S", "s", "controller", "time constant of the estimate's low-pass",
                  _f("landing", "filter_s"), "landing", "filter_s", 0.001, 100.0),
     VehicleParam("LND_PRESS_M", "m", "controller", "the descent aims this far below the deck",
-                 _f("landing", "press_m"), "landing", "press_m", 0.0, 1.0),
+                 _f("landing", "press_m"), "landing", "press_m", 0.0, 1.0,
+                 limits=lambda sc: (0.0, sc.deck.top_m),
+                 limits_note="at most the deck top: the aim stays above the ground"),
     *_DECK,
     _noise("SNS_POS_SD", "m", "position", "position_m", 10.0),
     _noise("SNS_VEL_SD", "m/s", "velocity", "velocity_mps", 10.0),
@@ -172,7 +194,10 @@ QUAD_PARAMS: tuple[VehicleParam, ...] = (
     *_failsafe(quad=True),
     VehicleParam("EST_ATT_L", "rad/s", "controller", "attitude filter crossover L",
                  _f("estimator", "attitude_crossover_radps"), "estimator",
-                 "attitude_crossover_radps", 0.0, 100.0),
+                 "attitude_crossover_radps", 0.0, 100.0,
+                 limits=lambda sc: (0.0, float(sc.control_rate_hz)),
+                 limits_note="at most the control rate: the filter's gain L·Δt per step "
+                 "stays ≤ 1"),
     VehicleParam("ALT_K1", "1/s", "fixed", "z law (4) gain on e⁽³⁾", _f("altitude", "k1")),
     VehicleParam("ALT_K2", "1/s^2", "fixed", "z law (4) gain on ë", _f("altitude", "k2")),
     VehicleParam("ALT_K3", "1/s^3", "fixed", "z law (4) gain on ė", _f("altitude", "k3")),
@@ -228,7 +253,8 @@ def gcs_params(sc: Any, vehicle: str, realtime: bool, retunable: bool) -> list[G
             writable, why = False, "noise is off in this scenario"
         elif p.side == "controller" and not retunable:
             writable, why = False, "the run's controller has no retune()"
-        out.append(GcsParam(p.name, p.value(sc), writable, p.lo_value, p.hi_value, p.integer,
+        lo, hi = param_range(sc, p)
+        out.append(GcsParam(p.name, p.value(sc), writable, lo, hi, p.integer,
                             why or "read-only"))  # fmt: skip
     del realtime  # the lockstep refusal is the endpoint's (refuse_param_set)
     return out
@@ -251,5 +277,7 @@ def readme_table(vehicle: str) -> str:
         side = {"sim": "sim", "controller": "controller", "fixed": "read-only"}[p.side]
         rng = "" if p.side == "fixed" else f"{p.lo_value:g} … {p.hi_value:g}"
         what = p.description + (" (integer)" if p.integer else "")
+        if p.limits_note:
+            what += f"; {p.limits_note}"
         lines.append(f"| {i} | `{p.name}` | {p.unit} | {side} | {rng} | {what} |")
     return "\n".join(lines)
