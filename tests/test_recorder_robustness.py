@@ -135,15 +135,24 @@ def _acl(path: Path, user: str, run_id: str) -> Path:
     return path
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(180)
-def test_a_run_whose_log_puts_are_all_denied_is_no_data_and_nothing_to_judge(tmp_path):
+@pytest.fixture(scope="module")
+def denied(tmp_path_factory) -> tuple[Path, int, str]:
+    """A 3 s lockstep run behind an access-control list that denies every put on its
+    log keys: (its folder, `tandem run`'s exit status, its stderr)."""
+    tmp = tmp_path_factory.mktemp("denied")
     net = Net.free()
     user = Path(net.auth).read_text().split(":", 1)[0]
-    acl = _acl(tmp_path / "acl.json5", user, net.run_id)
-    out = tmp_path / "run"
+    acl = _acl(tmp / "acl.json5", user, net.run_id)
+    out = tmp / "run"
     with started(out, *net.args(), "--zenoh-config", str(acl), duration_s=3.0) as run:
         rc = run.finish()
+    return out, rc, run.stderr()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_a_run_whose_log_puts_are_all_denied_is_no_data_not_completed(denied):
+    out, _, _ = denied
     summary = json.loads((out / "summary.json").read_text())
     assert summary["completed"] is False
     assert summary["ended_by"] == "no_data"
@@ -156,15 +165,26 @@ def test_a_run_whose_log_puts_are_all_denied_is_no_data_and_nothing_to_judge(tmp
     assert log.outcome["completed"] is False and log.outcome["ended_by"] == "no_data"
     assert log.outcome["detail"] == detail
     assert all(not len(log.rows[t]) for t in NO_DATA_TOPICS)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_tandem_run_exits_1_and_tandem_check_has_nothing_to_judge_without_data(denied):
+    """(Needs the sitl/cli/run.py and analysis/check.py changes of the robustness note.)"""
+    out, rc, stderr = denied
+    detail = json.loads((out / "summary.json").read_text())["ended_detail"]
     # tandem run: not a run that ran its course; the one line says why
-    assert rc == 1, run.stderr()[-2000:]
-    assert f"tandem run: no_data: {detail}" in run.stderr().splitlines()
+    assert rc == 1, stderr[-2000:]
+    assert f"tandem run: no_data: {detail}" in stderr.splitlines()
     # tandem check: no verdict at all (exit 2, one line), not "undetermined" (exit 1)
     chk = subprocess.run([*TANDEM, "check", str(out / "run.mcap")], capture_output=True,
                          text=True, timeout=60, check=False)  # fmt: skip
     assert chk.returncode == 2, chk.stderr
     (line,) = chk.stderr.strip().splitlines()
-    assert line.startswith("tandem check: error: ") and "nothing to judge" in line, line
+    assert (
+        line == f"tandem check: error: {out / 'run.mcap'}: nothing to judge: the run "
+        f"ended with no_data ({detail})"
+    ), line
     assert "Traceback" not in chk.stderr
 
 
