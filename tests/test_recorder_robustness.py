@@ -26,11 +26,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from tandem.analysis.logformat.reader import read_log
 from tandem.analysis.logformat.schema import TOPICS
 from tandem.analysis.logformat.writer import BackgroundLogWriter, LogWriter
-from tandem.sitl.procs.recorder import NO_DATA_TOPICS, REJECT_WARN_EVERY, Rejected
+from tandem.sitl.procs.recorder import (
+    NO_DATA_TOPICS,
+    REJECT_WARN_EVERY,
+    Rejected,
+    _valid_rows,
+)
 from tests.test_fault_injection import (  # noqa: F401 (quiet: the undisturbed run, a fixture)
     Net,
     Watch,
@@ -57,6 +64,28 @@ def test_rejected_counts_per_topic_and_warns_at_the_first_and_every_nth():
         "/quad/state": {"batches": 7, "rows": 0, "bytes": 35, "reasons": {"not_whole_rows": 7}},
         "/ugv/state": {"batches": 1, "rows": 2, "bytes": 64, "reasons": {"bad_time": 1}},
     }
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.sampled_from(sorted({len(t.columns) for t in TOPICS.values()})),
+       st.one_of(st.binary(max_size=400),
+                 st.lists(st.floats(allow_nan=True, allow_infinity=True), max_size=60).map(
+                     lambda v: np.array(v, dtype=np.float64).tobytes())))  # fmt: skip
+def test_any_payload_is_whole_rows_with_a_good_time_or_one_reason(ncols, data):
+    """Whatever the bytes: rows exactly as sent with every t_s finite and >= 0, or None
+    with "not_whole_rows" (no rows) or "bad_time" (the rows it holds); never an error."""
+    arr, reason, nrows = _valid_rows(data, ncols)
+    whole = bool(data) and len(data) % (8 * ncols) == 0
+    if arr is not None:
+        assert whole and reason == "" and nrows == 0
+        assert arr.shape == (len(data) // (8 * ncols), ncols) and arr.tobytes() == data
+        assert np.all(np.isfinite(arr[:, 0]) & (arr[:, 0] >= 0.0))
+    elif reason == "not_whole_rows":
+        assert not whole and nrows == 0
+    else:
+        t = np.frombuffer(data, dtype=np.float64).reshape(-1, ncols)[:, 0]
+        assert reason == "bad_time" and whole and nrows == len(t)
+        assert not np.all(np.isfinite(t) & (t >= 0.0))
 
 
 def _junk(rng: random.Random) -> tuple[list[tuple[str, bytes]], dict[str, dict]]:
