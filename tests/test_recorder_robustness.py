@@ -247,14 +247,14 @@ def test_a_stopped_log_child_makes_the_caller_wait_at_max_blocks(tmp_path, max_b
     try:
         feeder.start()
         if max_blocks < blocks:
-            deadline = time.monotonic() + 30
-            while w.max_queued < max_blocks and time.monotonic() < deadline:
+            # the sender fills the pipe, then waits; the caller then stops for good
+            deadline, last, since = time.monotonic() + 30, -1, time.monotonic()
+            while time.monotonic() - since < 1.0 and time.monotonic() < deadline:
+                if calls[0] != last:
+                    last, since = calls[0], time.monotonic()
                 time.sleep(0.01)
-            assert w.max_queued == max_blocks
-            before = calls[0]
-            feeder.join(0.5)  # it stays stuck: the child takes nothing
-            assert feeder.is_alive() and calls[0] == before < blocks
-            assert len(w._queue) == max_blocks
+            assert feeder.is_alive() and calls[0] < blocks
+            assert len(w._queue) == w.max_queued == max_blocks
         else:
             feeder.join(30)
             assert not feeder.is_alive() and calls[0] == blocks  # nothing held it back
