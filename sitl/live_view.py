@@ -50,7 +50,9 @@ __all__ = ["BACKLOG_MESSAGES", "DEFAULT_PORT", "EVENT_TOPICS", "LIVE_TOPICS", "L
 log = logging.getLogger(__name__)
 
 DEFAULT_PORT = 8765  # Foxglove's default for a WebSocket connection
-BACKLOG_MESSAGES = 4096  # per client: ~30 s of every channel at 30 Hz, then the oldest go
+# per client, then its oldest data message goes: 11 periodic channels at 30 Hz (4 well-known,
+# the 7 LIVE_TOPICS) are 330 messages a second of sim time, so ~12 s of them (~4 MB)
+BACKLOG_MESSAGES = 4096
 # flat topics sent live, decimated to RATE_HZ; event topics sent whole
 LIVE_TOPICS = ("/quad/state", "/ugv/state", "/relative", "/joint", "/quad/command",
                "/ugv/command", "/radio")  # fmt: skip
@@ -62,10 +64,16 @@ class LiveViewError(Exception):
 
 
 def parse_address(text: str) -> tuple[str, int]:
-    """HOST:PORT → (host, port); LiveViewError (one line) if it is not that."""
+    """HOST:PORT (an IPv6 host in brackets, [::1]:8765) → (host, port), the host without
+    brackets; LiveViewError (one line) if it is not that."""
     host, _, port = text.rpartition(":")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    elif ":" in host:
+        host = ""  # an IPv6 address without brackets: its port is ambiguous
     if not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise LiveViewError(f"--foxglove must be HOST:PORT with a port in 1..65535, got {text!r}")
+        raise LiveViewError(f"--foxglove must be HOST:PORT ([HOST]:PORT for IPv6) with a port "
+                            f"in 1..65535, got {text!r}")  # fmt: skip
     return host, int(port)
 
 
@@ -75,6 +83,7 @@ class LiveView:
     def __init__(self, host: str, port: int, geometry: Geometry | None = None,
                  home=DEFAULT_HOME, rate_hz: float = RATE_HZ) -> None:  # fmt: skip
         self._ctx = foxglove.Context()
+        host = host.removeprefix("[").removesuffix("]")
         try:
             self._server = foxglove.start_server(
                 name="tandem", host=host, port=port, context=self._ctx,
@@ -103,8 +112,9 @@ class LiveView:
 
     @property
     def url(self) -> str:
-        """ws://HOST:PORT, what Foxglove connects to."""
-        return f"ws://{self.host}:{self.port}"
+        """ws://HOST:PORT (ws://[HOST]:PORT for IPv6), what Foxglove connects to."""
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"ws://{host}:{self.port}"
 
     def watched(self) -> bool:
         """Whether any client subscribed to any channel now."""

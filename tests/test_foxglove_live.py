@@ -27,6 +27,7 @@ import jsonschema
 import numpy as np
 import pytest
 import websockets
+from mcap.reader import make_reader
 
 from tandem.analysis.logformat.foxglove import (
     LOG_TOPIC,
@@ -38,7 +39,13 @@ from tandem.analysis.logformat.foxglove import (
     schema_data,
 )
 from tandem.analysis.logformat.schema import TOPICS
-from tandem.sitl.live_view import EVENT_TOPICS, LIVE_TOPICS, LiveView
+from tandem.sitl.live_view import (
+    EVENT_TOPICS,
+    LIVE_TOPICS,
+    LiveView,
+    LiveViewError,
+    parse_address,
+)
 from tests.conftest import free_tcp_port, free_udp_ports
 
 pytestmark = pytest.mark.timeout(300)
@@ -48,26 +55,32 @@ ALL_TOPICS = (*WELL_KNOWN, *LIVE_TOPICS, *EVENT_TOPICS)
 PERIODIC = (TF_TOPIC, SCENE_TOPIC, QUAD_FIX_TOPIC, UGV_FIX_TOPIC, *LIVE_TOPICS)
 
 
-async def _connect(port: int, deadline: float):
+async def _connect(port: int, deadline: float, host: str = "127.0.0.1"):
     """A client connection, retried until the server listens (or the deadline)."""
+    url = f"ws://[{host}]:{port}" if ":" in host else f"ws://{host}:{port}"
     while True:
         try:
-            return await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL],
-                                            max_size=None)  # fmt: skip
+            return await websockets.connect(url, subprotocols=[SUBPROTOCOL], max_size=None)
         except OSError:
             if time.monotonic() > deadline:
                 raise
             await asyncio.sleep(0.05)
 
 
-async def _watch(port: int, want: int, timeout_s: float, idle_port_client: bool = False):
+async def _watch(port: int, want: int, timeout_s: float, idle_port_client: bool = False,
+                 until_text: str | None = None, host: str = "127.0.0.1",
+                 proc: subprocess.Popen | None = None):  # fmt: skip
     """Connect, subscribe to every channel, and collect until each periodic topic has
-    `want` messages. Returns (server info, channels by topic, topic → [(log time ns,
-    payload bytes)], topic → [arrival time, monotonic s]). idle_port_client: also a
-    second client that subscribes to everything and never reads (a slow viewer)."""
+    `want` messages (and, with until_text, a /foxglove/log message holds it). Returns
+    (server info, channels by topic, topic → [(log time ns, payload bytes)], topic →
+    [arrival time, monotonic s]). idle_port_client: also a client that subscribes to
+    everything and never reads (a slow viewer: TCP backs up, the SDK drops its oldest),
+    and one that subscribes and vanishes (a TCP reset, no close handshake). proc: the run,
+    which must still be going when the last message needed has come."""
     deadline = time.monotonic() + timeout_s
-    ws = await _connect(port, deadline)
-    idle = await _connect(port, deadline) if idle_port_client else None
+    ws = await _connect(port, deadline, host)
+    idle = await _connect(port, deadline, host) if idle_port_client else None
+    gone = await _connect(port, deadline, host) if idle_port_client else None
     try:
         assert ws.subprotocol == SUBPROTOCOL
         info = json.loads(await asyncio.wait_for(ws.recv(), timeout_s))
@@ -79,23 +92,37 @@ async def _watch(port: int, want: int, timeout_s: float, idle_port_client: bool 
                 channels.update({c["topic"]: c for c in m["channels"]})
         subs = [{"id": i, "channelId": channels[t]["id"]} for i, t in enumerate(ALL_TOPICS)]
         await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
-        if idle is not None:
-            await idle.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+        for other in (idle, gone):
+            if other is not None:
+                await other.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
         got: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
         arrived: dict[str, list[float]] = defaultdict(list)  # monotonic s, as got
-        while min(len(got[t]) for t in PERIODIC) < want:
+        seen_text = until_text is None
+        while not seen_text or min(len(got[t]) for t in PERIODIC) < want:
             left = deadline - time.monotonic()
             assert left > 0, {t: len(got[t]) for t in ALL_TOPICS}
             m = await asyncio.wait_for(ws.recv(), left)
             if isinstance(m, bytes) and m[0] == 1:  # message data
                 sub, log_time = struct.unpack_from("<IQ", m, 1)
-                got[ALL_TOPICS[sub]].append((log_time, bytes(m[13:])))
-                arrived[ALL_TOPICS[sub]].append(time.monotonic())
+                topic = ALL_TOPICS[sub]
+                got[topic].append((log_time, bytes(m[13:])))
+                arrived[topic].append(time.monotonic())
+                if (
+                    until_text
+                    and topic == LOG_TOPIC
+                    and until_text in json.loads(m[13:])["message"]
+                ):
+                    seen_text = True
+                if gone is not None and len(got[TF_TOPIC]) == 5:
+                    gone.transport.abort()  # vanishes mid-stream
+        assert proc is None or proc.poll() is None, "the run ended before the client had it"
         return info, channels, got, arrived
     finally:
         await ws.close()
         if idle is not None:
             idle.transport.abort()
+        if gone is not None:
+            gone.transport.abort()
 
 
 def _check(channels: dict[str, dict], got: dict[str, list[tuple[int, bytes]]]) -> None:
@@ -141,40 +168,73 @@ def _finish(proc: subprocess.Popen, timeout_s: float) -> tuple[str, str]:
     return out, err
 
 
-def test_inprocess_run_is_served_live_and_a_slow_client_does_not_block_it(tmp_path):
+def test_inprocess_run_is_served_live_to_a_client_beside_a_slow_and_a_vanished_one(tmp_path):
+    """One in-process run that lands (descent ~45 s, touchdown ~51 s of sim time), stopped
+    with SIGINT once the client has seen the touchdown and 60 messages of each periodic
+    topic: a client that never reads and one that vanishes (TCP reset) beside it do not
+    hold the run up; the events served live are the log's own in the window watched."""
     port = free_tcp_port()
-    proc = _start(["seed-delay-1s", "--inprocess", "--duration", "300", "--foxglove",
+    proc = _start(["seed-delay-1s", "--inprocess", "--duration", "400", "--foxglove",
                    str(port)], tmp_path)  # fmt: skip
     try:
-        info, channels, got, _ = asyncio.run(_watch(port, 60, 120, idle_port_client=True))
+        info, channels, got, _ = asyncio.run(_watch(
+            port, 60, 150, idle_port_client=True, until_text="touchdown on the deck", proc=proc
+        ))  # fmt: skip
+        proc.send_signal(signal.SIGINT)  # Ctrl-C: the log closed, the live view stopped
     finally:
-        _, err = _finish(proc, 240)
-    assert proc.returncode == 0, err[-3000:]  # the idle client did not hold the run up
+        _, err = _finish(proc, 120)
+    assert proc.returncode == 128 + signal.SIGINT, err[-3000:]
     assert f"live view on ws://127.0.0.1:{port}" in err
     assert info["name"] == "tandem"
     _check(channels, got)
+    # the live events are the log's, every one of them in the window the client watched
+    live_events = [(t, json.loads(p)["message"]) for t, p in got[LOG_TOPIC]]
+    first, last = got[TF_TOPIC][0][0], got[TF_TOPIC][-1][0]
+    with open(tmp_path / "run.mcap", "rb") as f:
+        logged = [(m.log_time, json.loads(m.data)["message"])
+                  for _, _, m in make_reader(f).iter_messages(topics=[LOG_TOPIC])]  # fmt: skip
+    assert [e for e in live_events if first <= e[0] <= last] == [
+        e for e in logged if first <= e[0] <= last
+    ]
+    texts = [text for _, text in live_events]
+    assert any(t.startswith("descent started") for t in texts), texts
+    assert any(t.startswith("touchdown on the deck") for t in texts), texts
 
 
 def test_sitl_realtime_run_is_served_live_by_the_recorder(tmp_path):
     port = free_tcp_port()
     q, u = free_udp_ports(2)
-    proc = _start(["ideal-delay-1s", "--realtime", "--duration", "12", "--foxglove", str(port),
+    proc = _start(["ideal-delay-1s", "--realtime", "--duration", "8", "--foxglove", str(port),
                    "--zenoh", f"tcp/127.0.0.1:{free_tcp_port()}", "--ports", f"{q},{u}"],
                   tmp_path)  # fmt: skip
     try:
-        _, channels, got, arrived = asyncio.run(_watch(port, 45, 120))
+        _, channels, got, arrived = asyncio.run(_watch(port, 45, 120, proc=proc))
     finally:
         _, err = _finish(proc, 240)
     assert proc.returncode == 0, err[-3000:]
     _check(channels, got)
     tf = np.array([t for t, _ in got[TF_TOPIC]]) * 1e-9
-    assert len(tf) >= 45 and tf[-1] < 12.0  # while the run went
+    assert len(tf) >= 45 and tf[-1] < 8.0
     assert tf[-1] - tf[0] == pytest.approx((len(tf) - 1) / 30, abs=2e-3)  # no frame missed
-    # live in real time: sim time went by about as fast as the wall clock as they arrived
+    # live, not replayed: paced by the run, the frames arrived over at least half their sim
+    # time of wall time (a real-time run under load only takes longer)
     wall = arrived[TF_TOPIC][-1] - arrived[TF_TOPIC][0]
-    assert 0.5 < (tf[-1] - tf[0]) / wall < 1.5, (tf[-1] - tf[0], wall)
+    assert wall > 0.5 * (tf[-1] - tf[0]), (tf[-1] - tf[0], wall)
     run_ended = json.loads((tmp_path / "summary.json").read_text())
     assert run_ended["engine"] == "sitl-realtime" and run_ended["completed"]
+
+
+def test_the_log_is_the_same_with_the_live_view(tmp_path):
+    """--foxglove with nobody watching changes nothing of the log: the same bytes (the
+    engine hands the live view 1 s blocks, the writer still gets 10,000-step ones)."""
+    logs = []
+    for name, extra in (("plain", []), ("live", ["--foxglove", str(free_tcp_port())])):
+        proc = _start(["seed-delay-1s", "--inprocess", "--duration", "12", *extra],
+                      tmp_path / name)  # fmt: skip
+        _, err = _finish(proc, 120)
+        assert proc.returncode == 0, err[-3000:]
+        logs.append((tmp_path / name / "run.mcap").read_bytes())
+    assert len(logs[0]) > 1_000_000 and logs[0] == logs[1]
 
 
 def test_a_taken_port_is_one_line_and_nothing_runs(tmp_path):
@@ -214,36 +274,41 @@ def test_nobody_watching_costs_no_message():
         time.sleep(0.05)
 
 
-def test_log_topic_is_served_as_events_arrive(tmp_path):
-    """The /foxglove/log channel carries the in-process run's events live: a run that
-    lands (descent at ~45 s, touchdown at ~51 s of sim time)."""
-    port = free_tcp_port()
-    proc = _start(["seed-delay-1s", "--inprocess", "--duration", "400", "--foxglove",
-                   str(port)], tmp_path)  # fmt: skip
+def _have_ipv6_loopback() -> bool:
     try:
+        with socket.socket(socket.AF_INET6) as s:
+            s.bind(("::1", 0))
+        return True
+    except OSError:
+        return False
 
-        async def until_touchdown():
-            deadline = time.monotonic() + 150
-            ws = await _connect(port, deadline)
-            try:
-                channels = {}
-                while LOG_TOPIC not in channels:
-                    m = json.loads(await asyncio.wait_for(ws.recv(), 30))
-                    if m["op"] == "advertise":
-                        channels.update({c["topic"]: c for c in m["channels"]})
-                sub = {"id": 0, "channelId": channels[LOG_TOPIC]["id"]}
-                await ws.send(json.dumps({"op": "subscribe", "subscriptions": [sub]}))
-                texts = []
-                while not any("touchdown on the deck" in t for t in texts):
-                    m = await asyncio.wait_for(ws.recv(), deadline - time.monotonic())
-                    if isinstance(m, bytes) and m[0] == 1:
-                        texts.append(json.loads(m[13:])["message"])
-                return texts
-            finally:
-                await ws.close()
 
-        texts = asyncio.run(until_touchdown())
-    finally:
-        _finish(proc, 240)
-    assert proc.returncode == 0
-    assert any(t.startswith("descent started") for t in texts), texts
+@pytest.mark.skipif(not _have_ipv6_loopback(), reason="no IPv6 loopback (::1) on this host")
+def test_a_live_view_on_ipv6_loopback_serves_rows_fed_to_it():
+    """LiveView on [::1] (as `tandem recorder --foxglove [::1]:PORT` makes it): its URL
+    bracketed, a client there receives what rows handed to it give, schema-valid."""
+    assert parse_address("[::1]:8765") == ("::1", 8765)
+    assert parse_address("127.0.0.1:8765") == ("127.0.0.1", 8765)
+    for bad in ("::1:8765", "8765", "host:", "host:0", "host:65536", "[::1]"):
+        with pytest.raises(LiveViewError, match="HOST:PORT"):
+            parse_address(bad)
+    with LiveView("::1", 0) as live:  # port 0: one the system picks
+        assert live.url == f"ws://[::1]:{live.port}"
+
+        async def feed_and_watch():
+            task = asyncio.ensure_future(_watch(live.port, 30, 60, host="::1"))
+            t = np.arange(0, 20_001) * 1e-3  # 20 s at 1 kHz, fed in 0.1 s blocks
+            ncols = {topic: len(TOPICS[topic].columns) for topic in LIVE_TOPICS}
+            k = 0
+            while not task.done():
+                assert k < len(t), "the client got too little of 20 s of rows"
+                for topic in ("/quad/state", "/ugv/state", *LIVE_TOPICS[2:]):
+                    rows = np.zeros((100, ncols[topic]))
+                    rows[:, 0] = t[k : k + 100]
+                    live.add_rows(topic, rows)
+                k += 100
+                await asyncio.sleep(0.01)
+            return await task
+
+        _, channels, got, _ = asyncio.run(feed_and_watch())
+    _check(channels, got)

@@ -10,8 +10,10 @@ the rate is 30 Hz of sim time; `tandem check` and `tandem log info` read the log
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
+import re
 import subprocess
 import sys
 from collections import defaultdict
@@ -24,6 +26,7 @@ from mcap.reader import make_reader
 
 from tandem.analysis.logformat.foxglove import (
     LOG_TOPIC,
+    MAX_HELD_FRAMES,
     QUAD_FIX_TOPIC,
     RATE_HZ,
     SCENE_TOPIC,
@@ -37,7 +40,12 @@ from tandem.analysis.logformat.foxglove import (
 from tandem.analysis.logformat.reader import read_log
 from tandem.analysis.logformat.schema import METADATA_SCENARIO, TOPICS
 from tandem.analysis.logformat.writer import LogWriter
-from tandem.comms.frames import DEFAULT_HOME, global_to_ned
+from tandem.comms.frames import (
+    DEFAULT_HOME,
+    global_to_ned,
+    paper_to_ned_euler,
+    paper_to_ned_ugv_pose,
+)
 from tests.conftest import free_tcp_port, free_udp_ports
 
 pytestmark = pytest.mark.timeout(600)
@@ -177,15 +185,27 @@ def _check_frames(path: Path, msgs, duration_s: float, atol_m: float) -> None:
         np.testing.assert_allclose([p["x"], p["y"], p["z"]], [X, Y, 0.0], atol=atol_m)
         np.testing.assert_allclose(_rotation(ugv["rotation"]), _zyx(0, 0, heading), atol=1e-8)
         assert deck["translation"] == {"x": 0.0, "y": 0.0, "z": deck_top}
-    # the map: the GCS's projection about the GCS's home, back to paper x, y, z
+    # the map: the GCS's projection about the GCS's home, back to paper x, y, z; the
+    # heading the GCS's yaw (comms.frames), clockwise from north, in [0, 2π)
+    qc, uc = TOPICS["/quad/state"].columns, TOPICS["/ugv/state"].columns
     for topic, frame in ((QUAD_FIX_TOPIC, "quad"), (UGV_FIX_TOPIC, "ugv")):
-        for (_, fix), (_, m) in zip(msgs[topic][::29], tf[::29], strict=True):
-            assert fix["frame_id"] == frame
+        for (t_ns, fix), (_, m) in zip(msgs[topic][::29], tf[::29], strict=True):
+            assert fix["frame_id"] == frame and fix["position_covariance_type"] == 0
             north, east, down = global_to_ned(
                 fix["latitude"], fix["longitude"], fix["altitude"], *DEFAULT_HOME
             )
             p = next(t for t in m["transforms"] if t["child_frame_id"] == frame)["translation"]
             np.testing.assert_allclose([north, -east, -down], [p["x"], p["y"], p["z"]], atol=1e-3)
+            i = int(np.searchsorted(q[:, 0], t_ns * 1e-9 - 1e-10))
+            if frame == "quad":
+                r = q[i]
+                yaw = paper_to_ned_euler(*(r[qc.index(n)] for n in ("phi_rad", "theta_rad",
+                                                                   "psi_rad")))[2]  # fmt: skip
+                assert fix["altitude"] == pytest.approx(DEFAULT_HOME[2] + r[qc.index("z_m")])
+            else:
+                yaw = paper_to_ned_ugv_pose(*(u[i, uc.index(n)] for n in uc[1:]))[2]
+            assert 0.0 <= fix["heading"] < 2 * math.pi
+            assert math.remainder(fix["heading"] - yaw, 2 * math.pi) == pytest.approx(0, abs=1e-9)
     # the scene: the deck's footprint from the scenario, the error arrow from the state
     _, scene = msgs[SCENE_TOPIC][-1]
     ents = {e["id"]: e for e in scene["entities"]}
@@ -195,6 +215,15 @@ def _check_frames(path: Path, msgs, duration_s: float, atol_m: float) -> None:
         log.scenario["deck"]["length_m"],
         log.scenario["deck"]["width_m"],
     )
+    assert all(e["frame_locked"] for k, e in ents.items() if k != "error")
+    assert ents["error"]["frame_id"] == "world"
+    bottoms = [c["pose"]["position"]["z"] - c["size"]["z"] / 2 for c in ents["quad"]["cubes"]]
+    assert min(bottoms) == pytest.approx(0.0)  # the quadrotor drawn on its reference point
+    deck_cube = ents["deck"]["cubes"][0]  # its top at the deck frame's origin
+    assert deck_cube["pose"]["position"]["z"] + deck_cube["size"]["z"] / 2 == pytest.approx(0)
+    colors = [c["color"]["a"] for e in ents.values() for kind in ("cubes", "arrows", "lines",
+              "texts") for c in e[kind]]  # fmt: skip
+    assert len(colors) == 7 and min(colors) > 0.5  # nothing invisible
     arrow = ents["error"]["arrows"][0]
     e = q[-1, [1, 3]] - u[-1, [1, 2]]
     assert arrow["shaft_length"] + arrow["head_length"] == pytest.approx(np.hypot(*e), abs=1e-6)
@@ -311,6 +340,100 @@ def test_decimation_and_the_join_of_separate_streams():
     assert np.all(np.diff(kept[:, 0]) > 1 / 30 - 1.001e-3)
 
 
+def _state_rows(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    quad = np.zeros((len(t), len(TOPICS["/quad/state"].columns)))
+    quad[:, 0], quad[:, 1] = t, np.sin(t)
+    ugv = np.zeros((len(t), 4))
+    ugv[:, 0], ugv[:, 1] = t, np.cos(t)
+    return quad, ugv
+
+
+def test_one_stream_far_ahead_of_the_other_loses_no_frame():
+    """The quadrotor's rows 5 s (150 frames) ahead of the UGV's, in 50 ms blocks, as a
+    recorder may get them from two sims: every frame of 20 s, each held until its pair."""
+    t = np.arange(0, 20_001) * 1e-3
+    quad, ugv = _state_rows(t)
+    d = FoxgloveDeriver()
+    got = []
+    lead = 5000
+    for i in range(0, len(t) + lead, 50):
+        got += d.add("/quad/state", quad[i : i + 50])
+        if i >= lead:
+            got += d.add("/ugv/state", ugv[i - lead : i - lead + 50])
+    tf = [m for m in got if m.topic == TF_TOPIC]
+    assert len(tf) == 20 * 30 + 1
+    assert [m.log_time_ns for m in tf] == sorted(m.log_time_ns for m in tf)
+
+
+def test_a_stream_that_stops_leaves_a_bounded_hold():
+    """The UGV's rows stop at 2 s, the quadrotor's go on: its frames are held for a pair
+    that never comes, at most MAX_HELD_FRAMES of them; a UGV frame the quadrotor has
+    passed is dropped at once."""
+    t = np.arange(0, 2001) * 1e-3
+    quad, ugv = _state_rows(t)
+    d = FoxgloveDeriver(rate_hz=1000.0)  # a frame per row: the bound in 20 s of rows
+    assert len(d.add("/ugv/state", ugv[::2])) == 0  # every other UGV row only
+    d.add("/quad/state", quad[1::2])  # frames the UGV stream has passed (odd ms)
+    assert not d._held["/quad/state"] and list(d._held["/ugv/state"]) == [2000]
+    late = np.arange(2001, 2001 + MAX_HELD_FRAMES + 5000) * 1e-3
+    more, _ = _state_rows(late)
+    for i in range(0, len(more), 1000):
+        assert d.add("/quad/state", more[i : i + 1000]) == []
+    assert len(d._held["/quad/state"]) == MAX_HELD_FRAMES
+
+
+def _layout_keys(cls) -> set[str]:
+    """The JSON keys of a foxglove.layouts config class (and its bases): what Foxglove's
+    current layout schema knows (the SDK's generated model, `_to_dict`)."""
+    keys: set[str] = set()
+    for c in cls.__mro__:
+        if "_to_dict" in c.__dict__:
+            keys |= set(re.findall(r'^\s*"(\w+)":', inspect.getsource(c.__dict__["_to_dict"]),
+                                   re.M))  # fmt: skip
+    return keys
+
+
+def test_the_layout_uses_only_keys_foxglove_knows():
+    """Every key of the layout's panel configs is one of Foxglove's current layout model
+    (foxglove-sdk's `foxglove.layouts`, generated from the app's schema): a renamed or
+    obsolete key (axisScale for axisSize, a grid's frameLocked) would be ignored."""
+    fl = pytest.importorskip("foxglove.layouts")
+    layout = json.loads((Path(__file__).resolve().parents[1] / "docs/foxglove-layout.json")
+                        .read_text())  # fmt: skip
+    title = {"foxglovePanelTitle"}  # the panel's title, kept beside its config
+
+    def check(cfg: dict, cls, where: str) -> None:
+        unknown = set(cfg) - _layout_keys(cls) - title
+        assert not unknown, f"{where}: {sorted(unknown)} not in {cls.__name__}"
+
+    for key, cfg in layout["configById"].items():
+        kind = key.split("!")[0]
+        if kind == "3D":
+            check(cfg, fl.ThreeDeeConfig, key)
+            check(cfg["cameraState"], fl.ThreeDeeCameraState, key + " cameraState")
+            check(cfg["scene"], fl.BaseRendererSceneSettings, key + " scene")
+            check(cfg["scene"]["transforms"], fl.BaseRendererTransforms, key + " transforms")
+            check(cfg["publish"], fl.ThreeDeePublishSettings, key + " publish")
+            for layer in cfg["layers"].values():
+                check(layer, fl.BaseRendererGridLayerSettings, key + " layer")
+            for frame in cfg["transforms"].values():
+                check(frame, fl.BaseRendererLayerSettingsTransform, key + " frame")
+            for topic in cfg["topics"].values():
+                check(topic, fl.BaseRendererSceneUpdateTopicSettings, key + " topic")
+            assert cfg["fixedFrame"] == "world"
+        elif kind == "map":
+            check(cfg, fl.MapConfig, key)
+        elif kind == "Plot":
+            check(cfg, fl.PlotConfig, key)
+            for series in cfg["paths"]:
+                check(series, fl.PlotSeries, key + " series")
+            if "xAxisPath" in cfg:
+                check(cfg["xAxisPath"], fl.PlotXAxisPath, key + " xAxisPath")
+        else:
+            assert kind == "RosOut"  # the Log panel's type (its legacy name)
+            check(cfg, fl.LogConfig, key)
+
+
 def test_the_layout_names_only_topics_fields_and_frames_that_logs_have():
     """docs/foxglove-layout.json (Foxglove's export format): each Plot path is a column of
     a flat topic, each 3D, Map and Log topic a well-known one, each frame one we send."""
@@ -328,8 +451,9 @@ def test_the_layout_names_only_topics_fields_and_frames_that_logs_have():
     for key, cfg in panels.items():
         kind = key.split("!")[0]
         if kind == "Plot":
+            x_axis = cfg.get("xAxisPath", {}).get("value")
             for s in cfg["paths"]:
-                for path in (s["value"], s.get("xValuePath")):
+                for path in (s["value"], s.get("xValuePath"), x_axis):
                     if path is None:
                         continue
                     topic, _, field = path.rpartition(".")

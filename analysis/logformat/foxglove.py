@@ -35,12 +35,28 @@ point north (x), west (y) and up (z). Frame "quad" is the quadrotor body,
 forward-left-up, rotated from world by the paper's ZYX Euler angles (ψ about z, then θ
 about y, then φ about x: q = q_z(ψ)·q_y(θ)·q_x(φ)); frame "ugv" the UGV body at ground
 level, rotated by its heading about z; frame "deck" the deck top, `top_m` above "ugv",
-its x along the UGV's length. Quaternions are (x, y, z, w), unit.
+its x along the UGV's length. Quaternions are (x, y, z, w), unit. Each
+`FrameTransform` gives the child frame's origin in the parent frame (`translation`) and
+the child's orientation in the parent (`rotation`): the body → world rotation.
+
+Scene (sizes in metres, every colour opaque or nearly): the UGV body a cube in "ugv"
+from the ground to 5 cm below the deck top; the deck a 5 cm slab in "deck", its top at
+the frame's origin, the footprint `inside_footprint` uses (centred on the UGV, length
+along its x); the quadrotor two crossed arms 2·l long and a 0.3 × 0.2 × 0.1 m body in
+"quad", drawn with its bottom at the frame's origin (the point the contact model puts on
+the deck top at touchdown); these three `frame_locked` (they move with their frames)
+with `lifetime` 0 (kept until replaced: every frame re-sends them, so a seek in a
+recorded log shows them at once); and in "world" the error arrow from the deck centre to
+the quadrotor's horizontal position, a line from the deck centre to the quadrotor, and a
+label with |e| and the height above the deck.
 
 Map: `LocationFix` puts each vehicle's origin at the latitude, longitude and altitude
 that `tandem.vehicles.geodesy.ned_to_global` gives about the home (`DEFAULT_HOME`, the
-same as the ground-station link's GLOBAL_POSITION_INT); `heading` is the NED yaw
-(clockwise from north), position covariance unknown (type 0).
+same as the ground-station link's GLOBAL_POSITION_INT); `altitude` is above mean sea
+level as GLOBAL_POSITION_INT's (the home's 330 m + z; Foxglove's schema says only
+"metres", its Map panel does not use it); `heading` is the NED yaw in radians, clockwise
+from north, in [0, 2π) (−ψ for the quadrotor, −heading for the UGV, as
+`tandem.comms.frames` converts them); position covariance unknown (type 0, all zeros).
 
 Schemas: the four JSON schemas in `foxglove_schemas/` are the published ones, copied
 verbatim from https://github.com/foxglove/foxglove-sdk/tree/main/schemas/jsonschema
@@ -70,6 +86,8 @@ __all__ = [
     "LEVEL_INFO",
     "LEVEL_WARNING",
     "LOG_TOPIC",
+    "MAX_HELD_FRAMES",
+    "QUAD_BODY_HEIGHT_M",
     "QUAD_FIX_TOPIC",
     "RATE_HZ",
     "SCENE_TOPIC",
@@ -101,6 +119,10 @@ WELL_KNOWN: dict[str, str] = {  # topic → schema name
 LEVEL_INFO, LEVEL_WARNING, LEVEL_ERROR = 2, 3, 4  # foxglove.LogLevel
 
 _SCHEMA_DIR = Path(__file__).with_name("foxglove_schemas")
+# frames of one vehicle held for the other's at most: more than one in-process block (10,000
+# physics steps, 300 frames at 1 kHz) and ~11 min of 30 Hz frames; a few MB
+MAX_HELD_FRAMES = 20_000
+QUAD_BODY_HEIGHT_M = 0.1  # the drawn quadrotor's body: 0.3 × 0.2 × 0.1 m, arms 2l across
 _GRID_TOLERANCE = 1e-6  # of a frame: t = k/30 s rounded in float64 still counts as frame k
 
 
@@ -219,8 +241,10 @@ class FoxgloveDeriver:
     """Rows in (`add`), Foxglove messages out, incrementally.
 
     Stateful: it holds the 30 Hz frames of /quad/state and /ugv/state until the other
-    vehicle's row of the same frame has come (the SITL sims' rows arrive separately), the
-    last frame index of each, and the MAVLink drop counts seen. Each topic's rows must
+    vehicle's row of the same frame has come (the SITL sims' rows arrive separately; one
+    stream may lead the other by any time), the last frame index of each, and the MAVLink
+    drop counts seen. A held frame is dropped once the other stream has passed it without
+    it, and beyond `MAX_HELD_FRAMES` (the other vehicle stopped sending). Each topic's rows must
     come in time order (blocks may be of any size). Costs about 40 µs per 30 Hz frame
     (four messages) in CPython; the row blocks themselves are only sliced (numpy).
     """
@@ -271,8 +295,8 @@ class FoxgloveDeriver:
         kept, self._last[topic] = decimate(rows, self._last[topic], self.rate_hz)
         if not len(kept):
             return []
-        mine = self._held[topic]
-        other = self._held["/ugv/state" if topic == "/quad/state" else "/quad/state"]
+        peer_topic = "/ugv/state" if topic == "/quad/state" else "/quad/state"
+        mine, other = self._held[topic], self._held[peer_topic]
         out: list[FoxgloveMessage] = []
         for k, row in zip(_frame_index(kept[:, 0], self.rate_hz).tolist(), kept, strict=True):
             peer = other.pop(k, None)
@@ -281,9 +305,13 @@ class FoxgloveDeriver:
                 continue
             q, u = (row, peer) if topic == "/quad/state" else (peer, row)
             out.extend(self._frame(q, u))
-        if len(other) > 64:  # frames the other vehicle will never send (it stopped earlier)
-            for k in sorted(other)[: len(other) - 64]:
-                del other[k]
+        # a held frame the other stream has passed will never pair (the frames of each
+        # stream come in order, so a dict's first key is its oldest frame)
+        for held, passed in ((mine, self._last[peer_topic]), (other, self._last[topic])):
+            while held and next(iter(held)) <= passed:
+                del held[next(iter(held))]
+            while len(held) > MAX_HELD_FRAMES:  # the other stream stopped: the oldest go
+                del held[next(iter(held))]
         return out
 
     # ------------------------------------------------------------ one frame
@@ -369,6 +397,7 @@ class FoxgloveDeriver:
         g = self.geometry
         body_h = max(g.deck_top_m - 0.05, 0.05)
         arm, w = 2.0 * g.arm_m, 0.06
+        lift = QUAD_BODY_HEIGHT_M / 2
 
         def cube(pos, size, rgba, yaw=0.0) -> str:
             rot = (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
@@ -425,10 +454,10 @@ class FoxgloveDeriver:
                 "quad",
                 "quad",
                 True,
-                cubes=[
-                    cube((0.0, 0.0, 0.0), (arm, w, 0.03), (0.2, 0.4, 1.0, 1.0), math.pi / 4),
-                    cube((0.0, 0.0, 0.0), (arm, w, 0.03), (0.2, 0.4, 1.0, 1.0), -math.pi / 4),
-                    cube((0.0, 0.0, 0.0), (0.3, 0.2, 0.1), (1.0, 1.0, 1.0, 1.0)),
+                cubes=[  # its bottom at the frame's origin: on the deck top at touchdown
+                    cube((0.0, 0.0, lift), (arm, w, 0.03), (0.2, 0.4, 1.0, 1.0), math.pi / 4),
+                    cube((0.0, 0.0, lift), (arm, w, 0.03), (0.2, 0.4, 1.0, 1.0), -math.pi / 4),
+                    cube((0.0, 0.0, lift), (0.3, 0.2, 2 * lift), (1.0, 1.0, 1.0, 1.0)),
                 ],
             ),
             entity(

@@ -173,10 +173,6 @@ _TWIN_TOPICS = ("/relative",)
 
 def run_main(args: argparse.Namespace) -> int:
     """Run a scenario with the chosen engine, write the log, summary and plots."""
-    from tandem.analysis.logformat.writer import BackgroundLogWriter
-    from tandem.sitl.sim.engine import SUMMARY_TOPICS, run_inprocess
-    from tandem.sitl.sim.summary import summarize
-
     try:
         base = load_scenario(args.scenario)
         radio = radio_override(args, base.radio)
@@ -191,13 +187,29 @@ def run_main(args: argparse.Namespace) -> int:
         return _run_sitl(args, sc)
     if args.realtime:  # (--gcs, --zenoh, --ports, --run-id: SITL only, and ignored here)
         raise CliError("--realtime applies to the SITL engine only, not --inprocess")
+    live = _live_view(args.foxglove, sc) if args.foxglove is not None else None
+    try:  # the live view is stopped on every way out, the log closed first
+        return _run_inprocess(args, sc, live)
+    finally:
+        if live is not None:
+            live.close()
+
+
+def _run_inprocess(args: argparse.Namespace, sc, live) -> int:
+    """The in-process run (log, summary, plots), its rows also served by `live` if any."""
+    from tandem.analysis.logformat.writer import BackgroundLogWriter
+    from tandem.sitl.sim.engine import SUMMARY_TOPICS, run_inprocess
+    from tandem.sitl.sim.summary import summarize
+
     out = _out_dir(args, sc.name)
     log_path = out / "run.mcap"
-    live = _live_view(args.foxglove, sc) if args.foxglove is not None else None
     progress = _Progress(not args.quiet)
     # writes in a child process while we simulate: the flat topics and Foxglove's ones
     writer = BackgroundLogWriter(log_path, foxglove=True)
-    sink = writer if live is None else _Tee(writer, live)
+    # watched live: the engine hands rows over every ~1 s of sim time (~0.02-0.3 s of
+    # wall), the writer still gets them in blocks of _FLUSH_STEPS: the same log bytes
+    flush = _FLUSH_STEPS if live is None else _live_flush_steps(sc.physics_rate_hz)
+    sink = writer if live is None else _Tee(writer, live, _FLUSH_STEPS // flush)
     stopped: list[int] = []  # the signal that interrupted the run
     try:
         from tandem.analysis.logformat.schema import (
@@ -217,14 +229,16 @@ def run_main(args: argparse.Namespace) -> int:
                 # every row goes to the log; the record keeps what the summary (and the
                 # figures) read: a 3600 s run peaks at 0.24 GB, not 4.4 (bench_memory.py)
                 keep = _PLOT_TOPICS if args.plots else SUMMARY_TOPICS
-                # watched live: blocks of 1 s of sim time (~20 ms of wall), not 10 000 steps
-                flush = 10_000 if live is None else max(1, round(sc.physics_rate_hz))
                 rec = run_inprocess(sc, sink=sink, progress=progress, keep=keep,
                                     flush_steps=flush)  # fmt: skip
+                if sink is not writer:
+                    sink.finish()
         except KeyboardInterrupt:  # Ctrl-C, SIGTERM, SIGHUP: the log keeps what was written
             rec = None
             stopped[:] = stopped or [signal.SIGINT]
             detail = f"tandem run got {signal.Signals(stopped[0]).name}"
+            if sink is not writer:
+                sink.finish()  # the rows the engine handed over, all of them in the log
             writer.metadata(METADATA_OUTCOME, {
                 "completed": False, "ended_by": "interrupted",
                 "end_time_s": writer.last_time_s.get("/relative", 0.0), "detail": detail,
@@ -233,8 +247,6 @@ def run_main(args: argparse.Namespace) -> int:
             writer.metadata(METADATA_OUTCOME, outcome(rec))
     finally:
         writer.close()  # whatever happened, what was recorded stays readable
-        if live is not None:
-            live.close()
         progress.done()
     if rec is None:
         return _inprocess_interrupted(sc, out, time.perf_counter() - t0, detail, stopped[0])
@@ -272,16 +284,58 @@ def _live_view(port: int, sc):
     return live
 
 
-class _Tee:
-    """A sink that hands every block to the log writer, then to the live view."""
+# the in-process engine's flush (physics steps): blocks of rows handed to its sink
+_FLUSH_STEPS = 10_000
 
-    def __init__(self, writer, live) -> None:
-        self.writer, self.live = writer, live
+
+def _live_flush_steps(physics_rate_hz: float) -> int:
+    """The engine's flush when watched live: the largest divisor of _FLUSH_STEPS that is
+    at most one second of physics steps (1000 at 1 kHz), so that _FLUSH_STEPS is a whole
+    number of these flushes."""
+    return max(d for d in range(1, _FLUSH_STEPS + 1)
+               if _FLUSH_STEPS % d == 0 and d <= max(1.0, physics_rate_hz))  # fmt: skip
+
+
+class _Tee:
+    """A sink that hands every block to the live view at once, and to the log writer
+    regrouped as the engine would have handed them without a live view.
+
+    The engine flushes every `_FLUSH_STEPS / group` steps here, each flush handing over
+    its topics in `TOPICS` order, /quad/state first (it has a row every physics step);
+    the tee holds `group` flushes' rows per topic and gives the writer their
+    concatenation, in `TOPICS` order, when the next group starts (and at `finish`): the
+    blocks of a flush every `_FLUSH_STEPS`, so the log's bytes are those of a run without
+    --foxglove (tests/test_foxglove_live.py compares them).
+    """
+
+    def __init__(self, writer, live, group: int) -> None:
+        import numpy as np
+
+        from tandem.analysis.logformat.schema import TOPICS
+
+        self._np = np
+        self.writer, self.live, self.group = writer, live, group
+        self._order = {t: i for i, t in enumerate(TOPICS)}
+        self._held: dict[str, list] = {}
+        self._flushes = 0  # engine flushes seen (a /quad/state block starts each)
 
     def add_rows(self, topic: str, rows) -> int:
-        n = self.writer.add_rows(topic, rows)
+        if topic == "/quad/state":
+            if self._flushes and self._flushes % self.group == 0:
+                self.finish()
+            self._flushes += 1
+        self._held.setdefault(topic, []).append(rows)  # (a fresh array from the engine)
         self.live.add_rows(topic, rows)
-        return n
+        return len(rows)
+
+    def finish(self) -> None:
+        """Hand every held row to the writer (the end of the run, or its interruption)."""
+        held, self._held = self._held, {}
+        for topic in sorted(held, key=self._order.__getitem__):
+            blocks = held[topic]
+            self.writer.add_rows(
+                topic, blocks[0] if len(blocks) == 1 else self._np.concatenate(blocks)
+            )
 
 
 @contextlib.contextmanager
