@@ -320,6 +320,9 @@ def check_run(log: RunLog) -> CheckResult:
         K = validate_gain(log.design["K"])
     except (KeyError, TypeError, ValueError) as exc:
         raise AnalysisError(f"design metadata: no valid gain matrix K ({exc})") from None
+    if log.outcome and log.outcome.get("ended_by") == "no_data":  # the recorder got none
+        raise AnalysisError(f"{log.path}: nothing to judge: the run ended with no_data "
+                            f"({log.outcome.get('detail')})")  # fmt: skip
     for topic in ("/relative", "/quad/state", "/ugv/state"):
         if topic not in log.rows or log.rows[topic].shape[0] < 2:
             raise AnalysisError(f"{log.path}: no {topic} rows to check")

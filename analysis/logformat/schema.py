@@ -15,9 +15,9 @@ and the same values as strings under their own keys ("completed": "true"/"false"
 "ended_by", "end_time_s", "detail" when there is one), for MCAP tools that show metadata as
 text. `completed` is true when the run ran its course (ended_by "duration", or "diverged":
 the in-process engine stops past 1 km of error); otherwise ended_by says what cut it short
-("interrupted", "process_died:NAME", "peer_silent:NAME", "bus_lost", "not_ready:NAME"; see
-`tandem.sitl.sim.summary.ENDED_BY`). A log without it predates the record, or its writer
-was killed before it finished the file.
+("interrupted", "process_died:NAME", "peer_silent:NAME", "bus_lost", "not_ready:NAME",
+"no_data"; see `tandem.sitl.sim.summary.ENDED_BY`). A log without it predates the record,
+or its writer was killed before it finished the file.
 """
 
 from __future__ import annotations
