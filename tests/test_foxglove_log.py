@@ -223,7 +223,7 @@ def _check_frames(path: Path, msgs, duration_s: float, atol_m: float) -> None:
     assert deck_cube["pose"]["position"]["z"] + deck_cube["size"]["z"] / 2 == pytest.approx(0)
     colors = [c["color"]["a"] for e in ents.values() for kind in ("cubes", "arrows", "lines",
               "texts") for c in e[kind]]  # fmt: skip
-    assert len(colors) == 7 and min(colors) > 0.5  # nothing invisible
+    assert len(colors) == 8 and min(colors) > 0.5  # 5 cubes, an arrow, a line, a label
     arrow = ents["error"]["arrows"][0]
     e = q[-1, [1, 3]] - u[-1, [1, 2]]
     assert arrow["shaft_length"] + arrow["head_length"] == pytest.approx(np.hypot(*e), abs=1e-6)
