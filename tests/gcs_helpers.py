@@ -89,12 +89,13 @@ class RawGroundStation:
         return got
 
     def param_set(
-        self, sysid: int, name: str, value: float, timeout_s: float = 10.0
-    ) -> tuple[mavlink2.MAVLink_message, list[str]]:
+        self, sysid: int, name: str, value: float, timeout_s: float = 10.0,
+        param_type: int = REAL32,
+    ) -> tuple[mavlink2.MAVLink_message, list[str]]:  # fmt: skip
         """PARAM_SET; (the PARAM_VALUE answer, the STATUSTEXTs received up to it and 0.5 s
         after, joined by chunk)."""
         start = len(self.received)
-        self.send(sysid, self.mav.param_set_encode(sysid, 1, name.encode(), value, REAL32))
+        self.send(sysid, self.mav.param_set_encode(sysid, 1, name.encode(), value, param_type))
         answer = self.wait_for(
             lambda m: m.get_type() == "PARAM_VALUE" and m.get_srcSystem() == sysid
             and m.param_id == name, timeout_s,
@@ -103,6 +104,17 @@ class RawGroundStation:
         while time.monotonic() < end:
             self.read()
         return answer, self.statustexts(sysid, start)
+
+    def statustexts_within(self, sysid: int, start: int, timeout_s: float) -> list[str]:
+        """The STATUSTEXTs of sysid received since index `start`, once one arrived and 0.5 s
+        more passed (or after timeout_s)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and not self.statustexts(sysid, start):
+            self.read()
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end:
+            self.read()
+        return self.statustexts(sysid, start)
 
     def statustexts(self, sysid: int, start: int = 0) -> list[str]:
         """The STATUSTEXTs of sysid received since index `start`, chunks joined."""
@@ -130,11 +142,12 @@ class RawGroundStation:
 
 class TandemRun:
     """`tandem run SCENARIO ARGS` (SITL) in its own process group, on free loopback ports,
-    sending ground-station traffic to `gcs_port`; `finish()` waits and returns the JSON
-    summary; `close()` kills the group if it still runs."""
+    sending ground-station traffic to `gcs_port` (`env`: variables added to the run's
+    environment); `finish()` waits and returns the JSON summary; `close()` kills the group
+    if it still runs."""
 
     def __init__(self, out: Path, scenario: str, *extra: str, gcs_port: int,
-                 cwd: Path | None = None) -> None:  # fmt: skip
+                 cwd: Path | None = None, env: dict[str, str] | None = None) -> None:  # fmt: skip
         q, u = free_udp_ports(2)
         self.out = out
         self.cmd = [
@@ -142,9 +155,10 @@ class TandemRun:
             "--quiet", "--json", "--force", "--zenoh", f"tcp/127.0.0.1:{free_tcp_port()}",
             "--ports", f"{q},{u}", "--gcs", f"127.0.0.1:{gcs_port}", *extra,
         ]  # fmt: skip
+        run_env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
         self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True, start_new_session=True, cwd=cwd,
-                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))  # fmt: skip
+                                     env=run_env)  # fmt: skip
 
     def finish(self, timeout_s: float = 120.0) -> dict:
         out, err = self.proc.communicate(timeout=timeout_s)

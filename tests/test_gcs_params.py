@@ -8,9 +8,18 @@ UDP by a raw pymavlink ground station. No mocks.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import itertools
+import json
+import logging
 import math
 import re
+import select
+import socket
+import struct
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -20,26 +29,39 @@ import pytest
 
 from tandem.analysis.logformat.reader import read_log
 from tandem.analysis.logformat.schema import TOPICS
+from tandem.comms import keys
+from tandem.comms.bus import BusConfig, open_session
+from tandem.comms.errors import CommsError
 from tandem.comms.frames import DEFAULT_HOME
 from tandem.comms.gcs import GcsEndpoint, GcsParam, Telemetry
+from tandem.comms.signing import Signing, wall_timestamp
+from tandem.sitl.procs.controller import ParamsIn
 from tandem.sitl.procs.vehicle_params import (
     LOCKSTEP_REFUSAL,
     PARAMS,
     VEHICLE_CODE,
     gcs_params,
     param_by_name,
+    param_range,
     readme_table,
 )
 from tandem.sitl.scenario import load_scenario
 from tandem.sitl.sim.control_step import build_controllers
 from tandem.sitl.sim.engine import run_inprocess
+from tandem.vehicles.landing import DeckParams
+from tests.conftest import free_tcp_port
 from tests.gcs_helpers import RawGroundStation, TandemRun, mavlink2
+from tests.slow_controller import GATE_ENV
 
 pytestmark = pytest.mark.timeout(120)
 
 ROOT = Path(__file__).resolve().parents[1]
 TEL = Telemetry(1.0, 2.0, -3.0, armed=True)
 QUAD, UGV = 1, 2
+REAL32 = mavlink2.MAV_PARAM_TYPE_REAL32
+# s: the real-time PARAM_SET run; its six sets take >= 3 s of wall time (each waits 0.5 s
+# for a STATUSTEXT), after the processes start: room for a loaded machine
+RT_DURATION_S = 10
 SPECS = [
     GcsParam("RO_GAIN", 2.5, why_read_only="fixed for the run"),
     GcsParam("W_ERR_M", 0.15, writable=True, lo_value=0.001, hi_value=10.0),
@@ -80,7 +102,7 @@ def test_wall_clock_heartbeats_without_any_sim_time(gs):
             gs.read(0.05)
     beats = [t for t, m in gs.received if m.get_type() == "HEARTBEAT"]
     assert len(beats) >= 5  # t = 0, 0.5, ..., 2.5 s of wall time
-    assert max(np.diff(beats)) < 0.5 + 0.3
+    assert max(np.diff(beats)) < 1.0  # >= 1 Hz of wall time, with room for a loaded machine
     hb = next(m for _, m in gs.received if m.get_type() == "HEARTBEAT")
     assert hb.system_status == mavlink2.MAV_STATE_STANDBY  # no telemetry yet: not armed
     kinds = {m.get_type() for _, m in gs.received}
@@ -93,7 +115,7 @@ def test_sim_time_update_sends_no_heartbeat_on_the_wall_clock(gs):
         ep.start_wall_clock()
         for k in range(400):  # 40 s of sim time in a moment of wall time
             ep.update(k * 0.1, TEL)
-        time.sleep(0.2)
+        gs.wait_for(_is("HEARTBEAT", QUAD), 10.0)  # the thread's first (however late it runs)
         assert ep.counters["tx.HEARTBEAT"] == 1  # the wall clock's first, not 40 sim seconds'
         assert ep.counters["tx.ATTITUDE"] == 400
 
@@ -128,7 +150,12 @@ def test_accepted_set_answers_the_new_value_and_is_queued(gs, endpoint):
         ("RO_GAIN", 3.0, "RO_GAIN is read-only: fixed for the run"),
         ("W_ERR_M", 50.0, "W_ERR_M not set: 50 is outside [0.001, 10]"),
         ("W_ERR_M", float("nan"), "W_ERR_M not set: nan is not a finite number"),
+        ("W_ERR_M", math.inf, "W_ERR_M not set: inf is not a finite number"),
+        ("W_ERR_M", -math.inf, "W_ERR_M not set: -inf is not a finite number"),
+        ("W_ERR_M", 10.5, "W_ERR_M not set: 10.5 is outside [0.001, 10]"),
+        ("W_ERR_M", 0.0005, "W_ERR_M not set: 0.0005 is outside [0.001, 10]"),
         ("W_COUNT", 2.5, "W_COUNT not set: 2.5 is not an integer"),
+        ("W_COUNT", 100.5, "W_COUNT not set: 100.5 is outside [0, 100]"),
     ],
 )
 def test_refused_set_answers_the_unchanged_value_and_the_reason(gs, endpoint, name, value,
@@ -139,6 +166,161 @@ def test_refused_set_answers_the_unchanged_value_and_the_reason(gs, endpoint, na
     assert texts == [reason]
     assert endpoint.params[name] == before
     assert endpoint.take_param_changes() == []
+
+
+def test_a_set_of_another_param_type_is_refused(gs, endpoint):
+    """An INT32 3 sent bytewise (as MAVProxy and MAVSDK encode integers) is 4e-45 read as a
+    REAL32: in W_ERR_M's range, so only the type tells it is not what the user meant."""
+    bytewise_3 = struct.unpack("<f", struct.pack("<i", 3))[0]
+    answer, texts = gs.param_set(QUAD, "W_ERR_M", bytewise_3,
+                                 param_type=mavlink2.MAV_PARAM_TYPE_INT32)  # fmt: skip
+    assert answer.param_value == pytest.approx(0.15)  # unchanged
+    assert texts == ["W_ERR_M not set: param_type 6 is not REAL32 (9)"]
+    assert endpoint.take_param_changes() == []
+    assert endpoint.counters["param_set_rejected"] == 1
+
+
+def test_a_set_of_an_unknown_name_gets_the_reason_only(gs, endpoint):
+    start = len(gs.received)
+    gs.send(QUAD, gs.mav.param_set_encode(QUAD, 1, b"NO_SUCH", 1.0, REAL32))
+    texts = gs.statustexts_within(QUAD, start, 5.0)
+    assert texts == ["NO_SUCH not set: no such parameter"]
+    assert not any(m.get_type() == "PARAM_VALUE" for _, m in gs.received[start:])
+    assert endpoint.counters["param_set_unknown"] == 1
+    assert "NO_SUCH" not in endpoint.params
+
+
+def test_sixteen_character_names_and_read_by_index_or_name(gs):
+    """param_id is char[16]: a 16-character name has no NUL on the wire. PARAM_REQUEST_READ
+    uses param_index when it is >= 0 (the name is ignored then), the name for -1."""
+    name = "ABCDEFGHIJKLMNOP"
+    specs = [*SPECS, GcsParam(name, 1.0, writable=True, lo_value=0.0, hi_value=10.0)]
+    with GcsEndpoint(QUAD, "quadrotor", remote=("127.0.0.1", gs.port), params=specs) as ep:
+        ep.start_wall_clock()
+        gs.wait_for(_is("HEARTBEAT", QUAD), 5.0)
+        answer, texts = gs.param_set(QUAD, name, 2.0)
+        assert (answer.param_id, answer.param_index, answer.param_value, texts) == (
+            name,
+            3,
+            2.0,
+            [],
+        )
+        assert [c.name for c in ep.take_param_changes()] == [name]
+        gs.send(QUAD, gs.mav.param_request_read_encode(QUAD, 1, name.encode(), -1))
+        m = gs.wait_for(_is("PARAM_VALUE", QUAD), 5.0)
+        assert (m.param_id, m.param_value) == (name, 2.0)
+        gs.send(QUAD, gs.mav.param_request_read_encode(QUAD, 1, b"RO_GAIN", 1))
+        m = gs.wait_for(_is("PARAM_VALUE", QUAD), 5.0)
+        assert m.param_id == "W_ERR_M"  # the index wins
+        for pid, index in ((b"NOPE", -1), (b"", 4), (b"", 2**15 - 1)):
+            gs.send(QUAD, gs.mav.param_request_read_encode(QUAD, 1, pid, index))
+        gs.send(QUAD, gs.mav.param_request_read_encode(QUAD, 1, b"RO_GAIN", -1))
+        m = gs.wait_for(_is("PARAM_VALUE", QUAD), 5.0)
+        assert m.param_id == "RO_GAIN"  # sent last: the three before it got no answer
+        assert ep.counters["param_read_unknown"] == 3  # fmt: skip
+
+
+def test_poll_is_refused_while_the_wall_clock_thread_polls(gs, endpoint):
+    with pytest.raises(CommsError, match="the wall-clock thread polls"):
+        endpoint.poll()
+
+
+def test_both_threads_send_with_one_sequence_and_one_signing_clock(gs):
+    """The sim thread bursts telemetry while the wall-clock thread answers a flood of
+    PARAM_REQUEST_LISTs, both on one socket: every datagram's sequence number is the
+    previous one + 1 and every signature's timestamp is newer (none lost: all counted)."""
+    try:  # root may pass net.core.rmem_max: room for every datagram of the test
+        gs.sock.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_RCVBUFFORCE", 33), 64 << 20)
+    except OSError:
+        gs.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 64 << 20)
+    many = [GcsParam(f"P{i:02d}", float(i)) for i in range(60)]
+    raw: list[bytes] = []
+    stop = threading.Event()
+
+    def drain() -> None:
+        while not stop.is_set() or select.select([gs.sock], [], [], 0.2)[0]:
+            select.select([gs.sock], [], [], 0.05)
+            with contextlib.suppress(BlockingIOError):
+                while True:
+                    raw.append(gs.sock.recvfrom(65535)[0])
+
+    reader = threading.Thread(target=drain)
+    reader.start()
+    signing = Signing(bytes(range(32)), QUAD)
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # threads switch between almost any two bytecodes
+    try:
+        with GcsEndpoint(QUAD, "quadrotor", remote=("127.0.0.1", gs.port), params=many,
+                         signing=signing, heartbeat_period_s=0.05) as ep:  # fmt: skip
+            ep.start_wall_clock()
+            mav = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+            mav.signing.secret_key, mav.signing.link_id = signing.key, 7
+            mav.signing.sign_outgoing = True
+            mav.signing.timestamp = wall_timestamp()
+            for k in range(1500):  # 150 s of sim time, 6 messages per 0.1 s
+                ep.update(k * 0.1, TEL)
+                if k % 100 == 0:  # from the socket that receives: one destination
+                    gs.sock.sendto(mav.param_request_list_encode(QUAD, 1).pack(mav),
+                                   ep.local_address)  # fmt: skip
+                    mav.seq = (mav.seq + 1) % 256
+            deadline = time.monotonic() + 20.0
+            while ep.counters["tx.PARAM_VALUE"] < 15 * len(many):
+                assert time.monotonic() < deadline, dict(ep.counters)
+                time.sleep(0.05)
+            time.sleep(0.3)
+        counts = dict(ep.counters)
+    finally:
+        sys.setswitchinterval(interval)
+        stop.set()
+        reader.join(10)
+    assert counts["rx.PARAM_REQUEST_LIST"] == 15 and counts["tx_errors"] == 0
+    assert len(raw) == counts["tx_messages"]  # nothing lost on loopback: the order is sent
+    seqs = [d[4] for d in raw]  # MAVLink 2 header: STX, len, incompat, compat, seq
+    assert all((b - a) % 256 == 1 for a, b in itertools.pairwise(seqs))
+    assert all(d[2] & mavlink2.MAVLINK_IFLAG_SIGNED for d in raw)
+    stamps = [int.from_bytes(d[-12:-6], "little") for d in raw]
+    assert all(b > a for a, b in itertools.pairwise(stamps))
+
+
+def test_close_stops_and_joins_the_thread(gs):
+    ep = GcsEndpoint(QUAD, "quadrotor", remote=("127.0.0.1", gs.port), heartbeat_period_s=0.05)
+    ep.start_wall_clock()
+    gs.wait_for(_is("HEARTBEAT", QUAD), 5.0)
+    thread = ep._wall
+    ep.close()
+    assert thread is not None and not thread.is_alive()
+    gs.read(0.2)
+    n = len(gs.received)
+    gs.read(0.3)
+    assert len(gs.received) == n  # silent once closed
+    ep.close()  # idempotent
+    with pytest.raises(CommsError, match="closed"):
+        ep.start_wall_clock()
+
+
+def test_an_endpoint_never_closed_ends_its_thread_at_exit(gs):
+    """A process that exits without closing its endpoint (a path the sims do not have
+    since every exit closes it, but a user script may): the atexit hook stops the thread
+    before the interpreter finalizes, so its logging cannot hit a torn-down stderr."""
+    code = f"""
+import atexit, logging, sys, threading, time
+logging.basicConfig(level=logging.DEBUG, stream=sys.stderr)
+from tandem.comms.gcs import GcsEndpoint
+def check():  # registered first: runs after the endpoint's hook
+    alive = [t.name for t in threading.enumerate() if t.name.startswith("gcs-")]
+    print("ALIVE", alive, flush=True)
+atexit.register(check)
+ep = GcsEndpoint(1, "quadrotor", remote=("127.0.0.1", {gs.port}), heartbeat_period_s=0.01)
+ep.start_wall_clock()
+time.sleep(0.3)
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60, check=False)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "ALIVE []" in proc.stdout, proc.stdout
+    assert "Traceback" not in proc.stderr and "Fatal" not in proc.stderr, proc.stderr[-2000:]
+    gs.read(0.2)
+    assert any(m.get_type() == "HEARTBEAT" for _, m in gs.received)
 
 
 def test_refuse_param_set_refuses_even_writable_ones_with_a_long_reason_in_chunks(gs):
@@ -228,6 +410,34 @@ def test_noise_off_or_a_controller_without_retune_makes_them_read_only():
     assert not specs["LND_DESC_ERR"].writable
 
 
+def test_ranges_follow_the_scenario_and_the_endpoint_refuses_outside_them(gs):
+    """A 2 m high, 0.6 x 0.4 m deck and 50 Hz control: the approach stays above the deck,
+    the abort margin within half its smaller side, the press above the ground, the
+    attitude filter's gain L·Δt at most 1; the scenario's own value is always allowed."""
+    base = load_scenario("seed-delay-1s")
+    sc = dataclasses.replace(
+        base, deck=DeckParams(top_m=2.0, length_m=0.6, width_m=0.4), control_rate_hz=50,
+        landing=dataclasses.replace(base.landing, approach_altitude_m=1.5),
+    )  # fmt: skip
+    ranges = {p.name: param_range(sc, p) for p in PARAMS["quad"]}
+    assert ranges["LND_APPR_ALT"] == (1.5, 100.0)  # lo = 2 m deck top, but the scenario's 1.5
+    assert ranges["LND_ABORT_MRG"] == (0.0, pytest.approx(0.2))
+    assert ranges["LND_PRESS_M"] == (0.0, 1.0)  # the table's 1 m is below the 2 m deck top
+    assert ranges["EST_ATT_L"] == (0.0, 50.0)
+    assert ranges["LND_DESC_ERR"] == (0.001, 10.0)  # no scenario limit
+    assert param_range(base, param_by_name("quad", "LND_PRESS_M")[1]) == (0.0, 1.0)
+    specs = gcs_params(sc, "quad", realtime=True, retunable=True)
+    with GcsEndpoint(QUAD, "quadrotor", remote=("127.0.0.1", gs.port), params=specs) as ep:
+        ep.start_wall_clock()
+        gs.wait_for(_is("HEARTBEAT", QUAD), 5.0)
+        _, texts = gs.param_set(QUAD, "LND_ABORT_MRG", 0.3)
+        assert texts == ["LND_ABORT_MRG not set: 0.3 is outside [0, 0.2]"]
+        _, texts = gs.param_set(QUAD, "EST_ATT_L", 60.0)
+        assert texts == ["EST_ATT_L not set: 60 is outside [0, 50]"]
+        answer, texts = gs.param_set(QUAD, "EST_ATT_L", 50.0)
+        assert (answer.param_value, texts) == (50.0, [])
+
+
 def _retuned_value(ctrl, section: str, field: str) -> float:
     holder = {"landing": lambda: ctrl.supervisor.params, "failsafe": lambda: ctrl.failsafe.params,
               "estimator": lambda: ctrl.estimator}[section]()  # fmt: skip
@@ -265,6 +475,80 @@ def test_retune_changes_what_the_controller_computes():
     assert quad.supervisor.params.descend_error_m == sc.landing.descend_error_m
 
 
+def test_retune_refuses_values_that_are_not_finite():
+    sc = load_scenario("seed-delay-1s")
+    quad, ugv = build_controllers(sc)
+    for section, field in (
+        ("landing", "settle_s"),
+        ("landing", "press_m"),
+        ("estimator", "attitude_crossover_radps"),
+        ("failsafe", "grace_s"),
+    ):
+        for bad in (math.nan, math.inf):
+            with pytest.raises(ValueError, match="finite"):
+                quad.retune(section, field, bad)
+    with pytest.raises(ValueError, match="finite"):
+        ugv.retune("failsafe", "blend_s", math.nan)
+    assert quad.supervisor.params == sc.landing and quad.estimator == sc.estimator
+
+
+class _Rows:
+    """Where ParamsIn logs (a LogStreams' `add`): the rows, kept."""
+
+    def __init__(self) -> None:
+        self.rows: list[tuple[str, tuple]] = []
+
+    def add(self, topic: str, row: tuple) -> None:
+        self.rows.append((topic, row))
+
+
+def test_params_in_applies_a_forwarded_change_and_refuses_anything_else(caplog):
+    """Over a real Zenoh session: a well-formed change is applied with retune and logged;
+    what else anyone may put on the key is one warning each and changes nothing."""
+    sc = load_scenario("seed-delay-1s")
+    quad, _ = build_controllers(sc)
+    rows = _Rows()
+    session = open_session(BusConfig(endpoint=f"tcp/127.0.0.1:{free_tcp_port()}", router=True))
+    params_in = ParamsIn(session, "quad", quad, rows)
+    try:
+        index, _ = param_by_name("quad", "LND_DESC_ERR")
+        good = {"name": "LND_DESC_ERR", "index": index, "old": 0.15, "new": 0.3}
+        bad = [
+            b"not json", b"[1, 2]", json.dumps({**good, "old": None}).encode(),
+            json.dumps({"name": "LND_DESC_ERR", "new": 0.3}).encode(),  # no old value
+            b'{"name": "LND_DESC_ERR", "old": 0.15, "new": NaN}',
+            b'{"name": "LND_DESC_ERR", "old": 0.15, "new": 1e999}',
+            json.dumps({**good, "new": 10**400}).encode(),
+            json.dumps({**good, "new": 50.0}).encode(),  # outside [0.001, 10]
+            json.dumps({**good, "name": "TND_DELAY_S"}).encode(),  # read-only
+            json.dumps({**good, "name": "SNS_POS_SD"}).encode(),  # the sim's
+            json.dumps({**good, "name": "NOPE"}).encode(),
+        ]  # fmt: skip
+        for payload in bad:
+            session.put(keys.params("quad"), payload)
+        session.put(keys.params("quad"), json.dumps(good))
+        deadline = time.monotonic() + 10.0
+        while len(params_in.pending) < len(bad) + 1:
+            assert time.monotonic() < deadline, f"{len(params_in.pending)} arrived"
+            time.sleep(0.01)
+        with caplog.at_level(logging.WARNING):
+            params_in.apply(2.0, 2000)
+        assert quad.supervisor.params.descend_error_m == 0.3
+        assert rows.rows == [("/params", (2.0, 2000, VEHICLE_CODE["quad"], index, 0.15, 0.3))]
+        warnings = [r for r in caplog.records if "not applied" in r.getMessage()]
+        assert len(warnings) == len(bad)
+        for _ in range(ParamsIn.MAX_PENDING + 5):  # a flood between two steps is bounded
+            session.put(keys.params("quad"), json.dumps(good))
+        deadline = time.monotonic() + 10.0
+        while len(params_in.pending) + params_in.dropped < ParamsIn.MAX_PENDING + 5:
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        assert (len(params_in.pending), params_in.dropped) == (ParamsIn.MAX_PENDING, 5)
+    finally:
+        params_in.close()
+        session.close()
+
+
 @pytest.mark.parametrize("vehicle", ["quad", "ugv"])
 def test_readme_lists_every_parameter_with_its_unit(vehicle):
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
@@ -298,13 +582,21 @@ def _rows(out: Path, topic: str) -> np.ndarray:
 
 
 def test_lockstep_run_lists_refuses_answers_home_and_stays_bit_identical(tmp_path):
-    """A busy ground station on one lockstep run, nobody on a twin run: same states."""
+    """A busy ground station on one lockstep run, nobody on a twin run: same states.
+
+    Both runs' quadrotor controller is held at a slow pace until the test opens a gate
+    file (tests/slow_controller.py): the busy run is still stepping, however loaded the
+    machine, while the ground station talks to it, and finishes quickly once it is done."""
     sc = load_scenario("seed-delay-1s")
     gs, quiet_gs = RawGroundStation(), RawGroundStation()
+    gate = tmp_path / "gate"
+    args = ("--duration", "20", "--quad-controller", "tests/slow_controller.py:GatedQuadController")
+    env = {GATE_ENV: str(gate)}
     with (
-        TandemRun(tmp_path / "busy", "seed-delay-1s", "--duration", "60", gcs_port=gs.port) as busy,
-        TandemRun(tmp_path / "quiet", "seed-delay-1s", "--duration", "60",
-                  gcs_port=quiet_gs.port) as quiet,
+        TandemRun(tmp_path / "busy", "seed-delay-1s", *args, gcs_port=gs.port, cwd=ROOT,
+                  env=env) as busy,
+        TandemRun(tmp_path / "quiet", "seed-delay-1s", *args, gcs_port=quiet_gs.port, cwd=ROOT,
+                  env=env) as quiet,
     ):  # fmt: skip
         stop = threading.Event()
 
@@ -316,6 +608,7 @@ def test_lockstep_run_lists_refuses_answers_home_and_stays_bit_identical(tmp_pat
         drain.start()
         try:
             _wait_both(gs)
+            first = gs.wait_for(_is("GLOBAL_POSITION_INT", QUAD), 30.0).time_boot_ms
             for sysid, vehicle in ((QUAD, "quad"), (UGV, "ugv")):
                 got = gs.all_params(sysid)
                 table = PARAMS[vehicle]
@@ -335,10 +628,14 @@ def test_lockstep_run_lists_refuses_answers_home_and_stays_bit_identical(tmp_pat
                 assert ack.result == mavlink2.MAV_RESULT_ACCEPTED
                 home = gs.wait_for(_is("HOME_POSITION", sysid))
                 assert home.latitude == round(DEFAULT_HOME[0] * 1e7)
+            last = gs.wait_for(_is("GLOBAL_POSITION_INT", QUAD)).time_boot_ms
+            assert last > first, "the sim did not step while the ground station talked"
             assert busy.proc.poll() is None, "the run ended before the ground station was done"
+            gate.touch()
             busy.finish()
             quiet.finish()
         finally:
+            gate.touch()
             stop.set()
             drain.join(5)
             gs.close()
@@ -360,7 +657,7 @@ def test_realtime_set_is_applied_at_the_next_step_logged_and_used(tmp_path):
         UGV: [("FS_GRACE_S", 0.5)],
     }  # fmt: skip
     try:
-        with TandemRun(out, "seed-delay-1s", "--realtime", "--duration", "6",
+        with TandemRun(out, "seed-delay-1s", "--realtime", "--duration", str(RT_DURATION_S),
                        gcs_port=gs.port) as run:  # fmt: skip
             _wait_both(gs)
             for sysid, items in sets.items():
@@ -370,6 +667,7 @@ def test_realtime_set_is_applied_at_the_next_step_logged_and_used(tmp_path):
             answer, texts = gs.param_set(QUAD, "LND_DESC_ERR", 50.0)
             assert answer.param_value == pytest.approx(10.0)
             assert texts == ["LND_DESC_ERR not set: 50 is outside [0.001, 10]"]
+            assert run.proc.poll() is None, "the run ended before the ground station was done"
             run.finish()
     finally:
         gs.close()
@@ -403,9 +701,9 @@ def test_realtime_set_is_applied_at_the_next_step_logged_and_used(tmp_path):
     assert math.isclose(sc.noise.position_m, 0.1)
 
 
-def test_without_the_changes_no_descent_starts_by_6_s():
+def test_without_the_changes_no_descent_starts_in_the_real_time_run():
     """The oracle of the test above: the same scenario, unchanged, in the engine."""
     sc = load_scenario("seed-delay-1s")
-    rec = run_inprocess(dataclasses.replace(sc, duration_s=6.0))
+    rec = run_inprocess(dataclasses.replace(sc, duration_s=float(RT_DURATION_S)))
     landing = np.asarray(rec.rows["/landing"]).reshape(-1, len(TOPICS["/landing"].columns))
     assert not np.any(landing[:, 1] == 1)
