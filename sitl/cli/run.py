@@ -541,6 +541,9 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
         print(json.dumps(summary, indent=2))
     else:
         _print_human(summary)
+    if summary.get("ended_by") == "no_data":  # the recorder got nothing to judge
+        print(f"tandem run: no_data: {summary.get('ended_detail')}", file=sys.stderr)
+        return 1
     return 0
 
 
