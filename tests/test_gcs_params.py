@@ -398,7 +398,12 @@ def test_table_names_fit_mavlink_and_values_come_from_the_scenario(vehicle):
         assert s.writable == (p.side != "fixed")
         assert not p.integer or float(s.value).is_integer()
         if s.writable:
-            assert p.lo_value <= s.value <= p.hi_value, p.name
+            assert p.lo_value <= s.lo_value <= s.value <= s.hi_value <= p.hi_value, p.name
+    for name in ("ideal-delay-1s", "ideal-delay-6.2s", "seed-delay-6.2s"):  # the built-ins
+        other = load_scenario(name)
+        for p in PARAMS[vehicle]:
+            lo, hi = param_range(other, p)
+            assert p.side == "fixed" or lo <= p.value(other) <= hi, (name, p.name)
 
 
 def test_noise_off_or_a_controller_without_retune_makes_them_read_only():
@@ -413,14 +418,14 @@ def test_noise_off_or_a_controller_without_retune_makes_them_read_only():
 def test_ranges_follow_the_scenario_and_the_endpoint_refuses_outside_them(gs):
     """A 2 m high, 0.6 x 0.4 m deck and 50 Hz control: the approach stays above the deck,
     the abort margin within half its smaller side, the press above the ground, the
-    attitude filter's gain L·Δt at most 1; the scenario's own value is always allowed."""
+    attitude filter's gain L·Δt at most 1; never wider than the table's range."""
     base = load_scenario("seed-delay-1s")
     sc = dataclasses.replace(
         base, deck=DeckParams(top_m=2.0, length_m=0.6, width_m=0.4), control_rate_hz=50,
         landing=dataclasses.replace(base.landing, approach_altitude_m=1.5),
     )  # fmt: skip
     ranges = {p.name: param_range(sc, p) for p in PARAMS["quad"]}
-    assert ranges["LND_APPR_ALT"] == (1.5, 100.0)  # lo = 2 m deck top, but the scenario's 1.5
+    assert ranges["LND_APPR_ALT"] == (2.0, 100.0)  # the deck top (the scenario's 1.5 m aside)
     assert ranges["LND_ABORT_MRG"] == (0.0, pytest.approx(0.2))
     assert ranges["LND_PRESS_M"] == (0.0, 1.0)  # the table's 1 m is below the 2 m deck top
     assert ranges["EST_ATT_L"] == (0.0, 50.0)

@@ -20,8 +20,9 @@ Who applies a PARAM_SET (`side`):
 
 Rules (`gcs_params`): in lockstep every PARAM_SET is refused (it would make the run
 depend on when a datagram arrives in wall time: not reproducible); in real time a
-writable parameter within its range is applied at the next control step and logged on
-/params. A refusal is answered with PARAM_VALUE of the unchanged value and a STATUSTEXT
+writable parameter within its range (`param_range`: the table's, narrowed by what the
+scenario implies, e.g. the abort margin within the deck) is applied at the next control
+step and logged on /params. A refusal is answered with PARAM_VALUE of the unchanged value and a STATUSTEXT
 giving the reason.
 """
 
@@ -87,13 +88,14 @@ class VehicleParam:
 def param_range(sc: Any, p: VehicleParam) -> tuple[float, float]:
     """The range (lo, hi) a set of `p` must fall in for the resolved scenario `sc`:
     [lo_value, hi_value], narrowed by `limits` (the bounds the scenario implies, e.g.
-    the deck's size), always holding the scenario's own value."""
+    the deck's size). Never wider than the table's range, which is what a controller
+    checks again (`tandem.sitl.procs.controller.ParamsIn`); a scenario's own value may lie
+    outside it (a scenario file is the user's choice, a run-time set is checked)."""
     lo, hi = p.lo_value, p.hi_value
     if p.limits is not None:
         lo_sc, hi_sc = p.limits(sc)
         lo, hi = max(lo, lo_sc), min(hi, hi_sc)
-    value = p.value(sc)
-    return min(lo, value), max(hi, value)
+    return lo, hi
 
 
 def _f(section: str, field: str) -> Callable[[Any], float]:
