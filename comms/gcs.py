@@ -826,6 +826,11 @@ class GcsEndpoint:
             # every parameter is REAL32 (module docstring): another type's bytes, read as
             # a float, would be some other number (an INT32 3 bytewise is 4e-45)
             return f"{spec.name} not set: param_type {param_type} is not REAL32 (9)"
+        return self._value_refusal(spec, value)
+
+    @staticmethod
+    def _value_refusal(spec: GcsParam, value: float) -> str | None:
+        """Why `value` is not one `spec` may take (None: it is)."""
         if not math.isfinite(value):
             return f"{spec.name} not set: {value!r} is not a finite number"
         if not spec.lo_value <= value <= spec.hi_value:

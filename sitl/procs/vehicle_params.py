@@ -22,8 +22,8 @@ Rules (`gcs_params`): in lockstep every PARAM_SET is refused (it would make the 
 depend on when a datagram arrives in wall time: not reproducible); in real time a
 writable parameter within its range (`param_range`: the table's, narrowed by what the
 scenario implies, e.g. the abort margin within the deck) is applied at the next control
-step and logged on /params. A refusal is answered with PARAM_VALUE of the unchanged value and a STATUSTEXT
-giving the reason.
+step and logged on /params. A refusal is answered with PARAM_VALUE of the unchanged
+value and a STATUSTEXT giving the reason.
 """
 
 from __future__ import annotations
