@@ -78,7 +78,12 @@ def parse_address(text: str) -> tuple[str, int]:
 
 
 class LiveView:
-    """The WebSocket server and its channels; `add_rows` as a log writer's (a sink)."""
+    """The WebSocket server and its channels; `add_rows` as a log writer's (a sink).
+
+    host: an address to bind (IPv6 with or without brackets: "::1", "[::1]"); port 0
+    lets the system pick one (`port` then says which). LiveViewError (one line) if the
+    server cannot bind, e.g. the port was taken since `tandem run` checked it.
+    """
 
     def __init__(self, host: str, port: int, geometry: Geometry | None = None,
                  home=DEFAULT_HOME, rate_hz: float = RATE_HZ) -> None:  # fmt: skip

@@ -312,3 +312,26 @@ def test_a_live_view_on_ipv6_loopback_serves_rows_fed_to_it():
 
         _, channels, got, _ = asyncio.run(feed_and_watch())
     _check(channels, got)
+
+
+def test_a_port_taken_after_the_check_is_one_line_at_the_bind():
+    """A port taken between `tandem run`'s check and the server's bind: LiveViewError, one
+    line naming the address (the CLI prints it and exits 2; in SITL the recorder does, and
+    tandem run names the recorder's log line)."""
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        with pytest.raises(LiveViewError) as err:
+            LiveView("127.0.0.1", port)
+    text = str(err.value)
+    assert f"cannot serve on 127.0.0.1:{port}" in text and "\n" not in text, text
+
+
+def test_the_live_flush_divides_the_log_flush():
+    """Watched live, the engine flushes every ≤ 1 s of physics steps, a divisor of the
+    writer's 10,000-step blocks (so the tee can regroup them exactly)."""
+    from tandem.sitl.cli.run import _FLUSH_STEPS, _live_flush_steps
+
+    for rate_hz, steps in ((1000.0, 1000), (300.0, 250), (100.0, 100), (0.5, 1), (5e4, 10_000)):
+        assert _live_flush_steps(rate_hz) == steps and _FLUSH_STEPS % steps == 0
