@@ -193,9 +193,9 @@ def test_inprocess_run_is_served_live_to_a_client_beside_a_slow_and_a_vanished_o
     with open(tmp_path / "run.mcap", "rb") as f:
         logged = [(m.log_time, json.loads(m.data)["message"])
                   for _, _, m in make_reader(f).iter_messages(topics=[LOG_TOPIC])]  # fmt: skip
-    assert [e for e in live_events if first <= e[0] <= last] == [
+    assert sorted(e for e in live_events if first <= e[0] <= last) == sorted(
         e for e in logged if first <= e[0] <= last
-    ]
+    )  # (sent block by block, topic by topic: sorted by time to compare)
     texts = [text for _, text in live_events]
     assert any(t.startswith("descent started") for t in texts), texts
     assert any(t.startswith("touchdown on the deck") for t in texts), texts

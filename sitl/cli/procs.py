@@ -45,7 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
             p.add_argument(
                 "--foxglove",
                 metavar="HOST:PORT",
-                help="serve the run live over the Foxglove WebSocket protocol here",
+                help="serve the run live over the Foxglove WebSocket protocol here "
+                "(an IPv6 host in brackets: [::1]:8765)",
             )
         p.set_defaults(func=_main, process=name)
 
