@@ -498,7 +498,10 @@ class GcsEndpoint:
             except Exception:  # the thread must never die silently and leave a dead link
                 if self._closed or stop.is_set():
                     return
-                logger.exception("sysid %d: wall-clock GCS service", self.sysid)
+                self.counters["wall_errors"] += 1
+                n = self.counters["wall_errors"]
+                if n & (n - 1) == 0:  # the 1st, 2nd, 4th, ...: a repeating fault cannot flood
+                    logger.exception("sysid %d: wall-clock GCS service (error %d)", self.sysid, n)
             stop.wait(WALL_POLL_S)
 
     def update(self, t_s: float, tel: Telemetry) -> None:
@@ -554,10 +557,10 @@ class GcsEndpoint:
         """Stop and join the wall-clock thread, close the socket (idempotent)."""
         if self._closed:
             return
-        atexit.unregister(self._stop_wall)
         if not self._stop_wall():
             logger.warning("sysid %d: the wall-clock thread did not end within %g s",
                            self.sysid, WALL_JOIN_S)  # fmt: skip
+        atexit.unregister(self._stop_wall)  # only now: a signal may interrupt the join
         # a sender holds the lock only to pack and send (never blocking); after a signal
         # interrupted one, do not wait for ever
         locked = self._send_lock.acquire(timeout=WALL_JOIN_S)
