@@ -14,6 +14,7 @@ import itertools
 import json
 import logging
 import math
+import os
 import re
 import select
 import socket
@@ -321,6 +322,27 @@ time.sleep(0.3)
     assert "Traceback" not in proc.stderr and "Fatal" not in proc.stderr, proc.stderr[-2000:]
     gs.read(0.2)
     assert any(m.get_type() == "HEARTBEAT" for _, m in gs.received)
+
+
+def test_a_sim_that_cannot_reach_its_router_stops_its_gcs_thread_and_says_why(gs):
+    """quad-sim's GCS thread is running (it heartbeats) when the Zenoh session fails to
+    open: the sim closes it on the way out, one line, exit 2, no traceback."""
+    env = dict(os.environ, TANDEM_ZENOH_CONNECT_TIMEOUT_S="2")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tandem.sitl.cli", "quad-sim", "seed-delay-1s", "--zenoh",
+         f"tcp/127.0.0.1:{free_tcp_port()}", "--gcs", f"127.0.0.1:{gs.port}"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+    )  # fmt: skip
+    try:
+        gs.wait_for(_is("HEARTBEAT", QUAD), 30.0)  # the thread runs while the session waits
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "cannot reach the Zenoh router" in lines[0], err
 
 
 def test_refuse_param_set_refuses_even_writable_ones_with_a_long_reason_in_chunks(gs):
