@@ -18,6 +18,8 @@ Cost: `add_rows` first asks the SDK whether any client subscribed to any channel
 few hundred ns); if none did, it returns at once, so a run that nobody watches pays
 nothing else. A slow client never blocks the run: `Channel.log` only queues, and the
 SDK drops the oldest data message of a client whose queue (`BACKLOG_MESSAGES`) is full.
+A failure of the view itself (deriving or sending) stops the view with one warning
+(`failure`), never the run or its log (its caller hands the same rows to the log apart).
 
 Fed by the in-process engine (`tandem run --inprocess --foxglove`: its sink, beside the
 log writer) and by the SITL recorder (`tandem recorder --foxglove HOST:PORT`, which
@@ -113,6 +115,7 @@ class LiveView:
             )
         self._last = dict.fromkeys(LIVE_TOPICS, -1)  # last 30 Hz frame sent, per topic
         self.sent = 0  # messages handed to the SDK
+        self.failure: str | None = None  # why the view stopped itself, if it did
         self._closed = False
 
     @property
@@ -130,19 +133,31 @@ class LiveView:
         rows = np.asarray(rows, dtype=np.float64)
         if self._closed or not len(rows) or not self.watched():
             return len(rows)
-        msgs: list[FoxgloveMessage] = self._deriver.add(topic, rows)
-        if topic in self._last:
-            kept, self._last[topic] = decimate(rows, self._last[topic], self.rate_hz)
-            msgs += flat_messages(topic, kept)
-        elif topic in EVENT_TOPICS:
-            msgs += flat_messages(topic, rows)
-        self._send(msgs)
+        try:
+            msgs: list[FoxgloveMessage] = self._deriver.add(topic, rows)
+            if topic in self._last:
+                kept, self._last[topic] = decimate(rows, self._last[topic], self.rate_hz)
+                msgs += flat_messages(topic, kept)
+            elif topic in EVENT_TOPICS:
+                msgs += flat_messages(topic, rows)
+            self._send(msgs)
+        except Exception as exc:  # any failure of the view, not of the run
+            self._fail(exc)
         return len(rows)
 
     def event(self, t_s: float, level: int, name: str, text: str) -> None:
         """A foxglove.Log message on /foxglove/log (as `LogWriter.add_event`)."""
         if not self._closed:
-            self._send([self._deriver.event(t_s, level, name, text)])
+            try:
+                self._send([self._deriver.event(t_s, level, name, text)])
+            except Exception as exc:
+                self._fail(exc)
+
+    def _fail(self, exc: Exception) -> None:
+        """The live view stops, the run and its log go on: one warning with the reason."""
+        self.failure = f"{type(exc).__name__}: {exc}"
+        log.warning("live view on %s stopped (the run goes on): %s", self.url, self.failure)
+        self.close()
 
     def _send(self, msgs: list[FoxgloveMessage]) -> None:
         for m in msgs:

@@ -335,3 +335,36 @@ def test_the_live_flush_divides_the_log_flush():
 
     for rate_hz, steps in ((1000.0, 1000), (300.0, 250), (100.0, 100), (0.5, 1), (5e4, 10_000)):
         assert _live_flush_steps(rate_hz) == steps and _FLUSH_STEPS % steps == 0
+
+
+def test_a_failing_live_view_stops_alone(caplog):
+    """A failure inside the view (here rows of the wrong width, which the log writer
+    would refuse on its own) stops the server with one warning; add_rows still answers
+    (the caller's run and log go on) and the client is disconnected."""
+    with LiveView("127.0.0.1", 0) as live:
+
+        async def scenario():
+            ws = await _connect(live.port, time.monotonic() + 30)
+            channels = {}
+            while "/quad/state" not in channels:
+                m = json.loads(await asyncio.wait_for(ws.recv(), 30))
+                if m["op"] == "advertise":
+                    channels.update({c["topic"]: c for c in m["channels"]})
+            sub = {"id": 0, "channelId": channels["/quad/state"]["id"]}
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [sub]}))
+            deadline = time.monotonic() + 30
+            while not live.watched():
+                assert time.monotonic() < deadline
+                await asyncio.sleep(0.02)
+            assert live.add_rows("/quad/state", np.zeros((10, 3))) == 10  # 3 of 13 columns
+            assert live.failure is not None and "Error" in live.failure  # (its reason)
+            assert live.add_rows("/quad/state", np.zeros((10, 3))) == 10  # closed: ignored
+            with pytest.raises(websockets.ConnectionClosed):
+                while True:
+                    await asyncio.wait_for(ws.recv(), 30)
+
+        with caplog.at_level("WARNING", logger="tandem.sitl.live_view"):
+            asyncio.run(scenario())
+    assert [r.message for r in caplog.records].count(
+        f"live view on {live.url} stopped (the run goes on): {live.failure}"
+    ) == 1
