@@ -550,3 +550,26 @@ def test_forged_samples_for_far_steps_are_counted_not_held(quiet, tmp_path):
     assert w.done["ugv-ctrl"]["radio_future"] == 2000
     assert_complete(run.rows(), DURATION_S)
     assert_same_trajectory(run.rows(), quiet.rows)
+
+
+def test_garbage_ugv_truth_rows_are_dropped_by_the_quad_sim(quiet, tmp_path):
+    """Rows on /ugv/state that cannot be the UGV's (t_s NaN, negative, or a day ahead),
+    put by a client with the run's secret: quad-sim (which reads the UGV's true pose for
+    the deck contact) drops and counts them instead of crashing or keeping them; the
+    quadrotor's trajectory is the one it is alone."""
+    net = Net.free()
+    ncols = len(TOPICS["/ugv/state"].columns)
+    bad = np.zeros((300, ncols))
+    bad[:100, 0] = np.nan
+    bad[100:200, 0] = -1.0
+    bad[200:, 0] = 86_400.0 + np.arange(100)  # far ahead: never the UGV's next poses
+    with started(tmp_path / "run", *net.args()) as run, Watch(net) as w:
+        w.wait_sim_time(1.0, run)
+        for k in range(0, len(bad), 50):
+            w.session.put(net.key("log/ugv/state"), bad[k : k + 50].tobytes(),
+                          congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+        assert run.finish() == 0, run.stderr()[-3000:]
+        w.wait(lambda: "quad-sim" in w.done, "quad-sim's done message", run, 10)
+    assert w.done["quad-sim"]["ugv_truth_rejected"] == 300
+    rows = run.rows()
+    assert rows["/quad/state"].tobytes() == quiet.rows["/quad/state"].tobytes()

@@ -579,10 +579,13 @@ def test_params_in_applies_a_forwarded_change_and_refuses_anything_else(caplog):
 @pytest.mark.parametrize("vehicle", ["quad", "ugv"])
 def test_readme_lists_every_parameter_with_its_unit(vehicle):
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    # each row's name and unit cells ("`NAME` | unit") must appear in the README's table
-    cells = [" | ".join(row.split(" | ")[1:3]) for row in readme_table(vehicle).splitlines()[2:]]
-    missing = [c for c in cells if f"| {c} |" not in readme]
-    assert not missing, f"README.md lacks the {vehicle} parameter rows: {missing[:3]} ..."
+    # the README's table is the parameter table's own rendering, row for row (name, unit,
+    # who sets it, range, meaning): regenerate it with readme_table(vehicle) when it changes
+    rows = readme_table(vehicle).strip("\n").splitlines()
+    missing = [r for r in rows if r not in readme.splitlines()]
+    assert not missing, f"README.md lacks or differs in the {vehicle} parameter rows: {missing[:3]}"
+    table = readme_table(vehicle).strip("\n")
+    assert table in readme, f"the {vehicle} table's rows are out of order in README.md"
 
 
 def test_params_topic_has_numeric_columns_in_the_schema():

@@ -176,10 +176,15 @@ def recorder_main(
     engine = "sitl-realtime" if opts.realtime else "sitl-lockstep"
     wall0 = time.perf_counter()
     live = _live_view(foxglove, sc) if foxglove else None
-    writer = LogWriter(path, foxglove=True)  # the flat topics and Foxglove's well-known ones
-    writer.metadata(METADATA_SCENARIO, sc.to_dict())
-    writer.metadata(METADATA_DESIGN, sc.design.to_dict())
-    writer.metadata(METADATA_ENGINE, {"engine": engine})
+    try:
+        writer = LogWriter(path, foxglove=True)  # the flat topics and Foxglove's well-known
+        writer.metadata(METADATA_SCENARIO, sc.to_dict())
+        writer.metadata(METADATA_DESIGN, sc.design.to_dict())
+        writer.metadata(METADATA_ENGINE, {"engine": engine})
+    except BaseException:
+        if live is not None:  # the view does not outlive a log that could not start
+            live.close()
+        raise
     session = open_bus(opts.endpoint)
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     subs = [
@@ -398,9 +403,11 @@ def recorder_main(
         writer.metadata(METADATA_OUTCOME, {**outcome(rec, end.detail),
                                            "rejected": rejected.table})  # fmt: skip
     finally:
-        writer.close()
-        if live is not None:
-            live.close()
+        try:
+            writer.close()
+        finally:
+            if live is not None:
+                live.close()
         session.put(keys.done("recorder"), json.dumps({"log": str(path)}))
         ready_q.undeclare()
         complete_q.undeclare()

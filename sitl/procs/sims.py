@@ -179,7 +179,9 @@ def _quad_sim(opts: SitlOptions, sc, stop: Stop, stack: contextlib.ExitStack) ->
     stack.callback(truth.close)
     plant = QuadPlant(sc)
     changes = _ParamChanges(gcs, "quad", session, logs, plant, quad_sigmas)
-    ugv_rows: dict[int, list] = {}
+    # the UGV sim runs at most 2N control steps (plus a batch) ahead of us in lockstep
+    ahead = 2 * sc.delay_steps * sc.physics_per_control + 100_000
+    ugv = _UgvTruth(truth, sc.dt_s, ahead, opts.peer_timeout_s)
     t = 0.0
     loop0 = time.perf_counter()
 
@@ -191,7 +193,8 @@ def _quad_sim(opts: SitlOptions, sc, stop: Stop, stack: contextlib.ExitStack) ->
         counters(t)
         logs.flush()
         publish_done(session, "quad-sim", {**ending, **_ports_info("quad-sim", link, gcs),
-                                           "loop_wall_s": time.perf_counter() - loop0},
+                                           "loop_wall_s": time.perf_counter() - loop0,
+                                           "ugv_truth_rejected": ugv.rejected},
                      [logs])  # fmt: skip
 
     try:
@@ -227,11 +230,11 @@ def _quad_sim(opts: SitlOptions, sc, stop: Stop, stack: contextlib.ExitStack) ->
                 if t >= gcs.next_due_s:
                     gcs.update(t, _quad_telemetry(qs, plant.landed))
             if plant.needs_ugv():
-                now, nxt = _ugv_pose(truth, ugv_rows, k, dt, opts.peer_timeout_s)
+                now, nxt = ugv.pose(k)
             else:
                 now = nxt = None
                 if k % 1000 == 0:
-                    _drain(truth, ugv_rows, k, dt)
+                    ugv.drain(k)
             event = plant.step(u, now, nxt)
             logs.add("/environment", (t, *plant.gust, *plant.drag))
             if event is not None:
@@ -285,27 +288,48 @@ def _quad_telemetry(qs: list[float], landed: bool) -> Telemetry:
                      landed_state=_ON_GROUND if landed else _IN_AIR, armed=not landed)  # fmt: skip
 
 
-def _drain(sub: RowSubscriber, rows: dict[int, list], k: int, dt: float) -> None:
-    """Take the UGV truth batches that arrived; forget poses older than step k."""
-    while (item := sub.try_recv()) is not None:
-        _store(rows, item[1], dt)
-    for old in [s for s in rows if s < k]:
-        del rows[old]
+class _UgvTruth:
+    """The UGV's true poses (its /ugv/state rows, keyed by physics step) for the deck
+    contact. Bounded memory: poses older than the step in use are forgotten (and not
+    stored when they arrive late), and rows that cannot be the UGV's — a t_s not finite and
+    ≥ 0, or a step more than `ahead` beyond the current one (the UGV sim is at most the
+    radio's lookahead ahead) — are dropped and counted (`rejected`, in the done message)."""
 
+    def __init__(self, sub: RowSubscriber, dt: float, ahead: int, timeout_s: float) -> None:
+        self.sub, self.dt, self.ahead, self.timeout_s = sub, dt, ahead, timeout_s
+        self.rows: dict[int, list] = {}
+        self.rejected = 0
 
-def _store(rows: dict[int, list], arr: np.ndarray, dt: float) -> None:
-    for row in arr.tolist():
-        rows[round(row[0] / dt)] = row  # keyed by physics step
+    def _store(self, arr: np.ndarray, k: int) -> None:
+        rows, dt, last = self.rows, self.dt, k + self.ahead
+        for row in arr.tolist():
+            t = row[0]
+            s = round(t / dt) if math.isfinite(t) and t >= 0.0 else -1
+            if k <= s <= last:
+                rows[s] = row
+            elif s < 0 or s > last:  # (a pose of a step already past is not needed)
+                self.rejected += 1
+                if self.rejected == 1:
+                    log.warning("quad-sim: a /ugv/state row for t = %r dropped at step %d (not "
+                                "finite and ≥ 0, or too far ahead)", t, k)  # fmt: skip
 
+    def drain(self, k: int) -> None:
+        """Take the batches that arrived; forget poses older than step k."""
+        while (item := self.sub.try_recv()) is not None:
+            self._store(item[1], k)
+        for old in [s for s in self.rows if s < k]:
+            del self.rows[old]
 
-def _ugv_pose(sub: RowSubscriber, rows: dict, k: int, dt: float, timeout_s: float):
-    """The UGV's true [X, Y, θ] at physics steps k and k + 1 (waits for the UGV sim)."""
-    while k not in rows or k + 1 not in rows:
-        item = sub.recv(timeout_s)
-        if item is None:
-            raise _PeerSilentError("ugv-sim", f"no true pose for physics step {k}")
-        _store(rows, item[1], dt)
-    return rows[k][1:4], rows[k + 1][1:4]
+    def pose(self, k: int):
+        """The UGV's true [X, Y, θ] at physics steps k and k + 1 (waits for the UGV sim)."""
+        rows = self.rows
+        rows.pop(k - 1, None)  # used at the step before: one pose per step is kept
+        while k not in rows or k + 1 not in rows:
+            item = self.sub.recv(self.timeout_s)
+            if item is None:
+                raise _PeerSilentError("ugv-sim", f"no true pose for physics step {k}")
+            self._store(item[1], k)
+        return rows[k][1:4], rows[k + 1][1:4]
 
 
 def ugv_sim_main(opts: SitlOptions) -> int:
