@@ -295,7 +295,20 @@ class _Gcs:
 
 
 _GCS: list[_Gcs] = []
-_GCS_PARAMS = {"TANDEM_TAU_S": 1.0, "MPC_XY_P": 0.95, "A": -2.5}
+
+
+_GCS_TABLE: list = []  # the GcsParam table the endpoint was built with
+
+
+def _gcs_params():
+    """The quadrotor's real parameter table (values of seed-delay-1s, real time: writable
+    ones writable), so PARAM_SET's checks (range, integer, read-only) are fuzzed too."""
+    from tandem.sitl.procs.vehicle_params import gcs_params
+    from tandem.sitl.scenario import load_scenario
+
+    return gcs_params(load_scenario("seed-delay-1s"), "quad", True, True)
+
+
 # a bound on the counters' keys: the fixed ones, "rx."/"tx." per known message type
 _GCS_KEYS_MAX = 2 * len(gcs.mavlink2.mavlink_map) + 16
 
@@ -314,8 +327,9 @@ def _close_gcs() -> None:
 def _gcs() -> _Gcs:
     if not _GCS:
         sink = _udp()
+        _GCS_TABLE[:] = _gcs_params()
         ep = gcs.GcsEndpoint(1, "quadrotor", remote=sink.getsockname(),
-                             params=_GCS_PARAMS)  # fmt: skip
+                             params=_GCS_TABLE)  # fmt: skip
         client = _udp()
         _GCS.append(_Gcs(ep, client, sink))
         if _close_gcs not in _CLOSERS:
@@ -329,10 +343,16 @@ def _gcs_seeds() -> list[bytes]:
     msgs = [
         mv.heartbeat_encode(m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID, 0, 0, 0),
         mv.param_request_list_encode(1, 1),
-        mv.param_request_read_encode(1, 1, b"TANDEM_TAU_S", -1),
+        mv.param_request_read_encode(1, 1, b"TND_DELAY_S", -1),
         mv.param_request_read_encode(1, 1, b"", 2),
-        mv.param_set_encode(1, 1, b"MPC_XY_P", 1.5, m.MAV_PARAM_TYPE_REAL32),
-        mv.param_set_encode(1, 1, b"MPC_XY_P", float("nan"), m.MAV_PARAM_TYPE_REAL32),
+        mv.param_set_encode(1, 1, b"LND_DESC_ERR", 0.5, m.MAV_PARAM_TYPE_REAL32),  # accepted
+        mv.param_set_encode(1, 1, b"LND_DESC_ERR", float("nan"), m.MAV_PARAM_TYPE_REAL32),
+        mv.param_set_encode(1, 1, b"LND_DESC_ERR", 50.0, m.MAV_PARAM_TYPE_REAL32),  # range
+        mv.param_set_encode(1, 1, b"TND_DELAY_S", 2.0, m.MAV_PARAM_TYPE_REAL32),  # read-only
+        mv.param_set_encode(1, 1, b"LND_DESC_ERR", 3.0, m.MAV_PARAM_TYPE_INT32),  # type
+        mv.command_long_encode(1, 1, m.MAV_CMD_GET_HOME_POSITION, 0, 0, 0, 0, 0, 0, 0, 0),
+        mv.command_long_encode(1, 1, m.MAV_CMD_REQUEST_MESSAGE, 0,
+                               m.MAVLINK_MSG_ID_HOME_POSITION, 0, 0, 0, 0, 0, 0),
         mv.command_long_encode(1, 1, m.MAV_CMD_REQUEST_MESSAGE, 0,
                                m.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0),
         mv.command_long_encode(1, 0, m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 0, 1,
@@ -363,7 +383,13 @@ def target_gcs_datagram(data: bytes) -> None:
     _require(c["rx_datagrams"] == before[0] + 1, "datagram not counted")
     _require(c["rx_messages"] + c["rx_bad"] + c["rx_ignored"] > before[1],
              "datagram neither accepted nor counted as rejected")  # fmt: skip
+    g.ep.take_param_changes()  # as the sim does at its next control step
     _require(all(math.isfinite(v) for v in g.ep.params.values()), "a parameter is not finite")
+    for q in _GCS_TABLE:  # an accepted set stays in the table's range (and whole if integer)
+        v = g.ep.params[q.name]
+        _require(v == q.value or (q.writable and q.lo_value <= v <= q.hi_value
+                                  and (not q.integer or v == int(v))),
+                 f"{q.name} = {v!r} outside what PARAM_SET may give it")  # fmt: skip
     if len(c) > _GCS_KEYS_MAX:  # start afresh, so the rest of the run still checks
         _GCS_TOTALS["counter_keys_exceeded"] += 1
         _GCS_TOTALS.update({k: v for k, v in c.items() if not k.startswith(("rx.", "tx."))})
