@@ -1,7 +1,15 @@
 """Shared fixtures: engine runs are cached per session (each takes seconds); helpers for
 tests that start real processes (free loopback ports, process groups, the processes and
 UDP ports of one run found through /proc, never by name machine-wide, so that tests run
-side by side under `pytest -n 2`)."""
+side by side under `pytest -n 2`).
+
+Scheduling (`pytest -n 2` on two cores): a test whose body runs the SITL in real time
+(its source says "realtime") is marked `realtime` and runs at the normal CPU priority;
+every other test runs at niceness 10 (inherited by the processes it starts), so a lockstep
+run or a browser on the other worker, which take every cycle they get, cannot starve a
+real-time run into late samples (seen: 1,893 late steps, 0.32 s late, in a 40 s real-time
+run beside a lockstep one). Needs root to go back from 10 to 0 (CI is root); otherwise
+priorities are left alone."""
 
 from __future__ import annotations
 
@@ -20,6 +28,32 @@ import pytest
 
 from tandem.sitl.scenario import load_scenario
 from tandem.sitl.sim.engine import run_inprocess
+
+_NICE_OTHERS = 10
+
+
+def pytest_collection_modifyitems(config, items):
+    import inspect
+
+    for item in items:
+        fn = getattr(item, "function", None)
+        try:
+            src = inspect.getsource(fn) if fn is not None else ""
+        except (OSError, TypeError):
+            src = ""
+        if "realtime" in src:
+            item.add_marker(pytest.mark.realtime)
+
+
+def _set_niceness(value: int) -> None:
+    with contextlib.suppress(OSError):  # without privilege going down is refused: leave it
+        os.setpriority(os.PRIO_PROCESS, 0, value)
+
+
+def pytest_runtest_setup(item):
+    if os.geteuid() != 0:
+        return
+    _set_niceness(0 if item.get_closest_marker("realtime") else _NICE_OTHERS)
 
 
 @functools.cache
