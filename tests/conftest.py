@@ -4,11 +4,13 @@ UDP ports of one run found through /proc, never by name machine-wide, so that te
 side by side under `pytest -n 2`).
 
 Scheduling (`pytest -n 2` on two cores): a test whose body runs the SITL in real time
-(its source says "realtime") is marked `realtime` and runs at the normal CPU priority;
-every other test runs at niceness 10 (inherited by the processes it starts), so a lockstep
-run or a browser on the other worker, which take every cycle they get, cannot starve a
-real-time run into late samples (seen: 1,893 late steps, 0.32 s late, in a 40 s real-time
-run beside a lockstep one). Needs root to go back from 10 to 0 (CI is root); otherwise
+(its source says "realtime") is marked `realtime`; these run one after the other on one
+worker (xdist group "realtime", `--dist loadgroup` in pyproject's addopts) at the normal
+CPU priority, and every other test runs at niceness 10 (inherited by the processes it
+starts), so neither a second real-time run nor a lockstep run or a browser on the other
+worker, which take every cycle they get, can starve a real-time run into late samples
+(seen in clean-clone CI runs: 1,567–1,893 late steps, up to 0.43 s late, in a 40 s
+real-time run). Niceness needs root to go back from 10 to 0 (CI is root); otherwise
 priorities are left alone."""
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from tandem.sitl.sim.engine import run_inprocess
 _NICE_OTHERS = 10
 
 
+@pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the xdist_group marks
 def pytest_collection_modifyitems(config, items):
     import inspect
 
@@ -43,6 +46,7 @@ def pytest_collection_modifyitems(config, items):
             src = ""
         if "realtime" in src:
             item.add_marker(pytest.mark.realtime)
+            item.add_marker(pytest.mark.xdist_group("realtime"))
 
 
 def _set_niceness(value: int) -> None:

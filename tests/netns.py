@@ -27,7 +27,6 @@ ping HOST --count N`` (round-trip times in seconds as JSON).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import itertools
 import json
 import os
@@ -250,7 +249,9 @@ class TwoHosts:
         except subprocess.TimeoutExpired:
             pass
         finally:
-            _reap(procs)
+            from tests.conftest import reap  # (lazy: this file also runs as a script)
+
+            reap(procs)
         if late is not None:
             raise TimeoutError(f"{late} still running after the run's time: see {out}/*.log")
         return {name: p.returncode for name, p in procs.items()}
@@ -263,22 +264,6 @@ class TwoHosts:
             return (f"{asked}: userspace relay in namespace {self.m} (the kernel refused "
                     f"netem: {self.netem_error})")  # fmt: skip
         return f"{asked}: tc netem on both veth ends"
-
-
-def _reap(procs: dict[str, subprocess.Popen], grace_s: float = 5.0) -> None:
-    """SIGINT every group still running, then SIGKILL what outlives grace_s; wait for all."""
-    for p in procs.values():
-        if p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGINT)
-    deadline = time.monotonic() + grace_s
-    for p in procs.values():
-        try:
-            p.wait(timeout=max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
 
 
 def link_counts(hosts: TwoHosts) -> dict:

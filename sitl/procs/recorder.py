@@ -90,6 +90,7 @@ DIED_GRACE_S = 0.3  # a token gone without a done message: wait this long for a 
 CUT_GRACE_S = 8.0  # cut short: wait at most this long for the vehicles' end (> launcher's 5 s)
 DRAIN_S = 0.2  # cut short: then take rows in flight until none came for this long
 DRAIN_MAX_S = 1.0  # ... or for at most this long (a process still running keeps sending)
+STOPPED_DRAIN_MAX_S = 0.4  # stopped by a signal: the same, for at most this long
 _TICK_S = 0.05  # the loop's longest wait for a message
 RECENT_BATCHES = 8  # a batch equal to one of the last this many of its key is a repeat
 _ALIVE, _WORD = "\0alive", "\0word"  # inbox keys of a liveliness change, a launcher word
@@ -326,6 +327,18 @@ def recorder_main(
             elif topic == "/ugv/state":
                 relative(rel.add("b", arr))
 
+    def drain(max_s: float = DRAIN_MAX_S) -> None:
+        """Take the rows queued and in flight until none came for DRAIN_S (at most max_s:
+        a live process keeps sending)."""
+        quiet_until = time.monotonic() + DRAIN_S
+        drain_end = time.monotonic() + max_s
+        while time.monotonic() < min(quiet_until, drain_end):
+            try:
+                handle(*inbox.get(timeout=DRAIN_S))
+                quiet_until = time.monotonic() + DRAIN_S
+            except queue.Empty:
+                break
+
     flush.due = False
     last_flush = time.monotonic()
     try:
@@ -363,16 +376,14 @@ def recorder_main(
                     flush()
                     last_flush = now
             if end.cause is not None:  # rows still in flight from the processes' last flush
-                quiet_until = time.monotonic() + DRAIN_S
-                drain_end = time.monotonic() + DRAIN_MAX_S  # a live process keeps sending
-                while time.monotonic() < min(quiet_until, drain_end):
-                    try:
-                        handle(*inbox.get(timeout=DRAIN_S))
-                        quiet_until = time.monotonic() + DRAIN_S
-                    except queue.Empty:
-                        break
+                drain()
         except KeyboardInterrupt:
             end.interrupted()
+            # stopped by a signal (or the launcher's end) with the producers, which flush
+            # their last rows as they stop: keep what already arrived and what is in
+            # flight (later signals are ignored: `Stop`); briefly: an orphaned process is
+            # ended ORPHAN_DEADLINE_S (1.5 s) after the launcher's death
+            drain(STOPPED_DRAIN_MAX_S)
         flush(force_all=True)
         rows = {
             t: np.concatenate(b) if b else np.empty((0, len(TOPICS[t].columns)))
