@@ -12,15 +12,16 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 from tests.conftest import free_tcp_port, free_udp_ports
 
-__all__ = ["RawGroundStation", "TandemRun", "mavlink2"]
+__all__ = ["RawGroundStation", "TandemRun", "mavlink2", "reading_in_background"]
 
 REAL32 = mavlink2.MAV_PARAM_TYPE_REAL32
 
@@ -176,3 +177,22 @@ class TandemRun:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+@contextlib.contextmanager
+def reading_in_background(gs: RawGroundStation, period_s: float = 0.05) -> Iterator[None]:
+    """While the block runs, a thread reads gs every period_s (what arrives is kept in
+    `gs.received`, and the socket's buffer never fills); stopped and joined at the end."""
+    stop = threading.Event()
+
+    def loop() -> None:
+        while not stop.is_set():
+            gs.read(period_s)
+
+    reader = threading.Thread(target=loop, name="gcs-reader")
+    reader.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        reader.join(5)

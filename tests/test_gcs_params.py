@@ -51,7 +51,7 @@ from tandem.sitl.sim.control_step import build_controllers
 from tandem.sitl.sim.engine import run_inprocess
 from tandem.vehicles.landing import DeckParams
 from tests.conftest import free_tcp_port
-from tests.gcs_helpers import RawGroundStation, TandemRun, mavlink2
+from tests.gcs_helpers import RawGroundStation, TandemRun, mavlink2, reading_in_background
 from tests.slow_controller import GATE_ENV
 
 pytestmark = pytest.mark.timeout(120)
@@ -627,15 +627,9 @@ def test_lockstep_run_lists_refuses_answers_home_and_stays_bit_identical(tmp_pat
                   env=env) as busy,
         TandemRun(tmp_path / "quiet", "seed-delay-1s", *args, gcs_port=quiet_gs.port, cwd=ROOT,
                   env=env) as quiet,
+        contextlib.closing(quiet_gs),
+        reading_in_background(quiet_gs, 0.1),  # the quiet run's ground station only listens
     ):  # fmt: skip
-        stop = threading.Event()
-
-        def listen() -> None:  # the quiet run's ground station only listens
-            while not stop.is_set():
-                quiet_gs.read(0.1)
-
-        drain = threading.Thread(target=listen)
-        drain.start()
         try:
             _wait_both(gs)
             first = gs.wait_for(_is("GLOBAL_POSITION_INT", QUAD), 30.0).time_boot_ms
@@ -666,10 +660,7 @@ def test_lockstep_run_lists_refuses_answers_home_and_stays_bit_identical(tmp_pat
             quiet.finish()
         finally:
             gate.touch()
-            stop.set()
-            drain.join(5)
             gs.close()
-            quiet_gs.close()
     assert _rows(tmp_path / "busy", "/params").shape[0] == 0
     for topic in ("/quad/state", "/ugv/state", "/quad/command"):
         a, b = _rows(tmp_path / "busy", topic), _rows(tmp_path / "quiet", topic)

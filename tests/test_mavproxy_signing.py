@@ -41,7 +41,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -52,7 +51,7 @@ from tandem.analysis.logformat.schema import TOPICS
 from tandem.comms.signing import key_from_passphrase, wall_timestamp
 from tandem.sitl.procs.vehicle_params import PARAMS
 from tests.conftest import free_udp_ports
-from tests.gcs_helpers import RawGroundStation, TandemRun, mavlink2
+from tests.gcs_helpers import RawGroundStation, TandemRun, mavlink2, reading_in_background
 from tests.test_real_clients import QUAD, UGV, VEHICLE, _Lines, _mavproxy
 
 pytestmark = pytest.mark.timeout(150)
@@ -164,22 +163,15 @@ def test_mavproxy_with_the_passphrase_sees_both_vehicles_and_gets_answers(tmp_pa
     key_file.write_text(f"  {PASSPHRASE}\n")  # surrounding white space is stripped
     port = free_udp_ports(1)[0]
     tap = RawGroundStation()
-    stop = threading.Event()
-
-    def listen() -> None:
-        while not stop.is_set():
-            tap.read(0.05)
-
-    tapper = threading.Thread(target=listen)
-    tapper.start()
     found: dict[str, dict] = {}
     wall: dict[str, float] = {}  # when each step ended (wall s since the run started)
     mp = None
     t_start = time.monotonic()
     try:
-        with TandemRun(tmp_path / "run", "seed-delay-1s", "--realtime", "--duration",
-                       f"{RUN_S:g}", "--signing-key", str(key_file), gcs_port=port,
-                       cwd=ROOT) as run:  # fmt: skip
+        with reading_in_background(tap), TandemRun(
+            tmp_path / "run", "seed-delay-1s", "--realtime", "--duration", f"{RUN_S:g}",
+            "--signing-key", str(key_file), gcs_port=port, cwd=ROOT,
+        ) as run:  # fmt: skip
             # 1. another passphrase: hears the vehicles, its requests are not answered
             start = len(tap.received)
             mp = _MavProxy(port, tap.port, tmp_path, f'signing key "{OTHER}"')
@@ -230,8 +222,6 @@ def test_mavproxy_with_the_passphrase_sees_both_vehicles_and_gets_answers(tmp_pa
     finally:
         if mp is not None:
             mp.stop()
-        stop.set()
-        tapper.join(5)
         tap.close()
     print(f"wall s: {wall}")
     for session in ("other", "none"):

@@ -94,7 +94,7 @@ from tandem.analysis.logformat.reader import read_log  # noqa: E402
 from tandem.analysis.logformat.schema import TOPICS  # noqa: E402
 from tandem.sitl.scenario import load_scenario  # noqa: E402
 from tests.conftest import free_udp_ports  # noqa: E402
-from tests.gcs_helpers import RawGroundStation, TandemRun  # noqa: E402
+from tests.gcs_helpers import RawGroundStation, TandemRun, reading_in_background  # noqa: E402
 from tests.slow_controller import STALL_AT_S  # noqa: E402
 
 
@@ -181,14 +181,6 @@ def test_mavproxy_lists_params_and_keeps_the_link_of_a_slow_lockstep_run(tmp_pat
     run ends and the sims fall silent)."""
     port = free_udp_ports(1)[0]
     tap = RawGroundStation()
-    stop = threading.Event()
-
-    def listen() -> None:
-        while not stop.is_set():
-            tap.read(0.05)
-
-    tapper = threading.Thread(target=listen)
-    tapper.start()
     mavproxy = subprocess.Popen(
         [sys.executable, _mavproxy(), f"--master=udpin:127.0.0.1:{port}",
          f"--out=udp:127.0.0.1:{tap.port}", "--no-state", "--mav20", "--source-system=255",
@@ -210,9 +202,11 @@ def test_mavproxy_lists_params_and_keeps_the_link_of_a_slow_lockstep_run(tmp_pat
                    for _, m in list(tap.received))  # fmt: skip
 
     try:
-        with TandemRun(tmp_path / "run", "seed-delay-1s", "--duration", "3",
-                       "--quad-controller", "tests/slow_controller.py:SlowQuadController",
-                       gcs_port=port, cwd=ROOT) as run:  # fmt: skip
+        with reading_in_background(tap), TandemRun(
+            tmp_path / "run", "seed-delay-1s", "--duration", "3",
+            "--quad-controller", "tests/slow_controller.py:SlowQuadController",
+            gcs_port=port, cwd=ROOT,
+        ) as run:  # fmt: skip
             listed = {}
             for sysid in (QUAD, UGV):
                 vehicle = VEHICLE[sysid]
@@ -230,8 +224,6 @@ def test_mavproxy_lists_params_and_keeps_the_link_of_a_slow_lockstep_run(tmp_pat
             summary = run.finish(timeout_s=90)
     finally:
         _stop(mavproxy)
-        stop.set()
-        tapper.join(5)
         tap.close()
     for vehicle, lines in listed.items():
         shown = {line.split()[-2] for line in lines if len(line.split()) >= 2}
