@@ -69,14 +69,15 @@ async def _connect(port: int, deadline: float, host: str = "127.0.0.1"):
 
 async def _watch(port: int, want: int, timeout_s: float, idle_port_client: bool = False,
                  until_text: str | None = None, host: str = "127.0.0.1",
-                 proc: subprocess.Popen | None = None):  # fmt: skip
+                 proc: subprocess.Popen | None = None, interrupt: bool = False):  # fmt: skip
     """Connect, subscribe to every channel, and collect until each periodic topic has
     `want` messages (and, with until_text, a /foxglove/log message holds it). Returns
     (server info, channels by topic, topic → [(log time ns, payload bytes)], topic →
     [arrival time, monotonic s]). idle_port_client: also a client that subscribes to
     everything and never reads (a slow viewer: TCP backs up, the SDK drops its oldest),
     and one that subscribes and vanishes (a TCP reset, no close handshake). proc: the run,
-    which must still be going when the last message needed has come."""
+    which must still be going when the last message needed has come; interrupt: it is sent
+    SIGINT at that moment (before the close handshake, which can outlast a fast run)."""
     deadline = time.monotonic() + timeout_s
     ws = await _connect(port, deadline, host)
     idle = await _connect(port, deadline, host) if idle_port_client else None
@@ -116,6 +117,8 @@ async def _watch(port: int, want: int, timeout_s: float, idle_port_client: bool 
                 if gone is not None and len(got[TF_TOPIC]) == 5:
                     gone.transport.abort()  # vanishes mid-stream
         assert proc is None or proc.poll() is None, "the run ended before the client had it"
+        if interrupt:
+            proc.send_signal(signal.SIGINT)  # Ctrl-C: the log closed, the live view stopped
         return info, channels, got, arrived
     finally:
         await ws.close()
@@ -174,13 +177,13 @@ def test_inprocess_run_is_served_live_to_a_client_beside_a_slow_and_a_vanished_o
     topic: a client that never reads and one that vanishes (TCP reset) beside it do not
     hold the run up; the events served live are the log's own in the window watched."""
     port = free_tcp_port()
-    proc = _start(["seed-delay-1s", "--inprocess", "--duration", "400", "--foxglove",
+    proc = _start(["seed-delay-1s", "--inprocess", "--duration", "3600", "--foxglove",
                    str(port)], tmp_path)  # fmt: skip
     try:
         info, channels, got, _ = asyncio.run(_watch(
-            port, 60, 150, idle_port_client=True, until_text="touchdown on the deck", proc=proc
+            port, 60, 150, idle_port_client=True, until_text="touchdown on the deck", proc=proc,
+            interrupt=True,
         ))  # fmt: skip
-        proc.send_signal(signal.SIGINT)  # Ctrl-C: the log closed, the live view stopped
     finally:
         _, err = _finish(proc, 120)
     assert proc.returncode == 128 + signal.SIGINT, err[-3000:]

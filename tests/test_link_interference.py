@@ -368,12 +368,15 @@ def _junk(rng: random.Random) -> list[bytes]:
 
 
 class _Flood(threading.Thread):
-    """Sends ~`total` datagrams to the run's sim ports and every port its vehicles own."""
+    """Sends junk datagrams to the run's sim ports and every port its vehicles own, in
+    bursts 10 ms apart, until stopped (or `total` sent); `first_s`/`last_s`: monotonic
+    times of its first and last datagram."""
 
-    def __init__(self, fixed: list[int], total: int = 20_000) -> None:
+    def __init__(self, fixed: list[int], total: int = 1_000_000) -> None:
         super().__init__(daemon=True)
         self.fixed, self.total, self.session = fixed, total, None
         self.stop, self.sent, self.targets = threading.Event(), 0, set(fixed)
+        self.first_s = self.last_s = None
 
     def run(self) -> None:
         rng = random.Random(7)
@@ -391,11 +394,14 @@ class _Flood(threading.Thread):
                         self.sent += 1
                     except OSError:
                         pass
+            self.first_s = now if self.first_s is None else self.first_s
+            self.last_s = time.monotonic()
             time.sleep(0.01)
         s.close()
 
 
-def _tandem_run(out: Path, flood: _Flood | None = None) -> tuple[dict, float]:
+def _tandem_run(out: Path, flood: _Flood | None = None) -> tuple[dict, float, float]:
+    """(summary, wall s, monotonic s the run ended)."""
     q, u, g = free_udp_ports(3)
     cmd = [sys.executable, "-m", "tandem.sitl.cli", "run", "seed-delay-1s", "--duration", "10",
            "--out", str(out), "--quiet", "--json", "--force", "--ports", f"{q},{u}",
@@ -410,6 +416,7 @@ def _tandem_run(out: Path, flood: _Flood | None = None) -> tuple[dict, float]:
         flood.session = proc.pid
     try:
         stdout, stderr = proc.communicate(timeout=150)
+        ended_s = time.monotonic()
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, 9)
@@ -418,13 +425,13 @@ def _tandem_run(out: Path, flood: _Flood | None = None) -> tuple[dict, float]:
             flood.stop.set()
             flood.join(5)
     assert proc.returncode == 0, stderr[-3000:]
-    return json.loads(stdout), time.monotonic() - t0
+    return json.loads(stdout), ended_s - t0, ended_s
 
 
 @pytest.fixture(scope="module")
 def quiet_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("quiet")
-    summary, wall = _tandem_run(out)
+    summary, wall, _ = _tandem_run(out)
     return out / "run.mcap", summary, wall
 
 
@@ -435,8 +442,10 @@ def test_a_flooded_lockstep_run_is_bit_identical_to_a_quiet_one(quiet_run, tmp_p
 
     quiet_log, _, quiet_wall = quiet_run
     flood = _Flood([])
-    summary, wall = _tandem_run(tmp_path, flood)
-    assert flood.sent >= 15_000, f"only {flood.sent} datagrams sent"
+    summary, wall, ended_s = _tandem_run(tmp_path, flood)
+    # flooded from before the launch to the end of the run, however fast the run went
+    assert flood.sent >= 3_000 and flood.sent < flood.total, flood.sent
+    assert flood.last_s >= ended_s - 0.5, (flood.last_s, ended_s)
     assert len(flood.targets) >= 6, flood.targets  # 2 sim links, 2 GCS endpoints, 2 ctrls
     a, b = read_log(quiet_log).rows, read_log(tmp_path / "run.mcap").rows
     for topic in ("/quad/state", "/ugv/state"):
