@@ -11,7 +11,16 @@ starts), so neither a second real-time run nor a lockstep run or a browser on th
 worker, which take every cycle they get, can starve a real-time run into late samples
 (seen in clean-clone CI runs: 1,567–1,893 late steps, up to 0.43 s late, in a 40 s
 real-time run). Niceness needs root to go back from 10 to 0 (CI is root); otherwise
-priorities are left alone."""
+priorities are left alone.
+
+Niceness only ranks processes of one scheduling autogroup, and with the kernel's
+autogroups on (`/proc/sys/kernel/sched_autogroup_enabled`, on in Debian's kernels) every
+new session is its own group given an equal share: the launcher starts each process of a
+run in a session of its own, so a nice-10 lockstep run on the other worker weighed as
+much as the real-time run (eight nice-10 busy loops in their own sessions slowed a 30 s
+real-time run to 0.50x real time, 26,258 of 58,050 radio samples late; with autogroups off,
+1.00x and none late). So, as root, the test session turns autogroups off while it runs
+and puts back what it found at the end (the report header says so)."""
 
 from __future__ import annotations
 
@@ -32,6 +41,32 @@ from tandem.sitl.scenario import load_scenario
 from tandem.sitl.sim.engine import run_inprocess
 
 _NICE_OTHERS = 10
+_AUTOGROUP = Path("/proc/sys/kernel/sched_autogroup_enabled")
+_AUTOGROUP_WAS = pytest.StashKey[str]()  # what the test session found, to put back
+
+
+def pytest_configure(config):
+    if hasattr(config, "workerinput") or os.geteuid() != 0:  # the xdist controller does it
+        return
+    with contextlib.suppress(OSError):
+        was = _AUTOGROUP.read_text().strip()
+        if was != "0":
+            _AUTOGROUP.write_text("0")
+            config.stash[_AUTOGROUP_WAS] = was
+
+
+def pytest_unconfigure(config):
+    was = config.stash.get(_AUTOGROUP_WAS, None)
+    if was is not None:
+        with contextlib.suppress(OSError):
+            _AUTOGROUP.write_text(was)
+        del config.stash[_AUTOGROUP_WAS]
+
+
+def pytest_report_header(config):
+    if config.stash.get(_AUTOGROUP_WAS, None) is not None:
+        return "scheduling: kernel autogroups off for this test session (niceness ranks tests)"
+    return None
 
 
 @pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the xdist_group marks
