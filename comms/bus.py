@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
+from tandem.comms.address import AddressError, locator_address, split_host_port
 from tandem.comms.errors import CommsError
 
 __all__ = [
@@ -256,14 +257,17 @@ def read_zenoh_config(path: str) -> zenoh.Config:
 def _tcp_reachable(endpoint: str, timeout_s: float) -> bool:
     """Whether a tcp/ or tls/ endpoint's port accepts a TCP connection within timeout_s
     (False for other protocols and on any error)."""
-    proto, _, address = endpoint.partition("/")
-    host, _, port = address.split("#", 1)[0].split("?", 1)[0].rpartition(":")
-    if proto not in ("tcp", "tls") or not host or timeout_s <= 0:
+    try:
+        proto, address = locator_address(endpoint)
+        host, port = split_host_port(address, endpoint)
+    except AddressError:
+        return False
+    if proto not in ("tcp", "tls") or timeout_s <= 0:
         return False
     try:
-        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+        with socket.create_connection((host, port), timeout=timeout_s):
             return True
-    except (OSError, ValueError):
+    except OSError:
         return False
 
 

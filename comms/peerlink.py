@@ -56,26 +56,27 @@ class PeerLinkSpec:
     port: int
 
     def __str__(self) -> str:
-        return f"{self.kind}:{self.host}:{self.port}"
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"{self.kind}:{host}:{self.port}"
 
 
 def parse_peer_link(text: str) -> PeerLinkSpec:
     """``udp:HOST:PORT``, ``udpout:HOST:PORT`` or ``serial:DEVICE:BAUD`` → PeerLinkSpec."""
+    from tandem.comms.address import PortOutOfRangeError, split_host_port
+
+    expected = (f"--peer-link {text!r}: expected udp:BIND_HOST:PORT, udpout:HOST:PORT or "
+                "serial:DEVICE:BAUD")  # fmt: skip
     kind, sep, rest = text.partition(":")
-    host, sep2, port = rest.rpartition(":")
-    if not sep or not sep2 or kind not in _KINDS or not host:
-        raise CommsError(
-            f"--peer-link {text!r}: expected udp:BIND_HOST:PORT, udpout:HOST:PORT or "
-            "serial:DEVICE:BAUD"
-        )
-    try:
-        n = int(port)
-    except ValueError:
-        n = -1
+    if not sep or kind not in _KINDS:
+        raise CommsError(expected)
     if kind == "serial":
         raise CommsError(f"--peer-link {text!r}: serial links are not supported yet (use udp)")
-    if not (0 if kind == "udp" else 1) <= n < 65536:  # udp:HOST:0 listens on a free port
-        raise CommsError(f"--peer-link {text!r}: the port must be 1..65535")
+    try:  # udp:HOST:0 listens on a free port
+        host, n = split_host_port(rest, "--peer-link", min_port=0 if kind == "udp" else 1)
+    except PortOutOfRangeError as exc:
+        raise CommsError(f"--peer-link {text!r}: the port must be {exc.min_port}..65535") from None
+    except ValueError:
+        raise CommsError(expected) from None
     return PeerLinkSpec(kind, host, n)
 
 

@@ -68,15 +68,12 @@ class LiveViewError(Exception):
 def parse_address(text: str) -> tuple[str, int]:
     """HOST:PORT (an IPv6 host in brackets, [::1]:8765) → (host, port), the host without
     brackets; LiveViewError (one line) if it is not that."""
-    host, _, port = text.rpartition(":")
-    if host.startswith("[") and host.endswith("]"):
-        host = host[1:-1]
-    elif ":" in host:
-        host = ""  # an IPv6 address without brackets: its port is ambiguous
-    if not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise LiveViewError(f"--foxglove must be HOST:PORT ([HOST]:PORT for IPv6) with a port "
-                            f"in 1..65535, got {text!r}")  # fmt: skip
-    return host, int(port)
+    from tandem.comms.address import AddressError, split_host_port
+
+    try:
+        return split_host_port(text, "--foxglove")
+    except AddressError as exc:
+        raise LiveViewError(str(exc)) from None
 
 
 class LiveView:

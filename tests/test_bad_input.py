@@ -65,7 +65,7 @@ def test_bad_run_settings_are_one_line_at_once(tmp_path, engine, args, message):
     [
         (("--gcs", "127.0.0.1:99999"), "--gcs 127.0.0.1:99999: port 99999 is out of range"),
         (("--gcs", "127.0.0.1:0"), "port 0 is out of range"),
-        (("--gcs", "14550"), "--gcs must be HOST:PORT, got '14550'"),
+        (("--gcs", "14550"), "--gcs must be HOST:PORT ([HOST]:PORT for IPv6), got '14550'"),
         (("--gcs", "no-such-host.invalid:14550"), "cannot resolve no-such-host.invalid"),
         (("--zenoh", "garbage"), "--zenoh garbage: expected PROTO/ADDRESS"),
         (("--zenoh", "tcp/127.0.0.1:99999"), "port 99999 is out of range"),
@@ -85,7 +85,8 @@ def test_bad_sitl_addresses_are_one_line_before_any_process(tmp_path, args, mess
 @pytest.mark.parametrize(
     ("gcs", "message"),
     [
-        ("127.0.0.1:99999", "--gcs must be HOST:PORT with a port in 1..65535"),
+        ("127.0.0.1:99999", "--gcs 127.0.0.1:99999: port 99999 is out of range (1..65535)"),
+        ("14550", "--gcs must be HOST:PORT ([HOST]:PORT for IPv6), got '14550'"),
         ("no-such-host.invalid:14550", "--gcs no-such-host.invalid:14550: cannot resolve"),
     ],
 )

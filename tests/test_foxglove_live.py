@@ -293,7 +293,7 @@ def test_a_live_view_on_ipv6_loopback_serves_rows_fed_to_it():
     assert parse_address("[::1]:8765") == ("::1", 8765)
     assert parse_address("127.0.0.1:8765") == ("127.0.0.1", 8765)
     for bad in ("::1:8765", "8765", "host:", "host:0", "host:65536", "[::1]"):
-        with pytest.raises(LiveViewError, match="HOST:PORT"):
+        with pytest.raises(LiveViewError, match=r"HOST:PORT|out of range"):
             parse_address(bad)
     with LiveView("::1", 0) as live:  # port 0: one the system picks
         assert live.url == f"ws://[::1]:{live.port}"

@@ -407,13 +407,14 @@ def _check_free(what: str, kind: int, host: str, port: int) -> None:
 def _check_destination(what: str, text: str) -> None:
     """HOST:PORT that a sim can send to (IPv4, as `tandem.comms.gcs` resolves it), port
     1..65535: CliError (one line) if not."""
-    host, _, port = text.rpartition(":")
-    if not host or not port.isdigit():
-        raise CliError(f"{what} must be HOST:PORT, got {text!r}")
-    if not 0 < int(port) < 65536:
-        raise CliError(f"{what} {text}: port {int(port)} is out of range (1..65535)")
+    from tandem.comms.address import AddressError, split_host_port
+
     try:
-        socket.getaddrinfo(host, int(port), socket.AF_INET, socket.SOCK_DGRAM)
+        host, port = split_host_port(text, what)
+    except AddressError as exc:
+        raise CliError(str(exc)) from None
+    try:
+        socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
     except OSError as exc:
         raise CliError(f"{what} {text}: cannot resolve {host} ({exc})") from None
 
@@ -425,20 +426,30 @@ _HOST_PORT_PROTOS = ("tcp", "udp", "tls", "quic", "ws")
 def _check_endpoint(endpoint: str) -> None:
     """A PROTO/ADDRESS Zenoh endpoint; tcp/HOST:PORT and udp/HOST:PORT must be free to
     listen on, other HOST:PORT protocols must have a port in range."""
-    proto, slash, addr = endpoint.partition("/")
-    if not slash or not proto or not addr.partition("#")[0]:
-        raise CliError(f"--zenoh {endpoint}: expected PROTO/ADDRESS, e.g. tcp/127.0.0.1:7447")
-    kinds = {"tcp": socket.SOCK_STREAM, "udp": socket.SOCK_DGRAM}
+    from tandem.comms.address import (
+        AddressError,
+        NotHostPortError,
+        PortOutOfRangeError,
+        locator_address,
+        split_host_port,
+    )
+
+    what = f"--zenoh {endpoint}"
+    try:
+        proto, addr = locator_address(endpoint)
+    except AddressError:
+        raise CliError(f"{what}: expected PROTO/ADDRESS, e.g. tcp/127.0.0.1:7447") from None
     if proto not in _HOST_PORT_PROTOS:
         return
-    host, _, port = addr.partition("#")[0].rpartition(":")
-    if not host or not port.isdigit():
-        raise CliError(f"--zenoh {endpoint}: expected {proto}/HOST:PORT")
-    if proto not in kinds:
-        if not 0 < int(port) < 65536:
-            raise CliError(f"--zenoh {endpoint}: port {int(port)} is out of range")
-        return
-    _check_free(f"--zenoh {endpoint}", kinds[proto], host.strip("[]"), int(port))
+    try:
+        host, port = split_host_port(addr, what)
+    except NotHostPortError:
+        raise CliError(f"{what}: expected {proto}/HOST:PORT") from None
+    except PortOutOfRangeError as exc:
+        raise CliError(f"{what}: port {exc.port} is out of range (1..65535)") from None
+    kinds = {"tcp": socket.SOCK_STREAM, "udp": socket.SOCK_DGRAM}
+    if proto in kinds:
+        _check_free(what, kinds[proto], host, port)
 
 
 def _run_sitl(args: argparse.Namespace, sc) -> int:

@@ -116,8 +116,9 @@ class SitlOptions:
 
     @property
     def gcs_address(self) -> tuple[str, int]:
-        host, _, port = self.gcs.rpartition(":")
-        return host, int(port)
+        from tandem.comms.address import split_host_port
+
+        return split_host_port(self.gcs, "--gcs")
 
     def as_args(self) -> list[str]:
         """The command-line arguments that reproduce these options."""
@@ -365,14 +366,16 @@ def _check_gcs(text: str, resolve: bool) -> None:
     session open, would not exit)."""
     import socket
 
+    from tandem.comms.address import AddressError, split_host_port
     from tandem.comms.errors import CommsError
 
-    host, _, port = text.rpartition(":")
-    if not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise CommsError(f"--gcs must be HOST:PORT with a port in 1..65535, got {text!r}")
+    try:
+        host, port = split_host_port(text, "--gcs")
+    except AddressError as exc:
+        raise CommsError(str(exc)) from None
     if resolve:
         try:
-            socket.getaddrinfo(host, int(port), socket.AF_INET, socket.SOCK_DGRAM)
+            socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
         except OSError as exc:
             raise CommsError(f"--gcs {text}: cannot resolve {host} ({exc})") from None
 

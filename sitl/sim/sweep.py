@@ -526,9 +526,11 @@ def _reachable(address: str) -> None:
         return
     import socket
 
-    host, _, port = address[len("tcp://") :].rpartition(":")
+    from tandem.comms.address import split_host_port
+
     try:
-        with socket.create_connection((host.strip("[]"), int(port)), timeout=3.0):
+        host, port = split_host_port(address[len("tcp://") :], "a Dask scheduler address")
+        with socket.create_connection((host, port), timeout=3.0):
             pass
     except (OSError, ValueError) as exc:
         raise SweepError(f"no Dask scheduler at {address}: {exc}") from None
