@@ -1,13 +1,17 @@
 """The Zenoh key expressions of a run: the one place they are spelled.
 
 Protocol version `PROTOCOL_VERSION`, specified in docs/wire-protocol.md (payloads,
-batching, handshakes, timing). Version 2: the radio keys carry MAVLink 2 frames of the
-tandem dialect (comms/dialect/tandem.xml: TANDEM_QUAD_STATE, TANDEM_UGV_STATE);
+batching, handshakes, timing). Version 3: the log topics several processes write
+(`SHARED_LOG_TOPICS`) are keyed by their writer, so that an access-control list can
+confine each process to its own rows; version 2: the radio keys carry MAVLink 2 frames
+of the tandem dialect (comms/dialect/tandem.xml: TANDEM_QUAD_STATE, TANDEM_UGV_STATE);
 version 1 carried raw float64 rows. Keys:
 
     tandem/radio/tx/{quad,ugv}              samples a vehicle sends over the radio
     tandem/radio/rx/{quad,ugv}              samples the radio delivers to a vehicle
     tandem/log/<topic>                      log rows (topic as in analysis/logformat/schema.py)
+    tandem/log/<topic>/<process>            log rows of a topic in SHARED_LOG_TOPICS
+                                            written by that process (its own rows only)
     tandem/log_internal/radio_used/{quad,ugv}  a controller's use of radio samples
     tandem/ctl/radio_ready/{quad,ugv}       query: "yes" once the radio heard both controllers
     tandem/ctl/epoch                        query: the run's wall-clock start (real time)
@@ -44,6 +48,7 @@ __all__ = [
     "PROTOCOL_VERSION",
     "RECORDER_COMPLETE",
     "RECORDER_READY",
+    "SHARED_LOG_TOPICS",
     "alive",
     "check_run_id",
     "done",
@@ -57,7 +62,9 @@ __all__ = [
     "set_run_id",
 ]
 
-PROTOCOL_VERSION = 2  # 2: MAVLink 2 radio payload (1: float64 rows)
+PROTOCOL_VERSION = 3  # 3: shared log topics keyed by writer; 2: MAVLink 2 radio payload
+# the log topics more than one process writes: keyed tandem/log/<topic>/<process>
+SHARED_LOG_TOPICS = ("/mavlink", "/params", "/failsafe")
 
 _RUN_ID_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _run_id: str | None = None
@@ -141,6 +148,13 @@ def alive(process: str) -> str:
     return f"{ALIVE}/{process}"
 
 
-def log(topic: str) -> str:
-    """The key of a log topic: /quad/state → tandem/log/quad/state."""
-    return f"{_PREFIX}/log" + topic
+def log(topic: str, writer: str | None = None) -> str:
+    """The key of a log topic: /quad/state → tandem/log/quad/state; a topic of
+    SHARED_LOG_TOPICS is keyed by the process writing it: ("/mavlink", "quad-sim") →
+    tandem/log/mavlink/quad-sim ("*" for a subscriber to all writers). ValueError for a
+    shared topic without a writer or another topic with one."""
+    if (topic in SHARED_LOG_TOPICS) != (writer is not None):
+        raise ValueError(
+            f"log topic {topic}: " + ("keyed by its writer" if writer is None else "has one writer")
+        )
+    return f"{_PREFIX}/log{topic}" + ("" if writer is None else f"/{writer}")

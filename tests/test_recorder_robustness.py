@@ -91,7 +91,8 @@ def test_any_payload_is_whole_rows_with_a_good_time_or_one_reason(ncols, data):
 def _junk(rng: random.Random) -> tuple[list[tuple[str, bytes]], dict[str, dict]]:
     """Payloads for the run's log keys (topic, bytes) and the table the recorder must make
     of them: partial rows, whole rows with a NaN, infinite or negative t_s, whole rows on
-    a topic the recorder derives itself, and REJECT_WARN_EVERY + 1 partial rows on
+    a topic the recorder derives itself, another writer's rows on a writer's key of a
+    shared topic, keys of no topic or writer, and REJECT_WARN_EVERY + 1 partial rows on
     /quad/state (two warnings: the first and the 1000th). (Bad t_s on /quad/measured,
     which only the recorder reads: on /ugv/state it would also reach quad-sim, which
     takes the UGV's truth from that key and, today, fails on a NaN t_s.)"""
@@ -109,6 +110,19 @@ def _junk(rng: random.Random) -> tuple[list[tuple[str, bytes]], dict[str, dict]]
     relative = np.zeros((2, len(TOPICS["/relative"].columns)))
     relative[:, 0] = (3.0, 3.01)
     out.append(("/relative", relative.tobytes()))
+    # rows of one process on another's key of a shared topic (keys.SHARED_LOG_TOPICS): the
+    # ugv-ctrl's key with quad-sim's port code, quad-ctrl's with ugv-ctrl's, a UGV failsafe
+    # row on the quad-ctrl's key; then keys the recorder knows no topic or writer of
+    mav = np.full((2, len(TOPICS["/mavlink"].columns)), 7.0)
+    mav[:, 0] = (4.0, 4.01)
+    forged = [("/mavlink/ugv-ctrl", mav.copy()), ("/mavlink/quad-ctrl", mav.copy())]
+    forged[0][1][:, 1], forged[1][1][:, 1] = 1.0, (3.0, 4.0)  # (3 alone would be its own)
+    failsafe = np.array([[4.0, 2.0, 1.0, 0.5]])
+    forged.append(("/failsafe/quad-ctrl", failsafe))
+    out += [(t, a.tobytes()) for t, a in forged]
+    unknown = [("/mavlink", mav.tobytes()), ("/mavlink/radio", mav.tobytes()),
+               ("/no/such/topic", b"x" * 16)]  # fmt: skip
+    out += unknown
     quad = [d for t, d in out if t == "/quad/state"]
     table = {
         "/quad/state": {"batches": len(quad), "rows": 0, "bytes": sum(map(len, quad)),
@@ -117,6 +131,10 @@ def _junk(rng: random.Random) -> tuple[list[tuple[str, bytes]], dict[str, dict]]
                        "reasons": {"bad_time": 3}},
         "/relative": {"batches": 1, "rows": 0, "bytes": relative.nbytes,
                       "reasons": {"derived_topic": 1}},
+        **{t: {"batches": 1, "rows": len(a), "bytes": a.nbytes, "reasons": {"wrong_writer": 1}}
+           for t, a in forged},
+        "(unknown key)": {"batches": 3, "rows": 0, "bytes": sum(len(d) for _, d in unknown),
+                          "reasons": {"unknown_key": 3}},
     }  # fmt: skip
     return out, table
 

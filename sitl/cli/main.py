@@ -18,6 +18,9 @@ __all__ = ["CliError", "main", "writable_folder"]
 EXIT_OK = 0
 EXIT_NEGATIVE = 1
 EXIT_BAD_INPUT = 2
+# a SITL process still there this long after its subcommand ended (a thread of Zenoh's
+# callbacks left by a session an error kept from closing) is ended with its status
+PROCESS_EXIT_GRACE_S = 3.0
 
 
 class CliError(Exception):
@@ -127,6 +130,37 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
     )
+    status = 1  # an exception nobody expected: its traceback, exit status 1
+    try:
+        status = _dispatch(args)
+        return status
+    finally:  # a SITL process subcommand run as the program (not main(argv) from Python)
+        if argv is None and getattr(args, "process", None) is not None:
+            _exit_within(PROCESS_EXIT_GRACE_S, lambda: status)
+
+
+def _exit_within(grace_s: float, status) -> None:
+    """End this process with status() if it is still there after grace_s: the interpreter
+    waits for every non-daemon thread at exit, and Zenoh's callback threads live as long
+    as their session, so a process whose error skipped a session's close would never end
+    (and its run would wait for it until the launcher's timeout)."""
+    import contextlib
+    import os
+    import threading
+
+    def end() -> None:
+        for f in (sys.stdout, sys.stderr):
+            with contextlib.suppress(OSError, ValueError):
+                f.flush()
+        os._exit(status())
+
+    timer = threading.Timer(grace_s, end)
+    timer.daemon = True  # runs while the interpreter waits for the others, dies with it
+    timer.start()
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    """Run the subcommand: its status, or the status of the error it raised (one line)."""
     try:
         status = int(args.func(args) or 0)
         sys.stdout.flush()  # inside the try: a reader that left is a BrokenPipeError here

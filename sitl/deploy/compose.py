@@ -254,16 +254,19 @@ def service_keys() -> dict[str, ServiceKeys]:
     keys.set_run_id(None)  # compose runs without a run id
     try:
 
-        def logs(*topics: str) -> tuple[str, ...]:
+        def logs(writer: str, *topics: str) -> tuple[str, ...]:
+            """The keys `writer` puts these topics' rows on (its own, for a shared one)."""
             unknown = [t for t in topics if t not in TOPICS]
             if unknown:
                 raise ValueError(f"no log topic {unknown}: update sitl/deploy/compose.py")
-            return tuple(keys.log(t) for t in topics)
+            return tuple(
+                keys.log(t, writer if t in keys.SHARED_LOG_TOPICS else None) for t in topics
+            )
 
         recorder_asks = (keys.RECORDER_READY, keys.RECORDER_COMPLETE)
         out = {
             "radio": ServiceKeys(
-                puts=(keys.radio_rx("quad"), keys.radio_rx("ugv"), *logs("/radio/link"),
+                puts=(keys.radio_rx("quad"), keys.radio_rx("ugv"), *logs("radio", "/radio/link"),
                       keys.done("radio")),
                 subscribes=(keys.radio_tx("quad"), keys.radio_tx("ugv"), keys.done("*")),
                 # (publish_done asks whether the recorder is complete; the radio never
@@ -276,29 +279,30 @@ def service_keys() -> dict[str, ServiceKeys]:
                 serves=recorder_asks, watches=(keys.alive("*"),),
             ),
             "quad-sim": ServiceKeys(
-                puts=(*logs("/quad/state", "/environment", "/contact", "/mavlink", "/params"),
+                puts=(*logs("quad-sim", "/quad/state", "/environment", "/contact", "/mavlink",
+                           "/params"),
                       keys.done("quad-sim"), keys.params("quad")),
                 subscribes=(keys.log("/ugv/state"),),
                 queries=(keys.EPOCH, *recorder_asks),
             ),
             "ugv-sim": ServiceKeys(
-                puts=(*logs("/ugv/state", "/mavlink", "/params"), keys.done("ugv-sim"),
+                puts=(*logs("ugv-sim", "/ugv/state", "/mavlink", "/params"), keys.done("ugv-sim"),
                       keys.params("ugv")),
                 subscribes=(keys.done("quad-sim"),),
                 queries=(keys.EPOCH, *recorder_asks),
             ),
             "quad-ctrl": ServiceKeys(
                 puts=(keys.radio_tx("quad"),
-                      *logs("/quad/measured", "/quad/command", "/joint", "/landing",
-                            "/failsafe", "/mavlink", "/params"),
+                      *logs("quad-ctrl", "/quad/measured", "/quad/command", "/joint",
+                            "/landing", "/failsafe", "/mavlink", "/params"),
                       keys.radio_used("quad"), keys.done("quad-ctrl")),
                 subscribes=(keys.radio_rx("quad"), keys.params("quad")),
                 queries=(keys.radio_ready("quad"), *recorder_asks),
             ),
             "ugv-ctrl": ServiceKeys(
                 puts=(keys.radio_tx("ugv"),
-                      *logs("/ugv/measured", "/ugv/command", "/failsafe", "/mavlink",
-                            "/params"),
+                      *logs("ugv-ctrl", "/ugv/measured", "/ugv/command", "/failsafe",
+                            "/mavlink", "/params"),
                       keys.radio_used("ugv"), keys.done("ugv-ctrl")),
                 subscribes=(keys.radio_rx("ugv"), keys.params("ugv")),
                 queries=(keys.radio_ready("ugv"), *recorder_asks),

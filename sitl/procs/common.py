@@ -175,11 +175,16 @@ def _watch_lifeline(fd: int) -> None:
 
 
 class LogStreams:
-    """Publishers of log rows, one per topic, batched."""
+    """Publishers of log rows, one per topic, batched; `writer`: this process's name, the
+    last chunk of the key of a topic several processes write (keys.SHARED_LOG_TOPICS)."""
 
-    def __init__(self, session: zenoh.Session, topics: list[str], batch: int) -> None:
+    def __init__(self, session: zenoh.Session, topics: list[str], batch: int,
+                 writer: str) -> None:  # fmt: skip
+        def key(t: str) -> str:
+            return keys.log(t, writer if t in keys.SHARED_LOG_TOPICS else None)
+
         self.pubs = {
-            t: _LogPublisher(session, keys.log(t), len(TOPICS[t].columns), batch) for t in topics
+            t: _LogPublisher(session, key(t), len(TOPICS[t].columns), batch) for t in topics
         }
 
     def add(self, topic: str, row) -> None:

@@ -468,7 +468,7 @@ def controller_main(opts: SitlOptions, v: _Vehicle) -> int:
     rx_decode = RadioDecoder(v.peer, v.peer_sample, sc.control_dt_s)
     rx = BytesSubscriber(session, keys.radio_rx(v.me), rx_decode)
     extra = ["/params"] if opts.realtime else []
-    logs = LogStreams(session, [*v.topics, "/mavlink", *extra], b)
+    logs = LogStreams(session, [*v.topics, "/mavlink", *extra], b, writer=v.name)
     used = RowPublisher(session, keys.radio_used(v.me), len(RADIO_USED_COLUMNS), b)
     link = peer_link = peer_in = peer_out = params_in = None
     try:

@@ -51,6 +51,30 @@ PROCESS_CODE = {
 }  # fmt: skip
 
 
+def writer_codes() -> dict[str, dict[str, tuple[int, tuple[int, ...]]]]:
+    """For each log topic several processes write (keys.SHARED_LOG_TOPICS): each writer →
+    (the column holding the writer's code, the codes it may write there). /mavlink: its own
+    ports (a sim also its ground-station port); /params and /failsafe: its vehicle. The
+    recorder drops a batch on a writer's key with any other code (reason wrong_writer)."""
+    from tandem.analysis.logformat.schema import TOPICS
+    from tandem.sitl.procs.vehicle_params import VEHICLE_CODE
+
+    q, u = VEHICLE_CODE["quad"], VEHICLE_CODE["ugv"]
+    p = PROCESS_CODE
+    table = {
+        "/mavlink": ("process", {"quad-sim": (p["quad-sim"], p["quad-gcs"]),
+                                 "ugv-sim": (p["ugv-sim"], p["ugv-gcs"]),
+                                 "quad-ctrl": (p["quad-ctrl"],), "ugv-ctrl": (p["ugv-ctrl"],)}),
+        "/params": ("vehicle", {"quad-sim": (q,), "quad-ctrl": (q,), "ugv-sim": (u,),
+                                "ugv-ctrl": (u,)}),
+        "/failsafe": ("vehicle", {"quad-ctrl": (q,), "ugv-ctrl": (u,)}),
+    }  # fmt: skip
+    return {
+        topic: {w: (TOPICS[topic].columns.index(col), codes) for w, codes in writers.items()}
+        for topic, (col, writers) in table.items()
+    }
+
+
 def counters_row(t_s: float, process: str, c) -> tuple:
     """The /mavlink row of a port's traffic counters (anything with tx, rx, rx_bad, rx_stale
     and rx_foreign: `tandem.comms.simlink.Counters`, `GcsEndpoint.link_counters`)."""

@@ -136,7 +136,7 @@ def radio_main(
         )
         for me in RADIO_TX
     }
-    logs = LogStreams(session, ["/radio/link"], batch=500)
+    logs = LogStreams(session, ["/radio/link"], batch=500, writer="radio")
     epoch: list[float] = []
 
     subscribed: set[str] = set()

@@ -36,9 +36,13 @@ What it drops is counted, per topic (`Rejected`: the summary's and the outcome r
 columns ("not_whole_rows"), rows whose t_s is not finite and non-negative ("bad_time":
 the log cannot hold them, and the joins key on t_s), a batch received again ("repeat"),
 rows put on the key of a topic the recorder derives itself, /relative or /radio
-("derived_topic": no process publishes them), a done message that is not a JSON object
-with integer row counts ("bad_done"). One warning line per topic at its
-first rejection, then at every `REJECT_WARN_EVERY`th.
+("derived_topic": no process publishes them), rows on a writer's key of a topic several
+processes write (`keys.SHARED_LOG_TOPICS`, e.g. tandem/log/mavlink/quad-sim) with
+another process's or vehicle's code ("wrong_writer", `options.writer_codes`), a log key
+that is no topic's, nor a known writer's (all counted as topic "(unknown key)",
+"unknown_key"), a done message that is not a JSON object with integer row counts
+("bad_done"). One warning line per topic at its first rejection, then at every
+`REJECT_WARN_EVERY`th.
 """
 
 from __future__ import annotations
@@ -66,7 +70,12 @@ from tandem.comms import keys
 from tandem.comms.bus import decode_rows
 from tandem.comms.errors import CommsError
 from tandem.sitl.procs.common import Stop, open_bus, say_ready, watch_launcher_word
-from tandem.sitl.procs.options import PROCESS_CODE, RADIO_USED_COLUMNS, SitlOptions
+from tandem.sitl.procs.options import (
+    PROCESS_CODE,
+    RADIO_USED_COLUMNS,
+    SitlOptions,
+    writer_codes,
+)
 from tandem.sitl.sim.summary import NATURAL_ENDS, outcome, record_of_rows, summarize
 
 __all__ = [
@@ -215,7 +224,14 @@ def recorder_main(
         lambda q: q.reply(keys.RECORDER_COMPLETE, "yes" if complete() else "no"),
     )
     derived = {keys.log("/relative"), keys.log("/radio")}  # joined here, published by none
-    ncols = {keys.log(n): len(t.columns) for n, t in TOPICS.items() if keys.log(n) not in derived}
+    topic_of = {keys.log(n): n for n in TOPICS if n not in keys.SHARED_LOG_TOPICS}
+    del topic_of[keys.log("/relative")], topic_of[keys.log("/radio")]
+    writer_of: dict[str, tuple[int, np.ndarray]] = {}  # a shared topic's key: its writer's codes
+    for topic, writers in writer_codes().items():
+        for process, (col, codes) in writers.items():
+            topic_of[keys.log(topic, process)] = topic
+            writer_of[keys.log(topic, process)] = (col, np.array(codes, dtype=float))
+    ncols = {k: len(TOPICS[t].columns) for k, t in topic_of.items()}
     used_ugv, used_quad = keys.radio_used("ugv"), keys.radio_used("quad")
     for vehicle in ("quad", "ugv"):
         ncols[keys.radio_used(vehicle)] = len(RADIO_USED_COLUMNS)
@@ -239,7 +255,9 @@ def recorder_main(
             live.event(t_s, LEVEL_WARNING, "recorder", text)
 
     def reject(key: str, reason: str, nbytes: int, nrows: int = 0) -> None:
-        if key.startswith(log_prefix):
+        if reason == "unknown_key":  # one entry for all of them (any number of keys)
+            topic = "(unknown key)"
+        elif key.startswith(log_prefix):
             topic = key[len(log_prefix) :]  # "/quad/state"
         elif key.startswith(internal_prefix):
             topic = key[len(internal_prefix) :]  # "radio_used/quad"
@@ -312,6 +330,10 @@ def recorder_main(
                 reject(key, "repeat", len(data), len(data) // (8 * ncols[key]))
                 return
             arr, reason, nrows = _valid_rows(data, ncols[key])
+            if arr is not None and key in writer_of:  # another process's rows on its key
+                col, codes = writer_of[key]
+                if not np.isin(arr[:, col], codes).all():
+                    arr, reason, nrows = None, "wrong_writer", len(arr)
             if arr is None:  # (not kept in `seen`: garbage must not push real batches out)
                 reject(key, reason, len(data), nrows)
                 return
@@ -320,12 +342,14 @@ def recorder_main(
             if key in (used_ugv, used_quad):
                 radio(rad.add("a" if key == used_ugv else "b", arr))
                 return
-            topic = key[len(keys.log("")) :]
+            topic = topic_of[key]
             put(topic, arr)
             if topic == "/quad/state":
                 relative(rel.add("a", arr))
             elif topic == "/ugv/state":
                 relative(rel.add("b", arr))
+        else:  # under tandem/log/**: no topic, or a shared topic without a known writer
+            reject(key, "unknown_key", len(data or b""))
 
     def drain(max_s: float = DRAIN_MAX_S) -> None:
         """Take the rows queued and in flight until none came for DRAIN_S (at most max_s:
@@ -415,16 +439,20 @@ def recorder_main(
                                            "rejected": rejected.table})  # fmt: skip
     finally:
         try:
-            writer.close()
-        finally:
-            if live is not None:
-                live.close()
-        session.put(keys.done("recorder"), json.dumps({"log": str(path)}))
-        ready_q.undeclare()
-        complete_q.undeclare()
-        for s in subs:
-            s.undeclare()
-        session.close()
+            try:
+                writer.close()
+            finally:
+                if live is not None:
+                    live.close()
+        finally:  # the session closes whatever happened above (its threads end with it)
+            try:
+                session.put(keys.done("recorder"), json.dumps({"log": str(path)}))
+                ready_q.undeclare()
+                complete_q.undeclare()
+                for s in subs:
+                    s.undeclare()
+            finally:
+                session.close()
     ports = port_drops(done, rows["/mavlink"])
     summary = summarize(rec, str(path), detail=end.detail, port_drops=ports,
                         rejected=rejected.table)  # fmt: skip

@@ -173,7 +173,8 @@ def _quad_sim(opts: SitlOptions, sc, stop: Stop, stack: contextlib.ExitStack) ->
     link, gcs, session = _open(stack, opts, sc, QUAD_SYSID, "quad", opts.quad_port)
     batch = batch_rows(sc) * sc.physics_per_control
     topics = ["/quad/state", "/environment", "/contact", "/mavlink"]
-    logs = LogStreams(session, topics + (["/params"] if opts.realtime else []), batch)
+    logs = LogStreams(session, topics + (["/params"] if opts.realtime else []), batch,
+                      writer="quad-sim")  # fmt: skip
     stack.callback(logs.close)
     truth = RowSubscriber(session, keys.log("/ugv/state"), len(TOPICS["/ugv/state"].columns))
     stack.callback(truth.close)
@@ -344,7 +345,8 @@ def _ugv_sim(opts: SitlOptions, sc, stop: Stop, stack: contextlib.ExitStack) -> 
     link, gcs, session = _open(stack, opts, sc, UGV_SYSID, "ugv", opts.ugv_port)
     batch = batch_rows(sc) * sc.physics_per_control
     logs = LogStreams(session, ["/ugv/state", "/mavlink"] + (["/params"] if opts.realtime
-                                                              else []), batch)  # fmt: skip
+                                                              else []), batch,
+                      writer="ugv-sim")  # fmt: skip
     stack.callback(logs.close)
     # the quad-sim reads our true pose for the deck contact until its very end: keep the
     # session open until it is done (a session closed at once can lose its last batch)
