@@ -276,7 +276,8 @@ def test_the_compose_access_control_list_gives_each_service_only_its_own_keys(se
     samples, or ask the radio about the quadrotor; the quadrotor's controller can (the
     same puts, subscriptions and queries, so a refusal is the list's, not the test's); a
     client whose password and certificate are of different services may do nothing; the
-    radio may ask the recorder only whether it is complete."""
+    radio may ask the recorder only whether it is complete; of /mavlink, which several
+    services write, each puts only on its own key (tandem/log/mavlink/<service>)."""
     endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
     router = zenoh.open(compose_router_config(secrets, endpoint))
     peers: list[_Peer] = []
@@ -287,6 +288,7 @@ def test_the_compose_access_control_list_gives_each_service_only_its_own_keys(se
         mixed = _Peer(endpoint, secrets, "quad-ctrl", cert="ugv-ctrl")
         peers += [radio, quad, ugv, recorder, mixed]
         subs += [radio.subscribe("tandem/radio/tx/quad"), radio.subscribe("tandem/radio/tx/ugv")]
+        subs.append(recorder.subscribe("tandem/log/**"))
         subs += [quad.subscribe("tandem/radio/rx/quad"), ugv.subscribe("tandem/radio/rx/quad"),
                  mixed.subscribe("tandem/radio/rx/quad")]  # fmt: skip
         subs.append(radio.session.declare_queryable(
@@ -298,6 +300,8 @@ def test_the_compose_access_control_list_gives_each_service_only_its_own_keys(se
         # forged ones were then sent where a subscriber was known, and refused
         own = {("tandem/radio/tx/quad", b"quad-ctrl's own"),
                ("tandem/radio/tx/ugv", b"ugv-ctrl's own")}  # fmt: skip
+        own_logs = {("tandem/log/mavlink/quad-ctrl", b"quad-ctrl's rows"),
+                    ("tandem/log/mavlink/ugv-ctrl", b"ugv-ctrl's rows")}  # fmt: skip
 
         def puts() -> bool:
             ugv.session.put("tandem/radio/tx/quad", b"forged by ugv-ctrl")
@@ -305,14 +309,18 @@ def test_the_compose_access_control_list_gives_each_service_only_its_own_keys(se
             ugv.session.put("tandem/radio/tx/ugv", b"ugv-ctrl's own")
             quad.session.put("tandem/radio/tx/quad", b"quad-ctrl's own")
             radio.session.put("tandem/radio/rx/quad", b"for quad-ctrl")
+            ugv.session.put("tandem/log/mavlink/quad-ctrl", b"forged by ugv-ctrl")
+            ugv.session.put("tandem/log/mavlink/ugv-ctrl", b"ugv-ctrl's rows")
+            quad.session.put("tandem/log/mavlink/quad-ctrl", b"quad-ctrl's rows")
             time.sleep(0.05)
-            return own <= set(radio.got) and bool(quad.got)
+            return own <= set(radio.got) and bool(quad.got) and own_logs <= set(recorder.got)
 
-        assert _until(puts, 10.0), (radio.got, quad.got)
+        assert _until(puts, 10.0), (radio.got, quad.got, recorder.got)
         puts()  # once more, every declaration known
         time.sleep(0.5)  # anything else that was let through has arrived by now
         assert set(radio.got) == own
         assert set(quad.got) == {("tandem/radio/rx/quad", b"for quad-ctrl")}
+        assert set(recorder.got) == own_logs
         assert ugv.got == [] and mixed.got == []
         assert _until(lambda: quad.ask("tandem/ctl/radio_ready/quad") == ["yes"])
         assert ugv.ask("tandem/ctl/radio_ready/ugv") == ["yes"]
