@@ -104,6 +104,23 @@ def test_log_info(capsys):
     assert code == 0 and "TRUNCATED" in out
 
 
+def test_the_rate_of_30_hz_frames_on_the_1_ms_grid_is_30_hz():
+    """Frames at the first 1 ms step at or after k/30 s are 33 or 34 ms apart: the rate is
+    intervals over their span (30 Hz), not 1 / the median period (30.303 Hz); a gap is
+    left out of it."""
+    import numpy as np
+
+    from tandem.sitl.cli.log import _topic_info
+
+    t = np.ceil(np.arange(0, 1800) / 30 * 1000 - 1e-9) / 1000  # 60 s of frames
+    info = _topic_info("/foxglove/tf", t, "json")
+    assert info["median_period_s"] == pytest.approx(0.033)
+    assert info["rate_hz"] == pytest.approx(30.0, rel=1e-4)
+    gapped = np.concatenate((t[:900], t[1200:]))  # 10 s missing
+    info = _topic_info("/foxglove/tf", gapped, "json")
+    assert info["gaps"] == 1 and info["rate_hz"] == pytest.approx(30.0, rel=1e-3)
+
+
 def test_log_info_finds_gaps(capsys, tmp_path, run_of):
     import numpy as np
 

@@ -242,13 +242,21 @@ def _topic_info(name: str, times_s: np.ndarray, encoding: str) -> dict:
         "largest_gaps": [],
         "events": name in EVENT_TOPICS,
     }
-    if n < 3 or name in EVENT_TOPICS:
+    if name in EVENT_TOPICS:
+        return out
+    # rows of several writers or directions share a time (/mavlink, /radio/link): the
+    # rate and the gaps are those of the distinct times
+    times_s = np.unique(times_s)
+    if times_s.size < 3:
         return out
     dt = np.diff(times_s)
     med = float(np.median(dt))
     out["median_period_s"] = med
-    out["rate_hz"] = 1.0 / med if med > 0 else None
     if med > 0:
+        # the rate: intervals over the time they span, gaps left out (1 / the median period
+        # said 30.303 Hz for 30 Hz frames on a 1 ms grid, 33 and 34 ms apart)
+        steady = dt[dt <= GAP_FACTOR * med]
+        out["rate_hz"] = steady.size / float(np.sum(steady))
         gap = np.nonzero(dt > GAP_FACTOR * med)[0]
         out["gaps"] = int(gap.size)
         out["gap_total_s"] = float(np.sum(dt[gap] - med))
@@ -331,7 +339,8 @@ def info_main(args: argparse.Namespace) -> int:
         ]
     )
     print()
-    print(f"{'topic':<16} {'count':>8} {'rate (Hz)':>10} {'first (s)':>10} {'last (s)':>10}  gaps")
+    w = max([16, *(len(t["topic"]) for t in topics)])
+    print(f"{'topic':<{w}} {'count':>8} {'rate (Hz)':>10} {'first (s)':>10} {'last (s)':>10}  gaps")
     for t in topics:
         rate = "events" if t["events"] else fmt_value(t["rate_hz"])
         gaps = "" if t["events"] else str(t["gaps"])
@@ -342,7 +351,7 @@ def info_main(args: argparse.Namespace) -> int:
                 f"at {g['from_s']:.3f} s)"
             )
         print(
-            f"{t['topic']:<16} {t['count']:>8} {rate:>10} {fmt_value(t['first_s']):>10} "
+            f"{t['topic']:<{w}} {t['count']:>8} {rate:>10} {fmt_value(t['first_s']):>10} "
             f"{fmt_value(t['last_s']):>10}  {gaps}"
         )
     return EXIT_OK
