@@ -123,6 +123,10 @@ def _junk(rng: random.Random) -> tuple[list[tuple[str, bytes]], dict[str, dict]]
     unknown = [("/mavlink", mav.tobytes()), ("/mavlink/radio", mav.tobytes()),
                ("/no/such/topic", b"x" * 16)]  # fmt: skip
     out += unknown
+    # a done message of no process of the run (it would count as one of them)
+    done = ("done:old-ctrl", json.dumps({"rows": {"tandem/log/mavlink": 5}}).encode())
+    out.append(done)
+    unknown.append(done)
     quad = [d for t, d in out if t == "/quad/state"]
     table = {
         "/quad/state": {"batches": len(quad), "rows": 0, "bytes": sum(map(len, quad)),
@@ -133,8 +137,8 @@ def _junk(rng: random.Random) -> tuple[list[tuple[str, bytes]], dict[str, dict]]
                       "reasons": {"derived_topic": 1}},
         **{t: {"batches": 1, "rows": len(a), "bytes": a.nbytes, "reasons": {"wrong_writer": 1}}
            for t, a in forged},
-        "(unknown key)": {"batches": 3, "rows": 0, "bytes": sum(len(d) for _, d in unknown),
-                          "reasons": {"unknown_key": 3}},
+        "(unknown key)": {"batches": 4, "rows": 0, "bytes": sum(len(d) for _, d in unknown),
+                          "reasons": {"unknown_key": 4}},
     }  # fmt: skip
     return out, table
 
@@ -147,8 +151,9 @@ def test_garbage_on_the_log_keys_is_counted_and_the_log_is_unchanged(quiet, tmp_
     with started(tmp_path / "run", *net.args()) as run, Watch(net) as w:
         w.wait_sim_time(2.0, run)
         for topic, data in junk:  # BLOCK: none is dropped on our side
-            w.session.put(net.key("log" + topic), data,
-                          congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+            key = (net.key("ctl/done/" + topic[5:]) if topic.startswith("done:")
+                   else net.key("log" + topic))  # fmt: skip
+            w.session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
         assert run.finish() == 0, run.stderr()[-3000:]
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["completed"] is True and summary["ended_by"] == "duration"

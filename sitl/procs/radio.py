@@ -8,7 +8,7 @@ wall-clock start, fixed by the first query, for real-time pacing). Every sample
 it carries is logged on /radio/link. It ends when the recorder says it is done,
 or on SIGINT/SIGTERM.
 
-Payload (protocol version 2, docs/wire-protocol.md): MAVLink 2 frames of the tandem
+Payload (protocol version 2 and later, docs/wire-protocol.md): MAVLink 2 frames of the tandem
 dialect, several per Zenoh message. The radio parses every message it receives on
 `tandem/radio/tx/<me>` to learn each sample's stamp (seq·Δt_c, exactly). Frames of
 another message or system id than the sender's (TANDEM_QUAD_STATE from sysid 1 on

@@ -39,10 +39,10 @@ rows put on the key of a topic the recorder derives itself, /relative or /radio
 ("derived_topic": no process publishes them), rows on a writer's key of a topic several
 processes write (`keys.SHARED_LOG_TOPICS`, e.g. tandem/log/mavlink/quad-sim) with
 another process's or vehicle's code ("wrong_writer", `options.writer_codes`), a log key
-that is no topic's, nor a known writer's (all counted as topic "(unknown key)",
-"unknown_key"), a done message that is not a JSON object with integer row counts
-("bad_done"). One warning line per topic at its first rejection, then at every
-`REJECT_WARN_EVERY`th.
+that is no topic's, nor a known writer's, or a done message of no process of the run
+(all counted as topic "(unknown key)", "unknown_key"), a done message that is not a JSON
+object with integer row counts ("bad_done") or a process's second one ("repeat"). One
+warning line per topic at its first rejection, then at every `REJECT_WARN_EVERY`th.
 """
 
 from __future__ import annotations
@@ -307,6 +307,13 @@ def recorder_main(
         elif key == _WORD:
             end.word(data.get("ended_by"), data.get("detail"))
         elif key.startswith(keys.DONE):
+            name = key.rsplit("/", 1)[-1]
+            if name not in PRODUCERS:  # (no process of the run: would count as one)
+                reject(key, "unknown_key", len(data or b""))
+                return
+            if name in done:  # (its rows would be expected twice: never complete)
+                reject(key, "repeat", len(data or b""))
+                return
             try:
                 info = json.loads(data or b"{}")
             except ValueError:  # JSONDecodeError, UnicodeDecodeError
@@ -317,11 +324,11 @@ def recorder_main(
             ):
                 reject(key, "bad_done", len(data or b""))
                 return
-            name = key.rsplit("/", 1)[-1]
             done[name] = info
             end.done(name, info)
-            for k, n in rows_info.items():
-                expected[k] = expected.get(k, 0) + n
+            for k, n in rows_info.items():  # (rows announced on a key of no topic, e.g. a
+                if k in ncols:  # version 2 process's tandem/log/mavlink, never come)
+                    expected[k] = expected.get(k, 0) + n
         elif key in derived:
             reject(key, "derived_topic", len(data))
         elif key in ncols:
