@@ -44,7 +44,8 @@ def split_host_port(text: str, what: str, *, min_port: int = 1) -> tuple[str, in
         host = host[1:-1]
     elif ":" in host:
         host = ""  # an IPv6 address without brackets: its port is ambiguous
-    if not host or not port.isdigit():
+    if (not host or "[" in host or "]" in host
+            or not (port.isascii() and port.isdigit() and len(port) <= 5)):  # fmt: skip
         raise NotHostPortError(f"{what} must be HOST:PORT ([HOST]:PORT for IPv6), got {text!r}")
     n = int(port)
     if not min_port <= n < 65536:

@@ -5,10 +5,12 @@ the lockstep link moves four messages per control step each way, so that was a
 third of a step. This module frames and checks the same bytes with one
 `struct` call and one CRC (fastcrc's CRC-16/MCRF4XX, as pymavlink uses) per
 message, reusing pymavlink's own message definitions (ids, CRC extras, wire
-formats) from `common.xml`. Output is standard MAVLink 2 (unsigned, payload
-zero-truncated); input may be truncated or not; signed frames are accepted
-without checking the signature; anything else (bad CRC, unknown id, garbage) is
-counted and skipped. Tests check both directions against pymavlink.
+formats) from `common.xml`. Output is standard MAVLink 2 (payload zero-truncated;
+signed with a `Framer` signer, else unsigned); input may be truncated or not; with a
+signer only frames signed with its key and newer than their stream's last count,
+without one signed frames are accepted without checking the signature; anything else
+(bad CRC, unknown id, garbage) is counted and skipped. Tests check both directions
+against pymavlink.
 
 The radio's two state messages (the tandem dialect, `comms/dialect/tandem.xml`:
 TANDEM_QUAD_STATE 61000 and TANDEM_UGV_STATE 61001, all state fields float64), and
@@ -81,26 +83,36 @@ class FrameStats:
     frames: int = 0
     bad: int = 0  # bad CRC, truncated frame, garbage bytes
     unknown: int = 0  # valid framing, a message id this link does not use
+    refused: int = 0  # with a signer: valid frames refused for their signature
     by_id: dict = field(default_factory=dict)
 
 
 class Framer:
-    """Encodes frames as one system/component; decodes frames from anyone."""
+    """Encodes frames as one system/component; decodes frames from anyone.
 
-    def __init__(self, sysid: int, compid: int) -> None:
+    signer (`tandem.comms.signing.FrameSigner`, optional): every frame encoded is signed,
+    and a frame decoded counts only if it is signed with the same key and newer than its
+    stream's last (`FrameStats.refused`, the reasons in `signer.rejected`); without one,
+    nothing is signed and signed frames are accepted unchecked.
+    """
+
+    def __init__(self, sysid: int, compid: int, signer=None) -> None:
         self.sysid, self.compid = sysid, compid
         self.seq = 0
         self.stats = FrameStats()
+        self.signer = signer
+        self._incompat = 0 if signer is None else _SIGNED
 
     def encode(self, msgid: int, *values) -> bytes:
         """One MAVLink 2 frame of message `msgid` with field values in wire order."""
         _, packer, crc_extra, _ = MESSAGES[msgid]
         payload = packer.pack(*values).rstrip(b"\0") or b"\0"
-        head = bytes((len(payload), 0, 0, self.seq, self.sysid, self.compid,
+        head = bytes((len(payload), self._incompat, 0, self.seq, self.sysid, self.compid,
                       msgid & 0xFF, (msgid >> 8) & 0xFF, msgid >> 16))  # fmt: skip
         self.seq = (self.seq + 1) & 0xFF
         crc = _crc(head + payload + bytes((crc_extra,)))
-        return b"\xfd" + head + payload + crc.to_bytes(2, "little")
+        frame = b"\xfd" + head + payload + crc.to_bytes(2, "little")
+        return frame if self.signer is None else self.signer.sign(frame)
 
     def decode(self, data: bytes) -> list[tuple[int, int, int, tuple]]:
         """Every valid known message in a datagram: (msgid, sysid, compid, values)."""
@@ -136,6 +148,12 @@ class Framer:
             if crc != data[body_end] | (data[body_end + 1] << 8):
                 st.bad += 1
                 i += 1
+                continue
+            if self.signer is not None and not self.signer.check(
+                data[i:end], data[i + 5], data[i + 6]
+            ):
+                st.refused += 1  # unsigned, wrongly signed or replayed: the reason counted
+                i = end
                 continue
             payload = data[i + 10 : body_end]
             if plen < full:

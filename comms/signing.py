@@ -33,6 +33,7 @@ from tandem.comms.errors import CommsError
 __all__ = [
     "REJECT_REASONS",
     "SIGNING_KEY_ENV",
+    "FrameSigner",
     "SignedLink",
     "Signing",
     "key_from_passphrase",
@@ -95,6 +96,59 @@ def signing_from(key_file: str | Path | None, link_id: int) -> Signing | None:
     return None if path is None else Signing(read_key_file(path), link_id)
 
 
+def _verdict(key: bytes, frame: bytes, sysid: int, compid: int,
+             streams: dict[tuple[int, int, int], int]) -> str | None:  # fmt: skip
+    """None if a whole signed frame (its 13-byte signature block last) is genuine and newer
+    than its stream's last timestamp (the stream then moves on), else "bad_signature" or
+    "replayed". The signature is checked first (see the module doc)."""
+    link_id = frame[-13]
+    lo, hi = _TS.unpack_from(frame, len(frame) - 12)
+    timestamp = lo + (hi << 32)
+    digest = hashlib.sha256(key + frame[:-6]).digest()[:6]
+    if not hmac.compare_digest(digest, frame[-6:]):
+        return "bad_signature"
+    stream = (link_id, sysid, compid)
+    last = streams.get(stream)
+    if (last is not None and timestamp <= last) or (
+        last is None and timestamp + NEW_STREAM_SLACK < wall_timestamp()
+    ):
+        return "replayed"
+    streams[stream] = timestamp
+    return None
+
+
+class FrameSigner:
+    """Signing for frames built and parsed by hand (`tandem.comms.mavframe.Framer`):
+    `sign` appends the signature block to an unsigned-looking frame whose incompat flags
+    say signed; `check` is `_verdict` with this link's streams. `rejected` counts the
+    frames refused, by reason (REJECT_REASONS)."""
+
+    def __init__(self, signing: Signing) -> None:
+        self.key, self.link_id = signing.key, signing.link_id
+        self.timestamp = wall_timestamp()
+        self.streams: dict[tuple[int, int, int], int] = {}
+        self.rejected = dict.fromkeys(REJECT_REASONS, 0)
+
+    def sign(self, frame: bytes) -> bytes:
+        """frame (STX … CRC, incompat flag 0x01 set) + link id, timestamp, signature."""
+        self.timestamp = max(self.timestamp + 1, wall_timestamp())
+        ts = self.timestamp
+        block = bytes((self.link_id,)) + _TS.pack(ts & 0xFFFFFFFF, ts >> 32)
+        signed = frame + block
+        return signed + hashlib.sha256(self.key + signed).digest()[:6]
+
+    def check(self, frame: bytes, sysid: int, compid: int) -> bool:
+        """Whether a whole frame is signed, genuine and new (a refusal counted)."""
+        if not frame[2] & 0x01:
+            self.rejected["unsigned"] += 1
+            return False
+        reason = _verdict(self.key, frame, sysid, compid, self.streams)
+        if reason is not None:
+            self.rejected[reason] += 1
+            return False
+        return True
+
+
 class SignedLink:
     """Signing on a pair of pymavlink `MAVLink` objects (one sending, one parsing).
 
@@ -126,22 +180,10 @@ class SignedLink:
 
     def check(self, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
         """pymavlink's hook: whether a signed frame is genuine and new (see module doc)."""
-        link_id = msgbuf[-13]
-        lo, hi = _TS.unpack(bytes(msgbuf[-12:-6]))
-        timestamp = lo + (hi << 32)
-        digest = hashlib.sha256(self.signing.key + bytes(msgbuf[:-6])).digest()[:6]
-        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
-            self._reason = "bad_signature"
-            return False
-        stream = (link_id, src_system, src_component)
-        last = self.streams.get(stream)
-        if (last is not None and timestamp <= last) or (
-            last is None and timestamp + NEW_STREAM_SLACK < wall_timestamp()
-        ):
-            self._reason = "replayed"
-            return False
-        self.streams[stream] = timestamp
-        return True
+        reason = _verdict(self.signing.key, bytes(msgbuf), src_system, src_component,
+                          self.streams)  # fmt: skip
+        self._reason = reason
+        return reason is None
 
     def _reject(self, mav, msg_id: int) -> bool:
         """pymavlink's unsigned callback, called for every frame refused: count why."""

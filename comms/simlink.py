@@ -27,7 +27,15 @@ ends a run whose peer is really gone: it counts from the start of the wait, and 
 from strangers does not extend it.
 
 Frames are built and checked by `tandem.comms.mavframe` (standard MAVLink 2 bytes,
-several times faster than pymavlink's generic parser). Frames are converted elsewhere
+several times faster than pymavlink's generic parser).
+
+Signing (`signing_key`, the 32-byte key of `--signing-key`, as on the ground-station
+links; `tandem.comms.signing`): both ends sign every frame (link id `SIM_LINK_ID` +
+sysid, `CTRL_LINK_ID` + sysid; wall-clock timestamps) and accept only frames signed with
+the same key and newer than their stream's last: a stranger that answers the handshake
+exactly, right ids and all, is refused. Refusals are counted (`rx_unsigned`,
+`rx_bad_signature`, `rx_replayed`; also in `rx_bad` and `rx_stale`) and named in the
+silent-peer error. Without a key nothing is signed, as before. Frames are converted elsewhere
 (`tandem.comms.frames`); this module moves NED numbers.
 """
 
@@ -50,6 +58,7 @@ from tandem.comms.mavframe import (
     MSG_LOCAL_POSITION_NED,
     Framer,
 )
+from tandem.comms.signing import FrameSigner, Signing
 
 __all__ = ["CommsError", "ControllerLink", "Counters", "SimLink", "StateMsg", "mavlink"]
 
@@ -59,8 +68,25 @@ LINGER_S = 0.1  # a closing controller still answers repeats of its last step th
 _ONBOARD = mavlink.MAV_TYPE_ONBOARD_CONTROLLER
 SIM_COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1: the sim speaks as the vehicle's autopilot
 CTRL_COMPID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+# signing link ids (with a key): the sim's end 100 + sysid, the controller's 200 + sysid
+# (a sim's ground-station link has its sysid)
+SIM_LINK_ID, CTRL_LINK_ID = 100, 200
 _RX_BYTES = 2048  # a state datagram is 3 frames, < 150 bytes; longer ones are cut (bad)
 _NOT_READY = (TimeoutError, BlockingIOError, InterruptedError, ConnectionError)
+
+
+def _signer(key: bytes | None, link_id: int) -> FrameSigner | None:
+    return None if key is None else FrameSigner(Signing(key, link_id))
+
+
+def _refused_hint(c: Counters) -> str:
+    """What to add to a silent-peer error when frames were refused for their signature."""
+    n = c.rx_unsigned + c.rx_bad_signature + c.rx_replayed
+    if not n:
+        return ""
+    return (f" ({n} frames refused for their signature: {c.rx_unsigned} unsigned, "
+            f"{c.rx_bad_signature} wrongly signed, {c.rx_replayed} replayed; do both ends "
+            "have the same --signing-key?)")  # fmt: skip
 
 
 def bind_udp(addr: tuple[str, int]) -> socket.socket:
@@ -93,6 +119,10 @@ class Counters:
     rx_future: int = 0  # sim: answers for a step it has not sent yet
     rx_other: int = 0  # the peer's frames of a message this direction does not carry
     tx_resend: int = 0  # datagrams sent again (sim: states; controller: answers)
+    # with signing (also in rx_bad: unsigned and wrongly signed; in rx_stale: replayed)
+    rx_unsigned: int = 0
+    rx_bad_signature: int = 0
+    rx_replayed: int = 0
     by_type: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
@@ -108,6 +138,9 @@ class Counters:
             "rx_future": self.rx_future,
             "rx_other": self.rx_other,
             "tx_resend": self.tx_resend,
+            "rx_unsigned": self.rx_unsigned,
+            "rx_bad_signature": self.rx_bad_signature,
+            "rx_replayed": self.rx_replayed,
         }
 
 
@@ -137,13 +170,22 @@ def _decode(framer: Framer, c: Counters, data: bytes) -> list:
         c.rx_bad += 1
         return []
     stats = framer.stats
-    bad = stats.bad + stats.unknown
+    bad, refused = stats.bad + stats.unknown, stats.refused
     try:
         out = framer.decode(data)
     except Exception:  # pragma: no cover - the decoder checks lengths; belt and braces
         c.rx_bad += 1
         return []
     c.rx_bad += stats.bad + stats.unknown - bad
+    if stats.refused != refused:  # by the signer, which counts why
+        r = framer.signer.rejected
+        c.rx_bad += r["unsigned"] - c.rx_unsigned + r["bad_signature"] - c.rx_bad_signature
+        c.rx_stale += r["replayed"] - c.rx_replayed
+        c.rx_unsigned, c.rx_bad_signature, c.rx_replayed = (
+            r["unsigned"],
+            r["bad_signature"],
+            r["replayed"],
+        )
     return out
 
 
@@ -152,17 +194,18 @@ class SimLink:
 
     def __init__(
         self, sysid: int, bind: tuple[str, int], peer_timeout_s: float = 10.0,
-        resend_s: float = RESEND_S,
+        resend_s: float = RESEND_S, signing_key: bytes | None = None,
     ) -> None:  # fmt: skip
         self.sysid = sysid
         self.sock = bind_udp(bind)
         self.peer_timeout_s = peer_timeout_s
         self.resend_s = resend_s
         self.sock.settimeout(resend_s)
-        self.framer = Framer(sysid, SIM_COMPID)
+        self.framer = Framer(sysid, SIM_COMPID, _signer(signing_key, SIM_LINK_ID + sysid))
         self.peer: tuple[str, int] | None = None  # the controller's address (its HEARTBEAT)
         self.counters = Counters()
         self._last = b""  # the last state datagram, re-sent until it is answered
+        self._last_state: StateMsg | None = None  # its state (signed anew for a re-send)
         # Until the first answer, every address that sent a valid HEARTBEAT is a candidate
         # (a stranger's hello must not capture the link); the first to answer is the peer.
         self._candidates: list[tuple[str, int]] = []
@@ -185,7 +228,8 @@ class SimLink:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     host, port = self.address
-                    raise CommsError(f"no onboard controller on UDP {host}:{port} in {timeout_s} s")
+                    raise CommsError(f"no onboard controller on UDP {host}:{port} in "
+                                     f"{timeout_s} s{_refused_hint(c)}")  # fmt: skip
                 self.sock.settimeout(min(left, self.resend_s))
                 try:
                     data, addr = self.sock.recvfrom(_RX_BYTES)
@@ -201,17 +245,27 @@ class SimLink:
         finally:
             self.sock.settimeout(self.resend_s)
 
-    def send_state(self, st: StateMsg) -> None:
-        """Send one step's state datagram to the controller (kept for re-sends)."""
+    def _state_datagram(self, st: StateMsg) -> bytes:
         enc = self.framer.encode
         t = st.time_ms
-        buf = (
+        return (
             enc(MSG_ATTITUDE, t, st.roll, st.pitch, st.yaw, st.rollspeed, st.pitchspeed,
                 st.yawspeed)
             + enc(MSG_LOCAL_POSITION_NED, t, st.north, st.east, st.down, st.vn, st.ve, st.vd)
             + enc(MSG_EXTENDED_SYS_STATE, 0, st.landed_state)
         )  # fmt: skip
-        self._last = buf
+
+    def _again(self) -> bytes:
+        """The last state datagram to send again: the same bytes, or signed anew (a signed
+        frame sent twice is a replay its receiver refuses)."""
+        if self.framer.signer is not None and self._last_state is not None:
+            self._last = self._state_datagram(self._last_state)
+        return self._last
+
+    def send_state(self, st: StateMsg) -> None:
+        """Send one step's state datagram to the controller (kept for re-sends)."""
+        buf = self._state_datagram(st)
+        self._last, self._last_state = buf, st
         if self._candidates:
             self._send_candidates()
         else:
@@ -222,9 +276,9 @@ class SimLink:
         return (msgid == MSG_HEARTBEAT and sysid == self.sysid and compid == CTRL_COMPID
                 and v[1] == _ONBOARD)  # fmt: skip
 
-    def _send_candidates(self) -> None:
+    def _send_candidates(self, again: bool = False) -> None:
         for addr in self._candidates:
-            self.sock.sendto(self._last, addr)
+            self.sock.sendto(self._again() if again else self._last, addr)
 
     def _unconfirmed(self, data: bytes, addr: tuple[str, int], time_usec: int):
         """Before the first answer: a datagram from another address than the first hello's.
@@ -240,7 +294,7 @@ class SimLink:
                 hello = True
                 if addr not in cands and len(cands) < 64:
                     cands.append(addr)
-                    self.sock.sendto(self._last, addr)
+                    self.sock.sendto(self._again(), addr)
             elif (
                 known
                 and msgid == MSG_HIL_ACTUATOR_CONTROLS
@@ -304,12 +358,12 @@ class SimLink:
                 if now >= deadline:
                     raise CommsError(
                         f"onboard controller silent for {self.peer_timeout_s} s "
-                        f"(waiting for step {time_usec} us)"
+                        f"(waiting for step {time_usec} us){_refused_hint(c)}"
                     )
                 if self._candidates:
-                    self._send_candidates()
+                    self._send_candidates(again=True)
                 else:
-                    self.sock.sendto(self._last, peer)
+                    self.sock.sendto(self._again(), peer)
                 c.tx += 3
                 c.tx_resend += 1
                 resend_at = now + self.resend_s
@@ -324,19 +378,28 @@ class ControllerLink:
 
     def __init__(
         self, sysid: int, sim: tuple[str, int], bind: tuple[str, int] = ("127.0.0.1", 0),
-        peer_timeout_s: float = 10.0,
+        peer_timeout_s: float = 10.0, signing_key: bytes | None = None,
     ) -> None:  # fmt: skip
         self.sysid = sysid  # the vehicle's system id (ours is sysid, component 191)
         self.sim = sim
         self.sock = bind_udp(bind)
         self.sock.settimeout(_HELLO_PERIOD_S)
         self.peer_timeout_s = peer_timeout_s
-        self.framer = Framer(sysid, CTRL_COMPID)
+        self.framer = Framer(sysid, CTRL_COMPID, _signer(signing_key, CTRL_LINK_ID + sysid))
         self.counters = Counters()
         self.peer: tuple[str, int] | None = None  # the sim's address (its first state)
         self._returned_ms = -1  # the step of the last state returned (not yet answered)
         self._answered_ms = -1  # the step of the last answer sent, and that answer
         self._answer = b""
+        self._answer_values: tuple | None = None  # (time_usec, controls) of that answer
+
+    def _answer_again(self) -> bytes:
+        """The last answer to send again: the same bytes, or signed anew (a signed frame
+        sent twice is a replay the sim refuses)."""
+        if self.framer.signer is not None and self._answer_values is not None:
+            t, padded = self._answer_values
+            self._answer = self.framer.encode(MSG_HIL_ACTUATOR_CONTROLS, t, 0, *padded, 0)
+        return self._answer
 
     @property
     def address(self) -> tuple[str, int]:
@@ -403,7 +466,7 @@ class ControllerLink:
                                             ext[1] if ext is not None else 0)  # fmt: skip
                         if t == self._answered_ms:
                             c.rx_dup += 3
-                            self.sock.sendto(self._answer, addr)
+                            self.sock.sendto(self._answer_again(), addr)
                             c.tx += 1
                             c.tx_resend += 1
                         else:
@@ -417,7 +480,7 @@ class ControllerLink:
             if now >= deadline:
                 raise CommsError(
                     f"vehicle sim on UDP {self.sim[0]}:{self.sim[1]} silent for "
-                    f"{self.peer_timeout_s} s"
+                    f"{self.peer_timeout_s} s{_refused_hint(c)}"
                 )
             if self.peer is None and now >= hello_at:
                 self._hello()
@@ -430,7 +493,7 @@ class ControllerLink:
         """
         padded = list(controls) + [0.0] * (16 - len(controls))
         buf = self.framer.encode(MSG_HIL_ACTUATOR_CONTROLS, time_usec, 0, *padded, 0)
-        self._answer = buf
+        self._answer, self._answer_values = buf, (time_usec, padded)
         self._answered_ms = self._returned_ms if self._returned_ms >= 0 else time_usec // 1000
         self.sock.sendto(buf, self.peer or self.sim)
         self.counters.tx += 1
@@ -466,7 +529,7 @@ class ControllerLink:
                         and (v[0] == last)
                     ):
                         c.rx_dup += 3
-                        sock.sendto(self._answer, addr)
+                        sock.sendto(self._answer_again(), addr)
                         c.tx += 1
                         c.tx_resend += 1
         sock.close()

@@ -20,7 +20,8 @@ run in a session of its own, so a nice-10 lockstep run on the other worker weigh
 much as the real-time run (eight nice-10 busy loops in their own sessions slowed a 30 s
 real-time run to 0.50x real time, 26,258 of 58,050 radio samples late; with autogroups off,
 1.00x and none late). So, as root, the test session turns autogroups off while it runs
-and puts back what it found at the end (the report header says so)."""
+and puts back what it found at the end (the report header says so; a session killed
+with SIGKILL leaves them off; TANDEM_TEST_KEEP_AUTOGROUP=1 leaves the setting alone)."""
 
 from __future__ import annotations
 
@@ -46,7 +47,8 @@ _AUTOGROUP_WAS = pytest.StashKey[str]()  # what the test session found, to put b
 
 
 def pytest_configure(config):
-    if hasattr(config, "workerinput") or os.geteuid() != 0:  # the xdist controller does it
+    if (hasattr(config, "workerinput") or os.geteuid() != 0  # the xdist controller does it
+            or os.environ.get("TANDEM_TEST_KEEP_AUTOGROUP")):  # fmt: skip
         return
     with contextlib.suppress(OSError):
         was = _AUTOGROUP.read_text().strip()

@@ -24,7 +24,11 @@ def test_host_port_is_split_and_brackets_dropped(text, want):
     assert split_host_port(text, "--x") == want
 
 
-@pytest.mark.parametrize("text", ["14550", ":14550", "host:", "host:x", "::1:8765", "h:-1", ""])
+@pytest.mark.parametrize(
+    "text",
+    ["14550", ":14550", "host:", "host:x", "::1:8765", "h:-1", "", "h:²", "h:١٢٣",
+     "h:" + "9" * 5000, "[::1]]:80", "[[::1]:80"],
+)  # fmt: skip
 def test_what_is_not_host_port_is_named(text):
     with pytest.raises(
         NotHostPortError, match=r"^--x must be HOST:PORT \(\[HOST\]:PORT for IPv6\), got"

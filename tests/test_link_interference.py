@@ -372,7 +372,7 @@ class _Flood(threading.Thread):
     bursts 10 ms apart, until stopped (or `total` sent); `first_s`/`last_s`: monotonic
     times of its first and last datagram."""
 
-    def __init__(self, fixed: list[int], total: int = 1_000_000) -> None:
+    def __init__(self, fixed: list[int], total: float = float("inf")) -> None:
         super().__init__(daemon=True)
         self.fixed, self.total, self.session = fixed, total, None
         self.stop, self.sent, self.targets = threading.Event(), 0, set(fixed)
@@ -444,7 +444,7 @@ def test_a_flooded_lockstep_run_is_bit_identical_to_a_quiet_one(quiet_run, tmp_p
     flood = _Flood([])
     summary, wall, ended_s = _tandem_run(tmp_path, flood)
     # flooded from before the launch to the end of the run, however fast the run went
-    assert flood.sent >= 3_000 and flood.sent < flood.total, flood.sent
+    assert flood.last_s is not None and flood.sent >= 3_000, flood.sent
     assert flood.last_s >= ended_s - 0.5, (flood.last_s, ended_s)
     assert len(flood.targets) >= 6, flood.targets  # 2 sim links, 2 GCS endpoints, 2 ctrls
     a, b = read_log(quiet_log).rows, read_log(tmp_path / "run.mcap").rows

@@ -9,8 +9,9 @@ import pytest
 AUTOGROUP = Path("/proc/sys/kernel/sched_autogroup_enabled")
 
 
-@pytest.mark.skipif(os.geteuid() != 0 or not AUTOGROUP.exists(),
-                    reason="needs root and a kernel with autogroups")  # fmt: skip
+@pytest.mark.skipif(os.geteuid() != 0 or not os.access(AUTOGROUP, os.W_OK)
+                    or os.environ.get("TANDEM_TEST_KEEP_AUTOGROUP"),
+                    reason="needs root and a kernel with autogroups it may set")  # fmt: skip
 def test_autogroups_are_off_while_the_tests_run():
     assert AUTOGROUP.read_text().strip() == "0"
 

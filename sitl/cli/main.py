@@ -134,6 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         status = _dispatch(args)
         return status
+    except SystemExit as exc:  # its own status, should the process linger after it
+        status = exc.code if isinstance(exc.code, int) else 1
+        raise
     finally:  # a SITL process subcommand run as the program (not main(argv) from Python)
         if argv is None and getattr(args, "process", None) is not None:
             _exit_within(PROCESS_EXIT_GRACE_S, lambda: status)
@@ -143,7 +146,9 @@ def _exit_within(grace_s: float, status) -> None:
     """End this process with status() if it is still there after grace_s: the interpreter
     waits for every non-daemon thread at exit, and Zenoh's callback threads live as long
     as their session, so a process whose error skipped a session's close would never end
-    (and its run would wait for it until the launcher's timeout)."""
+    (and its run would wait for it until the launcher's timeout). It covers a hang in
+    thread shutdown and atexit handlers, not one after the interpreter's finalization
+    has begun (the timer then cannot run)."""
     import contextlib
     import os
     import threading

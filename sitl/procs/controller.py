@@ -51,6 +51,7 @@ from tandem.comms.mavframe import (
     parse_states,
 )
 from tandem.comms.peerlink import PeerBuffer, PeerLink, parse_peer_link
+from tandem.comms.signing import signing_from
 from tandem.comms.simlink import ControllerLink, StateMsg, mavlink
 from tandem.sitl.procs.common import (
     LogStreams,
@@ -481,8 +482,10 @@ def controller_main(opts: SitlOptions, v: _Vehicle) -> int:
             peer_out = PeerOut(peer_link, v.me, pb)
             peer_in = PeerIn(peer_link, v.name, v.peer_sample, dtc, N)
         port = opts.quad_port if v.me == "quad" else opts.ugv_port
+        signing = signing_from(opts.signing_key, 0)  # (the link ids are the link's)
         link = ControllerLink(v.sysid, sim_address(opts, port), bind=(opts.host, 0),
-                              peer_timeout_s=opts.peer_timeout_s)  # fmt: skip
+                              peer_timeout_s=opts.peer_timeout_s,
+                              signing_key=None if signing is None else signing.key)  # fmt: skip
         emit = {topic: logs.pubs[topic].add for topic in v.topics}
         step = QuadStep(quad_ctrl, emit) if v.me == "quad" else UgvStep(ugv_ctrl, emit)
         radio = RadioIn(rx, _delivered, sc.control_dt_s, opts.peer_timeout_s, rx_decode.slots,

@@ -195,34 +195,48 @@ def recorder_main(
         if live is not None:  # the view does not outlive a log that could not start
             live.close()
         raise
-    session = open_bus(opts.endpoint)
-    inbox: queue.SimpleQueue = queue.SimpleQueue()
-    subs = [
-        session.declare_subscriber(
-            keys.LOG_ALL, lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))
-        ),
-        session.declare_subscriber(
-            keys.LOG_INTERNAL_ALL, lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))
-        ),
-        session.declare_subscriber(
-            keys.done("*"), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))
-        ),
-        session.liveliness().declare_subscriber(keys.alive("*"), _on_token(inbox), history=True),
-    ]
-    watch_launcher_word(lambda word: inbox.put((_WORD, word)))
-    ready_q = session.declare_queryable(
-        keys.RECORDER_READY, lambda q: q.reply(keys.RECORDER_READY, "yes")
-    )
     received: dict[str, int] = {}  # rows per Zenoh key
     expected: dict[str, int] = {}  # rows per key the producers said they sent
 
     def complete() -> bool:
         return all(received.get(k, 0) >= n for k, n in expected.items())
 
-    complete_q = session.declare_queryable(
-        keys.RECORDER_COMPLETE,
-        lambda q: q.reply(keys.RECORDER_COMPLETE, "yes" if complete() else "no"),
-    )
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    session = None
+    try:  # (a failure here still closes the log, the view and the session)
+        session = open_bus(opts.endpoint)
+        subs = [
+            session.declare_subscriber(
+                keys.LOG_ALL, lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))
+            ),
+            session.declare_subscriber(
+                keys.LOG_INTERNAL_ALL,
+                lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes())),
+            ),
+            session.declare_subscriber(
+                keys.done("*"), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))
+            ),
+            session.liveliness().declare_subscriber(
+                keys.alive("*"), _on_token(inbox), history=True
+            ),
+        ]
+        watch_launcher_word(lambda word: inbox.put((_WORD, word)))
+        ready_q = session.declare_queryable(
+            keys.RECORDER_READY, lambda q: q.reply(keys.RECORDER_READY, "yes")
+        )
+        complete_q = session.declare_queryable(
+            keys.RECORDER_COMPLETE,
+            lambda q: q.reply(keys.RECORDER_COMPLETE, "yes" if complete() else "no"),
+        )
+    except BaseException:
+        try:
+            writer.close()
+        finally:
+            if live is not None:
+                live.close()
+            if session is not None:
+                session.close()
+        raise
     derived = {keys.log("/relative"), keys.log("/radio")}  # joined here, published by none
     topic_of = {keys.log(n): n for n in TOPICS if n not in keys.SHARED_LOG_TOPICS}
     del topic_of[keys.log("/relative")], topic_of[keys.log("/radio")]

@@ -262,14 +262,17 @@ def _retunable(sc, vehicle: str) -> bool:
 
 def _open(stack: contextlib.ExitStack, opts: SitlOptions, sc, sysid: int, vehicle: str,
           port: int):  # fmt: skip
-    """A sim's controller link, GCS endpoint (the vehicle's parameters; signed with
-    --signing-key, link id = its system id; on the wall clock) and Zenoh session, each
+    """A sim's controller link (signed with --signing-key too), GCS endpoint (the
+    vehicle's parameters; signed with --signing-key, link id = its system id; on the wall
+    clock) and Zenoh session, each
     closed by `stack` (the GCS endpoint's close stops and joins its thread)."""
-    link = SimLink(sysid, (opts.host, port), opts.peer_timeout_s)
+    signing = signing_from(opts.signing_key, sysid)
+    link = SimLink(sysid, (opts.host, port), opts.peer_timeout_s,
+                   signing_key=None if signing is None else signing.key)  # fmt: skip
     stack.callback(link.close)
     gcs = GcsEndpoint(
         sysid, "quadrotor" if vehicle == "quad" else "rover", remote=opts.gcs_address,
-        bind=(opts.host, 0), signing=signing_from(opts.signing_key, sysid),
+        bind=(opts.host, 0), signing=signing,
         params=gcs_params(sc, vehicle, opts.realtime, _retunable(sc, vehicle)),
         refuse_param_set=None if opts.realtime else LOCKSTEP_REFUSAL,
     )  # fmt: skip
