@@ -21,6 +21,8 @@ import sys
 import threading
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from tandem.comms.errors import CommsError
 from tandem.comms.mavframe import MSG_HEARTBEAT, MSG_HIL_ACTUATOR_CONTROLS, Framer
@@ -196,3 +198,21 @@ def test_a_signed_lockstep_run_is_the_unsigned_run(tmp_path):
                 r = drops["reasons"]
                 assert r["rx_unsigned"] == r["rx_bad_signature"] == r["rx_replayed"] == 0, port
                 assert drops["rx"] > 0, port
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=200), st.integers(0, 200), st.integers(0, 255))
+def test_a_signed_decoder_takes_only_frames_signed_with_its_key(junk, at, flip):
+    """Whatever bytes arrive (junk around a genuine signed frame, one byte of it changed),
+    decoding never raises, and a frame is taken only as the genuine one was sent."""
+    sender = Framer(2, 191, FrameSigner(Signing(KEY, 202)))
+    genuine = sender.encode(MSG_HIL_ACTUATOR_CONTROLS, 5000, 0, 1.5, *([0.0] * 15), 0)
+    damaged = bytearray(genuine)
+    damaged[at % len(damaged)] ^= flip
+    rx = Framer(2, 1, FrameSigner(Signing(KEY, 102)))
+    out = rx.decode(junk + bytes(damaged) + junk)
+    ref = Framer(2, 1).decode(genuine)[0]
+    if flip:  # any byte changed breaks the framing, the checksum or the signature
+        assert out == []
+    elif b"\xfd" not in junk:  # (junk with a start marker may swallow the frame)
+        assert out == [ref]
