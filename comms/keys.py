@@ -53,6 +53,7 @@ __all__ = [
     "check_run_id",
     "done",
     "log",
+    "log_by",
     "params",
     "radio_ready",
     "radio_rx",
@@ -158,3 +159,9 @@ def log(topic: str, writer: str | None = None) -> str:
             f"log topic {topic}: " + ("keyed by its writer" if writer is None else "has one writer")
         )
     return f"{_PREFIX}/log{topic}" + ("" if writer is None else f"/{writer}")
+
+
+def log_by(topic: str, process: str) -> str:
+    """The key `process` puts its rows of `topic` on: its own writer key for a topic of
+    SHARED_LOG_TOPICS, the topic's key otherwise."""
+    return log(topic, process if topic in SHARED_LOG_TOPICS else None)

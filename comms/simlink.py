@@ -27,7 +27,8 @@ ends a run whose peer is really gone: it counts from the start of the wait, and 
 from strangers does not extend it.
 
 Frames are built and checked by `tandem.comms.mavframe` (standard MAVLink 2 bytes,
-several times faster than pymavlink's generic parser).
+several times faster than pymavlink's generic parser). Frames are converted elsewhere
+(`tandem.comms.frames`); this module moves NED numbers.
 
 Signing (`signing_key`, the 32-byte key of `--signing-key`, as on the ground-station
 links; `tandem.comms.signing`): both ends sign every frame (link id `SIM_LINK_ID` +
@@ -35,8 +36,7 @@ sysid, `CTRL_LINK_ID` + sysid; wall-clock timestamps) and accept only frames sig
 the same key and newer than their stream's last: a stranger that answers the handshake
 exactly, right ids and all, is refused. Refusals are counted (`rx_unsigned`,
 `rx_bad_signature`, `rx_replayed`; also in `rx_bad` and `rx_stale`) and named in the
-silent-peer error. Without a key nothing is signed, as before. Frames are converted elsewhere
-(`tandem.comms.frames`); this module moves NED numbers.
+silent-peer error. Without a key nothing is signed, as before.
 """
 
 from __future__ import annotations

@@ -15,6 +15,8 @@ def test_a_shared_topic_is_keyed_by_its_writer_and_another_is_not():
         keys.log("/failsafe")
     with pytest.raises(ValueError, match="has one writer"):
         keys.log("/quad/state", "quad-sim")
+    assert keys.log_by("/failsafe", "ugv-ctrl") == "tandem/log/failsafe/ugv-ctrl"
+    assert keys.log_by("/ugv/command", "ugv-ctrl") == "tandem/log/ugv/command"
 
 
 def test_every_shared_topic_has_its_writers_codes():

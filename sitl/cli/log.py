@@ -255,9 +255,10 @@ def _topic_info(name: str, times_s: np.ndarray, encoding: str) -> dict:
     if med > 0:
         # the rate: intervals over the time they span, gaps left out (1 / the median period
         # said 30.303 Hz for 30 Hz frames on a 1 ms grid, 33 and 34 ms apart)
-        steady = dt[dt <= GAP_FACTOR * med]
+        is_gap = dt > GAP_FACTOR * med
+        steady = dt[~is_gap]
         out["rate_hz"] = steady.size / float(np.sum(steady))
-        gap = np.nonzero(dt > GAP_FACTOR * med)[0]
+        gap = np.nonzero(is_gap)[0]
         out["gaps"] = int(gap.size)
         out["gap_total_s"] = float(np.sum(dt[gap] - med))
         worst = gap[np.argsort(dt[gap])[::-1][:5]]

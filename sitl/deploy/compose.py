@@ -259,9 +259,7 @@ def service_keys() -> dict[str, ServiceKeys]:
             unknown = [t for t in topics if t not in TOPICS]
             if unknown:
                 raise ValueError(f"no log topic {unknown}: update sitl/deploy/compose.py")
-            return tuple(
-                keys.log(t, writer if t in keys.SHARED_LOG_TOPICS else None) for t in topics
-            )
+            return tuple(keys.log_by(t, writer) for t in topics)
 
         recorder_asks = (keys.RECORDER_READY, keys.RECORDER_COMPLETE)
         out = {

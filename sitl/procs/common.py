@@ -180,11 +180,9 @@ class LogStreams:
 
     def __init__(self, session: zenoh.Session, topics: list[str], batch: int,
                  writer: str) -> None:  # fmt: skip
-        def key(t: str) -> str:
-            return keys.log(t, writer if t in keys.SHARED_LOG_TOPICS else None)
-
         self.pubs = {
-            t: _LogPublisher(session, key(t), len(TOPICS[t].columns), batch) for t in topics
+            t: _LogPublisher(session, keys.log_by(t, writer), len(TOPICS[t].columns), batch)
+            for t in topics
         }
 
     def add(self, topic: str, row) -> None:
