@@ -228,13 +228,25 @@ def test_tandem_run_reads_the_zenoh_config_from_the_environment(tmp_path):
 # --- the docker compose router's access-control list --------------------------------------
 
 
+def compose_router_text(secrets: Path) -> str:
+    """docker/zenoh-router.json5 as committed, with the secrets of `secrets` where the
+    compose file mounts them (/run/secrets)."""
+    text = (DOCKER / compose.ROUTER_CONFIG_FILE).read_text()
+    return text.replace(str(compose.SECRETS_IN), str(secrets))
+
+
 def compose_router_config(secrets: Path, endpoint: str) -> zenoh.Config:
     """docker/zenoh-router.json5 as committed, listening on endpoint, with the secrets of
     `secrets` where the compose file mounts them (/run/secrets)."""
-    text = (DOCKER / compose.ROUTER_CONFIG_FILE).read_text()
-    conf = zenoh.Config.from_json5(text.replace(str(compose.SECRETS_IN), str(secrets)))
+    conf = zenoh.Config.from_json5(compose_router_text(secrets))
     conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
     return conf
+
+
+def compose_router_file(secrets: Path, path: Path) -> Path:
+    """`compose_router_text` written to path (for `tandem router -c PATH`)."""
+    path.write_text(compose_router_text(secrets))
+    return path
 
 
 def compose_client_config(secrets: Path, service: str, path: Path) -> Path:

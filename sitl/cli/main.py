@@ -105,6 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     from tandem.sitl.cli import design as design_cli
     from tandem.sitl.cli import log as log_cli
     from tandem.sitl.cli import procs as proc_cli
+    from tandem.sitl.cli import router as router_cli
     from tandem.sitl.cli import run as run_cli
 
     parser = _Parser(
@@ -119,6 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     design_cli.register(sub)
     log_cli.register(sub)
     proc_cli.register(sub)
+    router_cli.register(sub)
     return parser
 
 
