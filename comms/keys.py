@@ -26,6 +26,10 @@ version 1 carried raw float64 rows. Keys:
                                             is ready; its disappearance before the process's
                                             done message means the process died (the recorder
                                             records how the run ended from it)
+    tandem/ctl/stopping/<process>           a process stopped by a signal says so at once,
+                                            JSON {"signal": NUMBER} (before its cleanup)
+    tandem/ctl/abort                        the recorder's word that the run was cut short,
+                                            JSON {"ended_by", "detail"}: every process ends
 
 Per-run prefix: with a run id (`--run-id ID` of every SITL process; `tandem run` picks
 a short random hex id) every key starts `tandem/<ID>/` instead of `tandem/`, so runs
@@ -40,6 +44,7 @@ from __future__ import annotations
 import re
 
 __all__ = [
+    "ABORT",
     "ALIVE",
     "DONE",
     "EPOCH",
@@ -49,6 +54,7 @@ __all__ = [
     "RECORDER_COMPLETE",
     "RECORDER_READY",
     "SHARED_LOG_TOPICS",
+    "STOPPING",
     "alive",
     "check_run_id",
     "done",
@@ -61,6 +67,7 @@ __all__ = [
     "radio_used",
     "run_id",
     "set_run_id",
+    "stopping",
 ]
 
 PROTOCOL_VERSION = 3  # 3: shared log topics keyed by writer; 2: MAVLink 2 radio payload
@@ -73,6 +80,8 @@ _PREFIX = "tandem"
 # without a run id; set_run_id rewrites them
 DONE = "tandem/ctl/done"
 ALIVE = "tandem/ctl/alive"
+ABORT = "tandem/ctl/abort"
+STOPPING = "tandem/ctl/stopping"
 EPOCH = "tandem/ctl/epoch"
 RECORDER_READY = "tandem/ctl/recorder_ready"
 RECORDER_COMPLETE = "tandem/ctl/recorder_complete"
@@ -99,6 +108,8 @@ def set_run_id(run_id: str | None) -> None:
         _PREFIX=p,
         DONE=f"{p}/ctl/done",
         ALIVE=f"{p}/ctl/alive",
+        ABORT=f"{p}/ctl/abort",
+        STOPPING=f"{p}/ctl/stopping",
         EPOCH=f"{p}/ctl/epoch",
         RECORDER_READY=f"{p}/ctl/recorder_ready",
         RECORDER_COMPLETE=f"{p}/ctl/recorder_complete",
@@ -147,6 +158,11 @@ def done(process: str) -> str:
 def alive(process: str) -> str:
     """A process's liveliness token ("*" for a liveliness subscriber to all)."""
     return f"{ALIVE}/{process}"
+
+
+def stopping(process: str) -> str:
+    """Where a process says it was stopped by a signal ("*" for a subscriber to all)."""
+    return f"{STOPPING}/{process}"
 
 
 def log(topic: str, writer: str | None = None) -> str:

@@ -2,37 +2,43 @@
 # Run from the repository root: see README.md, "docker compose".
 services:
   zenoh-router:
-    image: eclipse/zenoh:1.10.2
+    image: ${TANDEM_IMAGE:-tandem:latest}
     command:
+    - router
     - -c
     - /etc/zenoh/zenoh-router.json5
+    tmpfs:
+    - /tmp
+    cgroup_parent: ${TANDEM_CGROUP_PARENT:-}
+    cpu_shares: 262144
     volumes:
     - type: bind
       source: ./zenoh-router.json5
       target: /etc/zenoh/zenoh-router.json5
       read_only: true
     - type: bind
-      source: ./secrets/ca.pem
+      source: ${TANDEM_SECRETS:-./secrets}/ca.pem
       target: /run/secrets/ca.pem
       read_only: true
     - type: bind
-      source: ./secrets/router.pem
+      source: ${TANDEM_SECRETS:-./secrets}/router.pem
       target: /run/secrets/router.pem
       read_only: true
     - type: bind
-      source: ./secrets/router.key
+      source: ${TANDEM_SECRETS:-./secrets}/router.key
       target: /run/secrets/router.key
       read_only: true
     - type: bind
-      source: ./secrets/zenoh-users
+      source: ${TANDEM_SECRETS:-./secrets}/zenoh-users
       target: /run/secrets/zenoh-users
       read_only: true
     ports:
     - ${TANDEM_ZENOH_PUBLISH:-127.0.0.1:7447}:7447
     init: true
     restart: 'no'
+    user: ${TANDEM_UID:-1000}:${TANDEM_GID:-1000}
   radio:
-    image: tandem:latest
+    image: ${TANDEM_IMAGE:-tandem:latest}
     build:
       context: ..
       dockerfile: docker/Dockerfile
@@ -41,6 +47,8 @@ services:
     - ${TANDEM_SCENARIO:-seed-delay-1s}
     - --delay
     - ${TANDEM_DELAY:-}
+    - --duration
+    - ${TANDEM_DURATION:-}
     - --zenoh
     - ${TANDEM_ZENOH:-tls/zenoh-router:7447}
     - --host
@@ -53,6 +61,8 @@ services:
     - ${TANDEM_GCS:-host.docker.internal:14550}
     - --peer-timeout
     - '20.0'
+    - --overload-limit
+    - '10.0'
     - ${TANDEM_CLOCK:---realtime}
     depends_on:
       zenoh-router:
@@ -73,6 +83,8 @@ services:
       retries: 60
     tmpfs:
     - /tmp
+    cgroup_parent: ${TANDEM_CGROUP_PARENT:-}
+    cpu_shares: 262144
     init: true
     restart: 'no'
     user: ${TANDEM_UID:-1000}:${TANDEM_GID:-1000}
@@ -82,23 +94,23 @@ services:
       target: /etc/tandem/zenoh-client.json5
       read_only: true
     - type: bind
-      source: ./secrets/ca.pem
+      source: ${TANDEM_SECRETS:-./secrets}/ca.pem
       target: /run/secrets/ca.pem
       read_only: true
     - type: bind
-      source: ./secrets/radio.pem
+      source: ${TANDEM_SECRETS:-./secrets}/radio.pem
       target: /run/secrets/client.pem
       read_only: true
     - type: bind
-      source: ./secrets/radio.key
+      source: ${TANDEM_SECRETS:-./secrets}/radio.key
       target: /run/secrets/client.key
       read_only: true
     - type: bind
-      source: ./secrets/radio.auth
+      source: ${TANDEM_SECRETS:-./secrets}/radio.auth
       target: /run/secrets/zenoh-auth
       read_only: true
   recorder:
-    image: tandem:latest
+    image: ${TANDEM_IMAGE:-tandem:latest}
     build:
       context: ..
       dockerfile: docker/Dockerfile
@@ -107,6 +119,8 @@ services:
     - ${TANDEM_SCENARIO:-seed-delay-1s}
     - --delay
     - ${TANDEM_DELAY:-}
+    - --duration
+    - ${TANDEM_DURATION:-}
     - --zenoh
     - ${TANDEM_ZENOH:-tls/zenoh-router:7447}
     - --host
@@ -119,6 +133,8 @@ services:
     - ${TANDEM_GCS:-host.docker.internal:14550}
     - --peer-timeout
     - '20.0'
+    - --overload-limit
+    - '10.0'
     - ${TANDEM_CLOCK:---realtime}
     - --out
     - /runs/${TANDEM_RUN:-compose}
@@ -142,6 +158,8 @@ services:
       retries: 60
     tmpfs:
     - /tmp
+    cgroup_parent: ${TANDEM_CGROUP_PARENT:-}
+    cpu_shares: 262144
     init: true
     restart: 'no'
     user: ${TANDEM_UID:-1000}:${TANDEM_GID:-1000}
@@ -151,24 +169,24 @@ services:
       target: /etc/tandem/zenoh-client.json5
       read_only: true
     - type: bind
-      source: ./secrets/ca.pem
+      source: ${TANDEM_SECRETS:-./secrets}/ca.pem
       target: /run/secrets/ca.pem
       read_only: true
     - type: bind
-      source: ./secrets/recorder.pem
+      source: ${TANDEM_SECRETS:-./secrets}/recorder.pem
       target: /run/secrets/client.pem
       read_only: true
     - type: bind
-      source: ./secrets/recorder.key
+      source: ${TANDEM_SECRETS:-./secrets}/recorder.key
       target: /run/secrets/client.key
       read_only: true
     - type: bind
-      source: ./secrets/recorder.auth
+      source: ${TANDEM_SECRETS:-./secrets}/recorder.auth
       target: /run/secrets/zenoh-auth
       read_only: true
-    - ../runs:/runs
+    - ${TANDEM_RUNS:-../runs}:/runs
   quad-sim:
-    image: tandem:latest
+    image: ${TANDEM_IMAGE:-tandem:latest}
     build:
       context: ..
       dockerfile: docker/Dockerfile
@@ -177,6 +195,8 @@ services:
     - ${TANDEM_SCENARIO:-seed-delay-1s}
     - --delay
     - ${TANDEM_DELAY:-}
+    - --duration
+    - ${TANDEM_DURATION:-}
     - --zenoh
     - ${TANDEM_ZENOH:-tls/zenoh-router:7447}
     - --host
@@ -189,6 +209,8 @@ services:
     - ${TANDEM_GCS:-host.docker.internal:14550}
     - --peer-timeout
     - '20.0'
+    - --overload-limit
+    - '10.0'
     - ${TANDEM_CLOCK:---realtime}
     depends_on:
       zenoh-router:
@@ -212,6 +234,8 @@ services:
       retries: 60
     tmpfs:
     - /tmp
+    cgroup_parent: ${TANDEM_CGROUP_PARENT:-}
+    cpu_shares: 262144
     init: true
     restart: 'no'
     user: ${TANDEM_UID:-1000}:${TANDEM_GID:-1000}
@@ -221,25 +245,25 @@ services:
       target: /etc/tandem/zenoh-client.json5
       read_only: true
     - type: bind
-      source: ./secrets/ca.pem
+      source: ${TANDEM_SECRETS:-./secrets}/ca.pem
       target: /run/secrets/ca.pem
       read_only: true
     - type: bind
-      source: ./secrets/quad-sim.pem
+      source: ${TANDEM_SECRETS:-./secrets}/quad-sim.pem
       target: /run/secrets/client.pem
       read_only: true
     - type: bind
-      source: ./secrets/quad-sim.key
+      source: ${TANDEM_SECRETS:-./secrets}/quad-sim.key
       target: /run/secrets/client.key
       read_only: true
     - type: bind
-      source: ./secrets/quad-sim.auth
+      source: ${TANDEM_SECRETS:-./secrets}/quad-sim.auth
       target: /run/secrets/zenoh-auth
       read_only: true
     extra_hosts:
     - host.docker.internal:host-gateway
   ugv-sim:
-    image: tandem:latest
+    image: ${TANDEM_IMAGE:-tandem:latest}
     build:
       context: ..
       dockerfile: docker/Dockerfile
@@ -248,6 +272,8 @@ services:
     - ${TANDEM_SCENARIO:-seed-delay-1s}
     - --delay
     - ${TANDEM_DELAY:-}
+    - --duration
+    - ${TANDEM_DURATION:-}
     - --zenoh
     - ${TANDEM_ZENOH:-tls/zenoh-router:7447}
     - --host
@@ -260,6 +286,8 @@ services:
     - ${TANDEM_GCS:-host.docker.internal:14550}
     - --peer-timeout
     - '20.0'
+    - --overload-limit
+    - '10.0'
     - ${TANDEM_CLOCK:---realtime}
     depends_on:
       zenoh-router:
@@ -283,6 +311,8 @@ services:
       retries: 60
     tmpfs:
     - /tmp
+    cgroup_parent: ${TANDEM_CGROUP_PARENT:-}
+    cpu_shares: 262144
     init: true
     restart: 'no'
     user: ${TANDEM_UID:-1000}:${TANDEM_GID:-1000}
@@ -292,25 +322,25 @@ services:
       target: /etc/tandem/zenoh-client.json5
       read_only: true
     - type: bind
-      source: ./secrets/ca.pem
+      source: ${TANDEM_SECRETS:-./secrets}/ca.pem
       target: /run/secrets/ca.pem
       read_only: true
     - type: bind
-      source: ./secrets/ugv-sim.pem
+      source: ${TANDEM_SECRETS:-./secrets}/ugv-sim.pem
       target: /run/secrets/client.pem
       read_only: true
     - type: bind
-      source: ./secrets/ugv-sim.key
+      source: ${TANDEM_SECRETS:-./secrets}/ugv-sim.key
       target: /run/secrets/client.key
       read_only: true
     - type: bind
-      source: ./secrets/ugv-sim.auth
+      source: ${TANDEM_SECRETS:-./secrets}/ugv-sim.auth
       target: /run/secrets/zenoh-auth
       read_only: true
     extra_hosts:
     - host.docker.internal:host-gateway
   quad-ctrl:
-    image: tandem:latest
+    image: ${TANDEM_IMAGE:-tandem:latest}
     build:
       context: ..
       dockerfile: docker/Dockerfile
@@ -319,6 +349,8 @@ services:
     - ${TANDEM_SCENARIO:-seed-delay-1s}
     - --delay
     - ${TANDEM_DELAY:-}
+    - --duration
+    - ${TANDEM_DURATION:-}
     - --zenoh
     - ${TANDEM_ZENOH:-tls/zenoh-router:7447}
     - --host
@@ -331,6 +363,8 @@ services:
     - ${TANDEM_GCS:-host.docker.internal:14550}
     - --peer-timeout
     - '20.0'
+    - --overload-limit
+    - '10.0'
     - ${TANDEM_CLOCK:---realtime}
     - --sim-host
     - quad-sim
@@ -358,6 +392,8 @@ services:
       retries: 60
     tmpfs:
     - /tmp
+    cgroup_parent: ${TANDEM_CGROUP_PARENT:-}
+    cpu_shares: 262144
     init: true
     restart: 'no'
     user: ${TANDEM_UID:-1000}:${TANDEM_GID:-1000}
@@ -367,23 +403,23 @@ services:
       target: /etc/tandem/zenoh-client.json5
       read_only: true
     - type: bind
-      source: ./secrets/ca.pem
+      source: ${TANDEM_SECRETS:-./secrets}/ca.pem
       target: /run/secrets/ca.pem
       read_only: true
     - type: bind
-      source: ./secrets/quad-ctrl.pem
+      source: ${TANDEM_SECRETS:-./secrets}/quad-ctrl.pem
       target: /run/secrets/client.pem
       read_only: true
     - type: bind
-      source: ./secrets/quad-ctrl.key
+      source: ${TANDEM_SECRETS:-./secrets}/quad-ctrl.key
       target: /run/secrets/client.key
       read_only: true
     - type: bind
-      source: ./secrets/quad-ctrl.auth
+      source: ${TANDEM_SECRETS:-./secrets}/quad-ctrl.auth
       target: /run/secrets/zenoh-auth
       read_only: true
   ugv-ctrl:
-    image: tandem:latest
+    image: ${TANDEM_IMAGE:-tandem:latest}
     build:
       context: ..
       dockerfile: docker/Dockerfile
@@ -392,6 +428,8 @@ services:
     - ${TANDEM_SCENARIO:-seed-delay-1s}
     - --delay
     - ${TANDEM_DELAY:-}
+    - --duration
+    - ${TANDEM_DURATION:-}
     - --zenoh
     - ${TANDEM_ZENOH:-tls/zenoh-router:7447}
     - --host
@@ -404,6 +442,8 @@ services:
     - ${TANDEM_GCS:-host.docker.internal:14550}
     - --peer-timeout
     - '20.0'
+    - --overload-limit
+    - '10.0'
     - ${TANDEM_CLOCK:---realtime}
     - --sim-host
     - ugv-sim
@@ -431,6 +471,8 @@ services:
       retries: 60
     tmpfs:
     - /tmp
+    cgroup_parent: ${TANDEM_CGROUP_PARENT:-}
+    cpu_shares: 262144
     init: true
     restart: 'no'
     user: ${TANDEM_UID:-1000}:${TANDEM_GID:-1000}
@@ -440,18 +482,18 @@ services:
       target: /etc/tandem/zenoh-client.json5
       read_only: true
     - type: bind
-      source: ./secrets/ca.pem
+      source: ${TANDEM_SECRETS:-./secrets}/ca.pem
       target: /run/secrets/ca.pem
       read_only: true
     - type: bind
-      source: ./secrets/ugv-ctrl.pem
+      source: ${TANDEM_SECRETS:-./secrets}/ugv-ctrl.pem
       target: /run/secrets/client.pem
       read_only: true
     - type: bind
-      source: ./secrets/ugv-ctrl.key
+      source: ${TANDEM_SECRETS:-./secrets}/ugv-ctrl.key
       target: /run/secrets/client.key
       read_only: true
     - type: bind
-      source: ./secrets/ugv-ctrl.auth
+      source: ${TANDEM_SECRETS:-./secrets}/ugv-ctrl.auth
       target: /run/secrets/zenoh-auth
       read_only: true

@@ -13,15 +13,12 @@ worker, which take every cycle they get, can starve a real-time run into late sa
 real-time run). Niceness needs root to go back from 10 to 0 (CI is root); otherwise
 priorities are left alone.
 
-Niceness only ranks processes of one scheduling autogroup, and with the kernel's
-autogroups on (`/proc/sys/kernel/sched_autogroup_enabled`, on in Debian's kernels) every
-new session is its own group given an equal share: the launcher starts each process of a
-run in a session of its own, so a nice-10 lockstep run on the other worker weighed as
-much as the real-time run (eight nice-10 busy loops in their own sessions slowed a 30 s
-real-time run to 0.50x real time, 26,258 of 58,050 radio samples late; with autogroups off,
-1.00x and none late). So, as root, the test session turns autogroups off while it runs
-and puts back what it found at the end (the report header says so; a session killed
-with SIGKILL leaves them off; TANDEM_TEST_KEEP_AUTOGROUP=1 leaves the setting alone)."""
+Niceness only ranks processes of one scheduling autogroup (with the kernel's autogroups
+on, as in Debian, every session is its own group, and the launcher starts each process of
+a run in a session of its own), so it is not what keeps a real-time run on time: the run's
+processes claim SCHED_FIFO themselves where permitted (`tandem.sitl.procs.priority`; as
+root, as in CI), as a user's runs do. The test session changes no kernel setting (the
+report header says whether real-time runs get SCHED_FIFO here)."""
 
 from __future__ import annotations
 
@@ -42,33 +39,13 @@ from tandem.sitl.scenario import load_scenario
 from tandem.sitl.sim.engine import run_inprocess
 
 _NICE_OTHERS = 10
-_AUTOGROUP = Path("/proc/sys/kernel/sched_autogroup_enabled")
-_AUTOGROUP_WAS = pytest.StashKey[str]()  # what the test session found, to put back
-
-
-def pytest_configure(config):
-    if (hasattr(config, "workerinput") or os.geteuid() != 0  # the xdist controller does it
-            or os.environ.get("TANDEM_TEST_KEEP_AUTOGROUP")):  # fmt: skip
-        return
-    with contextlib.suppress(OSError):
-        was = _AUTOGROUP.read_text().strip()
-        if was != "0":
-            _AUTOGROUP.write_text("0")
-            config.stash[_AUTOGROUP_WAS] = was
-
-
-def pytest_unconfigure(config):
-    was = config.stash.get(_AUTOGROUP_WAS, None)
-    if was is not None:
-        with contextlib.suppress(OSError):
-            _AUTOGROUP.write_text(was)
-        del config.stash[_AUTOGROUP_WAS]
 
 
 def pytest_report_header(config):
-    if config.stash.get(_AUTOGROUP_WAS, None) is not None:
-        return "scheduling: kernel autogroups off for this test session (niceness ranks tests)"
-    return None
+    from tandem.sitl.procs.priority import fifo_refusal, rt_priority
+
+    why = fifo_refusal(rt_priority())
+    return "scheduling: " + (why or "real-time runs get SCHED_FIFO")
 
 
 @pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the xdist_group marks

@@ -23,11 +23,12 @@ from tandem.sitl.deploy.process_table import process_table
 from tandem.sitl.procs.options import SitlOptions
 from tests.conftest import free_tcp_port as _free_tcp_port
 from tests.conftest import free_udp_ports as _free_udp_ports
-from tests.test_zenoh_tls import compose_client_config, make_secrets
+from tests.test_zenoh_tls import compose_client_config, compose_router_file, make_secrets
 
 REPO = Path(__file__).resolve().parent.parent
 COMPOSE_YML = REPO / "docker" / "docker-compose.yml"
 ROUTER_JSON5 = REPO / "docker" / "zenoh-router.json5"
+TANDEM = [sys.executable, "-m", "tandem.sitl.cli"]
 
 
 def _table():
@@ -74,19 +75,28 @@ def test_committed_file_follows_the_process_table():
         # its own certificate, key and password (make-secrets.sh's names), and the CA, all
         # read-only and refused by compose when missing (no directory made in their place)
         mounts = {v["target"]: v for v in svc["volumes"] if isinstance(v, dict)}
+        sec = "${TANDEM_SECRETS:-./secrets}"  # docker/secrets unless TANDEM_SECRETS says
         assert {t: m["source"] for t, m in mounts.items()} == {
             compose.CLIENT_CONFIG: "./zenoh-client.json5",
-            "/run/secrets/ca.pem": "./secrets/ca.pem",
-            "/run/secrets/client.pem": f"./secrets/{spec.name}.pem",
-            "/run/secrets/client.key": f"./secrets/{spec.name}.key",
-            "/run/secrets/zenoh-auth": f"./secrets/{spec.name}.auth",
+            "/run/secrets/ca.pem": f"{sec}/ca.pem",
+            "/run/secrets/client.pem": f"{sec}/{spec.name}.pem",
+            "/run/secrets/client.key": f"{sec}/{spec.name}.key",
+            "/run/secrets/zenoh-auth": f"{sec}/{spec.name}.auth",
         }
+        # a CPU weight that holds real time on a loaded host, under the chosen cgroup
+        assert svc["cpu_shares"] == compose.CPU_SHARES
+        assert svc["cgroup_parent"] == "${TANDEM_CGROUP_PARENT:-}"
         assert all(m["type"] == "bind" and m["read_only"] for m in mounts.values())
         assert svc["user"] == "${TANDEM_UID:-1000}:${TANDEM_GID:-1000}"
     assert services["quad-ctrl"]["command"][-2:] == ["--sim-host", "quad-sim"]
     assert services["ugv-ctrl"]["command"][-2:] == ["--sim-host", "ugv-sim"]
     rec = services["recorder"]["command"]
     assert rec[rec.index("--out") + 1] == "/runs/${TANDEM_RUN:-compose}"
+    # the router: `tandem router` in the same image, with the committed configuration
+    router = services[compose.ROUTER_SERVICE]
+    assert router["image"] == compose.TANDEM_IMAGE
+    assert router["command"] == ["router", "-c", compose.ROUTER_CONFIG]
+    assert "build" not in router  # (an override's image must not be built from ours)
 
 
 def _defaults(cmd: list[str], env: dict | None = None) -> list[str]:
@@ -168,7 +178,7 @@ def test_first_difference_cases():
     other["services"]["ugv-ctrl"]["volumes"][3]["source"] = "./secrets/quad-ctrl.key"
     assert compose.first_difference(doc, other) == (
         'service ugv-ctrl: volumes[3].source is "./secrets/quad-ctrl.key", '
-        'expected "./secrets/ugv-ctrl.key"'
+        'expected "${TANDEM_SECRETS:-./secrets}/ugv-ctrl.key"'
     )
     other = json.loads(json.dumps(doc))
     deps = other["services"]["quad-ctrl"]["depends_on"]
@@ -215,21 +225,6 @@ def test_check_file_same_content_other_formatting_and_bad_yaml(tmp_path):
 
 # --- the compose topology as local processes -------------------------------------
 
-ROUTER_SCRIPT = r"""
-import json, signal, sys, threading, zenoh
-from pathlib import Path
-from tests.test_zenoh_tls import compose_router_config
-# docker/zenoh-router.json5 as committed, on a loopback port, the test's secrets
-conf = compose_router_config(Path(sys.argv[1]), sys.argv[2])
-stop = threading.Event()
-for sig in (signal.SIGINT, signal.SIGTERM):
-    signal.signal(sig, lambda *_: stop.set())
-session = zenoh.open(conf)
-print("READY zenoh-router", flush=True)
-stop.wait()
-session.close()
-"""
-
 
 class _Proc:
     def __init__(self, name: str, cmd: list[str], log_dir: Path, env: dict | None = None) -> None:
@@ -268,11 +263,12 @@ class _Proc:
 
 
 def _compose_run(tmp_path: Path, realtime: bool, duration_s: float) -> Path:
-    """The compose topology as local processes: a separate router (docker/zenoh-router.json5
-    as committed: TLS only, mTLS, passwords, the access-control list) on a free loopback
-    port, and the process table with embedded_router=False, each process with its own
-    certificate and password (docker/make-secrets.sh) and docker/zenoh-client.json5, as
-    docker-compose.yml gives them. Returns the run's folder once every process ended."""
+    """The compose topology as local processes: a separate router (`tandem router` of
+    docker/zenoh-router.json5 as committed: TLS only, mTLS, passwords, the access-control
+    list) on a free loopback port, and the process table with embedded_router=False,
+    each process with its own certificate and password (docker/make-secrets.sh) and
+    docker/zenoh-client.json5, as docker-compose.yml gives them. Returns the run's folder
+    once every process ended."""
     secrets = make_secrets(tmp_path / "secrets")
     endpoint = f"tls/127.0.0.1:{_free_tcp_port()}"
     q, u, g = _free_udp_ports(3)
@@ -287,9 +283,10 @@ def _compose_run(tmp_path: Path, realtime: bool, duration_s: float) -> Path:
     logs.mkdir()
     procs: dict[str, _Proc] = {}
     try:
-        router = _Proc(
-            "zenoh-router", [sys.executable, "-c", ROUTER_SCRIPT, str(secrets), endpoint], logs
-        )
+        # docker/zenoh-router.json5 as committed, the test's secrets, on a loopback port
+        config = compose_router_file(secrets, tmp_path / compose.ROUTER_CONFIG_FILE)
+        router = _Proc("zenoh-router", [*TANDEM, "router", "-c", str(config),
+                                        "--listen", endpoint], logs)  # fmt: skip
         router.wait_ready(30)
         for spec in table:
             for dep in spec.depends_on:
@@ -383,9 +380,17 @@ def test_compose_topology_in_lockstep_equals_tandem_run(tmp_path):
 
 
 def test_the_zenoh_configurations_are_checked_beside_the_compose_file(tmp_path):
-    for name in ("docker-compose.yml", compose.ROUTER_CONFIG_FILE, compose.CLIENT_CONFIG_FILE):
+    names = ("docker-compose.yml", compose.ROUTER_CONFIG_FILE, compose.CLIENT_CONFIG_FILE,
+             compose.ZENOHD_FILE)  # fmt: skip
+    for name in names:
         (tmp_path / name).write_text((REPO / "docker" / name).read_text())
     assert compose.check_file(tmp_path / "docker-compose.yml") is None
+    zenohd = tmp_path / compose.ZENOHD_FILE
+    zenohd.write_text(zenohd.read_text().replace("eclipse/zenoh:", "eclipse/zenoh-old:"))
+    assert compose.check_file(tmp_path / "docker-compose.yml") == (
+        f"{zenohd}: differs from what the generator writes"
+    )
+    zenohd.write_text((REPO / "docker" / compose.ZENOHD_FILE).read_text())
     router = tmp_path / compose.ROUTER_CONFIG_FILE
     router.write_text(router.read_text().replace('"default_permission": "deny"',
                                                  '"default_permission": "allow"'))  # fmt: skip

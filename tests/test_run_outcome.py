@@ -24,7 +24,7 @@ import pytest
 
 from tandem.analysis.logformat.reader import read_log
 from tandem.analysis.logformat.schema import TOPICS
-from tandem.sitl.procs.common import EXIT_PEER_SILENT
+from tandem.sitl.procs.common import EXIT_CUT_SHORT, EXIT_PEER_SILENT
 from tandem.sitl.procs.options import PROCESS_CODE
 from tandem.sitl.procs.recorder import PORTS
 from tests.conftest import free_tcp_port, free_udp_ports, popen_group, reap
@@ -307,7 +307,8 @@ def test_a_silent_controller_in_real_time_ends_the_run_named(tmp_path):
         assert procs["quad-sim"].wait(timeout=30) == EXIT_PEER_SILENT
         line = (tmp_path / "quad-sim.log").read_text()
         assert "quad-sim: quad-ctrl silent for 2 s at t = " in line
-        assert procs["recorder"].wait(timeout=30) == 0  # it ends by itself
+        # it ends by itself, with the status of a run cut short
+        assert procs["recorder"].wait(timeout=30) == EXIT_CUT_SHORT
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.kill(procs["quad-ctrl"].pid, signal.SIGCONT)

@@ -143,10 +143,12 @@ def test_a_port_in_use_is_named(tmp_path):
 
 @pytest.mark.timeout(300)
 def test_real_time_holds_the_clock_and_the_delay(tmp_path):
-    """60 s in real time: real-time factor within 1 % of 1, delay error p99 within 1 ms."""
+    """60 s in real time: the sims' stepping within 1 % of real time (loop_real_time_factor;
+    real_time_factor is over the whole run, start-up included), delay error p99 within 1 ms."""
     s = _sitl(tmp_path, "seed-delay-1s", "--realtime", "--duration", "60")
     assert s["engine"] == "sitl-realtime"
-    assert abs(s["real_time_factor"] - 1.0) < 0.01, s["real_time_factor"]
+    assert abs(s["loop_real_time_factor"] - 1.0) < 0.01, s["loop_real_time_factor"]
+    assert s["real_time_factor"] == s["end_time_s"] / s["wall_s"]
     radio = read_log(tmp_path / "run.mcap").rows["/radio"]
     assert len(radio) > 0.95 * (60_000 - 1000)
     err = np.abs(radio[:, [2, 4]] - s["delay_s"])

@@ -69,6 +69,8 @@ def _main(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     opts = options_from_args(args)
     name = args.process
+    if opts.realtime:  # before any thread starts: they inherit the policy
+        _claim_realtime(name)
     if name == "radio":
         from tandem.sitl.procs.radio import radio_main, release_lead_s
 
@@ -90,3 +92,20 @@ def _run(args: argparse.Namespace) -> int:
         "quad-ctrl": controller.quad_ctrl_main,
         "ugv-ctrl": controller.ugv_ctrl_main,
     }[name](opts)
+
+
+def _claim_realtime(name: str) -> None:
+    """SCHED_FIFO for a real-time run's process (tandem.sitl.procs.priority), or one line."""
+    import logging
+
+    from tandem.sitl.procs.priority import claim_realtime, rt_priority
+
+    try:
+        priority = rt_priority()
+        if name == "recorder" and priority > 1:  # the vehicles and the radio preempt it
+            priority -= 1
+        why = claim_realtime(priority)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    if why:
+        logging.getLogger(__name__).warning("%s: %s", name, why)

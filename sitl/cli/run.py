@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import dataclasses
 import json
+import math
 import os
 import secrets
 import signal
@@ -19,7 +20,9 @@ from tandem.comms.signing import SIGNING_KEY_ENV, read_key_file
 from tandem.sitl.cli.main import CliError, writable_folder
 from tandem.sitl.cli.radio_args import add_radio_arguments, radio_override
 from tandem.sitl.procs.options import (
+    LAG_TAG,
     add_gains_argument,
+    add_overload_argument,
     add_signing_argument,
     add_zenoh_auth_argument,
     zenoh_security_extra,
@@ -94,6 +97,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="serve the run live to Foxglove over WebSocket on 127.0.0.1:PORT "
         f"(default {_FOXGLOVE_PORT}; the recorder serves it in SITL)",
     )
+    add_overload_argument(p)  # (SITL --realtime only)
     add_signing_argument(p)
     add_gains_argument(p)
     add_zenoh_auth_argument(p)
@@ -149,9 +153,60 @@ class _Progress:
         )
         sys.stderr.flush()
 
+    def clear(self) -> None:
+        """Blank the status line (before another line is printed; the next call redraws it)."""
+        if self.enabled:
+            sys.stderr.write("\r\x1b[K")
+
     def done(self) -> None:
         if self.enabled:
             sys.stderr.write("\n")
+
+
+class _LagLines:
+    """A real-time SITL run's warnings that it does not keep up (the lines tagged
+    `LAG_TAG`: a sim behind the wall clock, the radio's late samples), shown on stderr
+    while the run goes, each once, as "tandem run: MESSAGE".
+
+    The launcher keeps each process's stderr in DIR/logs/NAME.log (its stdout carries only
+    READY and PROGRESS lines): `poll`, called with each progress update (every 50 ms once
+    every process is ready), reads what the sims' and the radio's logs gained since, at
+    most every POLL_S, and once more at the end (`poll(final=True)`).
+    """
+
+    NAMES = ("quad-sim", "ugv-sim", "radio")
+    POLL_S = 0.2
+
+    def __init__(self, log_dir: Path, status: _Progress) -> None:
+        self.log_dir, self.status = log_dir, status
+        self.pos = dict.fromkeys(self.NAMES, 0)
+        self.rest = dict.fromkeys(self.NAMES, b"")
+        self.started = False  # the processes run (their logs are this run's)
+        self.next_s = 0.0
+
+    def poll(self, final: bool = False) -> None:
+        now = time.monotonic()
+        if final and not self.started:
+            return
+        self.started = True
+        if not final and now < self.next_s:
+            return
+        self.next_s = now + self.POLL_S
+        tag = f": {LAG_TAG} "
+        for name in self.NAMES:
+            try:
+                with open(self.log_dir / f"{name}.log", "rb") as f:
+                    f.seek(self.pos[name])
+                    data = f.read()
+            except OSError:
+                continue
+            self.pos[name] += len(data)
+            *lines, self.rest[name] = (self.rest[name] + data).split(b"\n")
+            for raw in lines:
+                line = raw.decode(errors="replace")
+                if line.startswith("WARNING ") and tag in line:  # WARNING LOGGER: MESSAGE
+                    self.status.clear()
+                    print(f"tandem run: {line.split(': ', 1)[1]}", file=sys.stderr, flush=True)
 
 
 def _out_dir(args: argparse.Namespace, name: str) -> Path:
@@ -499,7 +554,8 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
         raise CliError(f"--run-id: {exc}") from None
     opts = SitlOptions(
         scenario=args.scenario, delay_s=args.delay, duration_s=args.duration, seed=args.seed,
-        realtime=args.realtime, quad_controller=args.quad_controller,
+        realtime=args.realtime, overload_limit_s=args.overload_limit,
+        quad_controller=args.quad_controller,
         ugv_controller=args.ugv_controller, loss=args.loss, jitter_s=args.jitter,
         outages=tuple(args.outage) if args.outage else None, **extra,
     )  # fmt: skip
@@ -514,28 +570,50 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
         live = f"{_LOOPBACK}:{args.foxglove}"
         print(f"tandem run: live view on ws://{live} once the recorder is up (Foxglove: "
               "open connection, Foxglove WebSocket)", file=sys.stderr, flush=True)  # fmt: skip
+    lag_lines = _LagLines(out / "logs", status) if args.realtime else None
+
+    def progress(t_s: float) -> None:
+        status(t_s, sc.duration_s)
+        if lag_lines is not None:
+            lag_lines.poll()
+
+    engine = "sitl-realtime" if args.realtime else "sitl-lockstep"
     try:
-        wall = launch(opts, out, force=args.force, foxglove=live,
-                      progress=lambda t: status(t, sc.duration_s))  # fmt: skip
+        wall = launch(opts, out, force=args.force, foxglove=live, progress=progress)
     except LaunchError as exc:
         status.done()
-        print(f"tandem run: {exc}", file=sys.stderr)
-        _summary_of_cut(out, sc.name, "sitl-realtime" if args.realtime else "sitl-lockstep", exc)
+        if lag_lines is not None:
+            lag_lines.poll(final=True)
+        _summary_of_cut(out, sc.name, engine, exc)
+        cut = _read_summary(out)
+        if cut.get("ended_by") == "overloaded":  # a sim ended it (its exit status made exc)
+            print(_overloaded_line(cut, out), file=sys.stderr)
+        else:
+            print(f"tandem run: {exc}", file=sys.stderr)
         return 1
     except LaunchStopped as exc:  # SIGINT, SIGTERM, SIGHUP: every process stopped and reaped
         with contextlib.suppress(OSError):  # after SIGHUP the terminal may be gone
             status.done()
+            if lag_lines is not None:
+                lag_lines.poll(final=True)
             print(f"tandem run: stopped by {exc}; what was recorded is in {out / 'run.mcap'}",
                   file=sys.stderr)  # fmt: skip
-        _summary_of_cut(out, sc.name, "sitl-realtime" if args.realtime else "sitl-lockstep", exc)
+        _summary_of_cut(out, sc.name, engine, exc)
         return 128 + exc.signum
     status.done()
+    if lag_lines is not None:
+        lag_lines.poll(final=True)
     summary_path = out / "summary.json"
     if not summary_path.exists():
         print(f"tandem run: the recorder wrote no {summary_path}", file=sys.stderr)
         return 1
     summary = json.loads(summary_path.read_text())
-    summary["wall_s"] = wall  # the whole run, start-up of the processes included
+    # the whole run, start-up of the processes included, and the factor of that wall time
+    # (the one `tandem run` prints beside it); the sims' stepping alone: loop_wall_s
+    summary["wall_s"] = wall
+    end, loop = summary.get("end_time_s") or 0.0, summary.get("loop_wall_s")
+    summary["real_time_factor"] = end / wall if wall > 0 else math.inf
+    summary["loop_real_time_factor"] = end / loop if loop else None
     if args.plots:
         from tandem.analysis.logformat.reader import read_log
         from tandem.analysis.plots import plot_run
@@ -555,7 +633,26 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
     if summary.get("ended_by") == "no_data":  # the recorder got nothing to judge
         print(f"tandem run: no_data: {summary.get('ended_detail')}", file=sys.stderr)
         return 1
+    if summary.get("ended_by") == "overloaded":  # (a sim that ended it exits non-zero)
+        print(_overloaded_line(summary, out), file=sys.stderr)
+        return 1
     return 0
+
+
+def _read_summary(out: Path) -> dict:
+    """DIR/summary.json, or {} if there is none readable."""
+    try:
+        summary = json.loads((out / "summary.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return summary if isinstance(summary, dict) else {}
+
+
+def _overloaded_line(summary: dict, out: Path) -> str:
+    """The one line of a real-time run that a sim ended because it could not keep up."""
+    return (f"tandem run: overloaded: {summary.get('ended_detail')}; the run could not keep up "
+            "with the wall clock (a loaded machine, or a controller slower than real time); "
+            f"what was recorded is in {out / 'run.mcap'}")  # fmt: skip
 
 
 def _summary_of_cut(out: Path, scenario: str, engine: str, exc) -> None:
@@ -576,15 +673,16 @@ def _summary_of_cut(out: Path, scenario: str, engine: str, exc) -> None:
 
 
 def _print_human(s: dict) -> None:
+    end, wall, loop = s["end_time_s"], s["wall_s"], s.get("loop_wall_s")
+    # each factor is the sim time over the wall time printed beside it
+    simulated = f"{end:g} s in {wall:.2f} s wall ({_factor(end, wall)} real time"
+    if loop:  # SITL: the sims' stepping alone, without the start-up of the processes
+        simulated += f"; stepping {loop:.2f} s, {_factor(end, loop)}"
     rows = [
         ("scenario", s["scenario"]),
         ("engine", s["engine"]),
         ("delay", f"{s['delay_s']:g} s"),
-        (
-            "simulated",
-            f"{s['end_time_s']:g} s in {s['wall_s']:.2f} s wall "
-            f"({s['real_time_factor']:.1f}x real time)",
-        ),
+        ("simulated", simulated + ")"),
         ("final xy error", f"{fmt_value(s['final_xy_error_m'])} m"),
         ("max xy error", f"{fmt_value(s['max_xy_error_m'])} m"),
         ("trend", f"{s['trend']} (envelope rate {fmt_value(s['error_envelope_rate_per_s'])} /s)"),
@@ -597,6 +695,16 @@ def _print_human(s: dict) -> None:
     ]
     if s.get("plots"):
         rows.append(("plots", ", ".join(s["plots"])))
+    if s.get("completed") is False:
+        rows.insert(3, ("ended by", f"{s.get('ended_by')}: {s.get('ended_detail')}"))
     width = max(len(k) for k, _ in rows)
     for k, v in rows:
         print(f"{k:<{width}}  {v}")
+
+
+def _factor(sim_s: float, wall_s: float) -> str:
+    """sim_s / wall_s as "0.98x" (two decimals under 10x, one above)."""
+    if wall_s <= 0:
+        return "infx"
+    f = sim_s / wall_s
+    return f"{f:.2f}x" if f < 10 else f"{f:.1f}x"

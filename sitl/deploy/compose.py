@@ -8,7 +8,9 @@ it still equals what the process table gives. Regenerate or check it with
 
 One service per `ProcessSpec` (service name = process name = `tandem` subcommand,
 `command` = `[name, *args]` for the image's `tandem` entry point, `depends_on`
-from the spec), plus `zenoh-router` (the official `eclipse/zenoh` image with
+from the spec), plus `zenoh-router` (`tandem router`, a zenoh-python router, in the same
+image, or with the override file `docker/docker-compose.zenohd.yml` the official
+`eclipse/zenoh` image; either with
 `docker/zenoh-router.json5`). Under compose:
 
 - every tandem process is a Zenoh client of `tls/zenoh-router:7447`
@@ -33,6 +35,7 @@ Environment variables (compose interpolation `${VAR:-default}`):
 
     TANDEM_SCENARIO   scenario name                        (seed-delay-1s)
     TANDEM_DELAY      τ in s; empty (the default): the scenario's own τ
+    TANDEM_DURATION   the run's length in s of sim time; empty (the default): the scenario's
     TANDEM_CLOCK      --realtime, or --no-realtime for lockstep (--realtime)
     TANDEM_RUN        folder under runs/ for run.mcap and summary.json (compose)
     TANDEM_ZENOH      the router endpoint the processes connect to (tls/zenoh-router:7447)
@@ -40,9 +43,15 @@ Environment variables (compose interpolation `${VAR:-default}`):
     TANDEM_GCS        where the sims send ground-station MAVLink (host.docker.internal:14550)
     TANDEM_UID, TANDEM_GID  the tandem services' user: owner of docker/secrets and of the
                       files in runs/ (1000)
+    TANDEM_IMAGE      the image every service runs (tandem:latest)
+    TANDEM_SECRETS    the folder of make-secrets.sh's files (./secrets, beside the file)
+    TANDEM_RUNS       the folder mounted as /runs (../runs: the checkout's runs/)
+    TANDEM_CGROUP_PARENT  the services' parent cgroup (empty: the engine's default;
+                      docker/make-env.sh writes "/" for the cgroupfs driver)
 
 `--write FILE` also writes the router's and the clients' Zenoh configurations beside
 FILE (`zenoh-router.json5`, `zenoh-client.json5`, `router_config`, `client_config`) and
+the eclipse/zenoh override (`docker-compose.zenohd.yml`, `zenohd_document`), and
 `--check FILE` checks them too.
 
 The YAML is written with PyYAML's `yaml.safe_dump` (block style, the document's
@@ -87,6 +96,8 @@ __all__ = [
     "router_config",
     "service_keys",
     "with_defaults",
+    "zenohd_document",
+    "zenohd_yaml",
 ]
 
 # in a source checkout: sitl/deploy/compose.py -> docker/docker-compose.yml
@@ -98,11 +109,12 @@ ZENOH_IMAGE = "eclipse/zenoh:1.10.2"  # the zenohd matching the eclipse-zenoh Py
 ROUTER_CONFIG = "/etc/zenoh/zenoh-router.json5"  # where docker/zenoh-router.json5 is mounted
 CLIENT_CONFIG = "/etc/tandem/zenoh-client.json5"  # where docker/zenoh-client.json5 is mounted
 ROUTER_CONFIG_FILE = "zenoh-router.json5"  # beside the compose file
+ZENOHD_FILE = "docker-compose.zenohd.yml"  # beside it too: the eclipse/zenoh router
 CLIENT_CONFIG_FILE = "zenoh-client.json5"
-SECRETS = "./secrets"  # docker/make-secrets.sh writes them there
+SECRETS = "${TANDEM_SECRETS:-./secrets}"  # docker/make-secrets.sh writes them there
 SECRETS_IN = PurePosixPath("/run/secrets")  # where a container finds its own
 SERVICES = ("radio", "recorder", "quad-sim", "ugv-sim", "quad-ctrl", "ugv-ctrl")
-TANDEM_IMAGE = "tandem:latest"
+TANDEM_IMAGE = "${TANDEM_IMAGE:-tandem:latest}"
 RUNS_DIR = PurePosixPath("/runs")  # the mount point of the repository's runs/ folder
 READY_FILE = "/tmp/ready"  # written by a process once it printed READY (TANDEM_READY_FILE)
 GCS_HOST = "host.docker.internal"
@@ -126,6 +138,7 @@ def compose_options() -> SitlOptions:
     return SitlOptions(
         scenario=_var("TANDEM_SCENARIO", DEFAULT_SCENARIO),
         delay_s=load_scenario(DEFAULT_SCENARIO).delay_s,  # replaced by ${TANDEM_DELAY:-}
+        duration_s=load_scenario(DEFAULT_SCENARIO).duration_s,  # by ${TANDEM_DURATION:-}
         endpoint=_var("TANDEM_ZENOH", f"tls/{ROUTER_SERVICE}:{ROUTER_PORT}"),
         realtime=True,  # replaced by ${TANDEM_CLOCK:---realtime}
         host="0.0.0.0",
@@ -139,6 +152,9 @@ def _compose_args(args: tuple[str, ...]) -> list[str]:
     if "--delay" in out:
         i = out.index("--delay") + 1
         out[i] = _var("TANDEM_DELAY", "")  # empty: the scenario's own τ
+    if "--duration" in out:
+        i = out.index("--duration") + 1
+        out[i] = _var("TANDEM_DURATION", "")  # empty: the scenario's own duration
     if "--realtime" in out:
         out[out.index("--realtime")] = _var("TANDEM_CLOCK", "--realtime")
     return out
@@ -148,6 +164,32 @@ def _bind(source: str, target: PurePosixPath | str) -> dict:
     """A read-only bind mount whose source must exist (the long syntax: compose refuses to
     start instead of making a directory where a secret file is missing)."""
     return {"type": "bind", "source": source, "target": str(target), "read_only": True}
+
+
+# the owner of docker/secrets (its keys and passwords are mode 0600)
+_USER = "${TANDEM_UID:-1000}:${TANDEM_GID:-1000}"
+
+
+def _healthcheck() -> dict:
+    """Healthy once the process said READY (it wrote READY_FILE)."""
+    return {"test": ["CMD", "test", "-f", READY_FILE], "interval": "1s", "timeout": "2s",
+            "retries": 60}  # fmt: skip
+
+
+# A container's CPU weight: the most cgroup v1 allows (cgroup v2: weight 10000). Docker's
+# cgroupfs driver puts every container in one /docker cgroup that weighs as much as one
+# busy process, so beside 16 busy loops a real-time run went 0.21x real time; with
+# cgroup_parent "/" (TANDEM_CGROUP_PARENT, docker/make-env.sh sets it for that driver)
+# 0.54x; with this weight as well, 1.000x and no late sample. The run's processes sleep
+# between steps: the weight gives them what they ask for, not more.
+CPU_SHARES = 262144
+
+
+def _scheduling() -> dict:
+    """A service's CPU weight and where its cgroup sits (TANDEM_CGROUP_PARENT; empty: the
+    engine's default). Real-time priority (SCHED_FIFO) needs privileges a container lacks
+    by default: each process says so in one line and keeps normal scheduling."""
+    return {"cgroup_parent": _var("TANDEM_CGROUP_PARENT", ""), "cpu_shares": CPU_SHARES}
 
 
 def _service(spec: ProcessSpec) -> dict:
@@ -170,17 +212,12 @@ def _service(spec: ProcessSpec) -> dict:
             # network, more than the one-way latency to the far controllers (empty: its default)
             **({"TANDEM_RADIO_LEAD_S": "${TANDEM_RADIO_LEAD_S:-}"} if spec.name == "radio" else {}),
         },
-        "healthcheck": {
-            "test": ["CMD", "test", "-f", READY_FILE],
-            "interval": "1s",
-            "timeout": "2s",
-            "retries": 60,
-        },
+        "healthcheck": _healthcheck(),
         "tmpfs": ["/tmp"],  # fresh per container start: no stale ready file
+        **_scheduling(),
         "init": True,
         "restart": "no",
-        # the owner of docker/secrets (its keys and passwords are mode 0600)
-        "user": "${TANDEM_UID:-1000}:${TANDEM_GID:-1000}",
+        "user": _USER,
         "volumes": [
             _bind(f"./{CLIENT_CONFIG_FILE}", CLIENT_CONFIG),
             _bind(f"{SECRETS}/ca.pem", SECRETS_IN / "ca.pem"),
@@ -192,7 +229,7 @@ def _service(spec: ProcessSpec) -> dict:
     if spec.name in SIMS:
         svc["extra_hosts"] = [f"{GCS_HOST}:host-gateway"]
     if spec.name == "recorder":
-        svc["volumes"].append(f"../runs:{RUNS_DIR}")
+        svc["volumes"].append(f"${{TANDEM_RUNS:-../runs}}:{RUNS_DIR}")
     return svc
 
 
@@ -210,8 +247,13 @@ def compose_document() -> dict:
                          "docker/make-secrets.sh")  # fmt: skip
     services: dict = {
         ROUTER_SERVICE: {
-            "image": ZENOH_IMAGE,
-            "command": ["-c", ROUTER_CONFIG],
+            "image": TANDEM_IMAGE,  # (built by the other services: no build of its own)
+            # (no health check: the override of ZENOHD_FILE could not take it away in
+            # docker-compose v1; the others wait for it to have started, their Zenoh
+            # clients retry until it listens)
+            "command": ["router", "-c", ROUTER_CONFIG],
+            "tmpfs": ["/tmp"],
+            **_scheduling(),
             "volumes": [
                 _bind(f"./{ROUTER_CONFIG_FILE}", ROUTER_CONFIG),
                 _bind(f"{SECRETS}/ca.pem", SECRETS_IN / "ca.pem"),
@@ -222,11 +264,38 @@ def compose_document() -> dict:
             "ports": [_var("TANDEM_ZENOH_PUBLISH", f"127.0.0.1:{ROUTER_PORT}") + f":{ROUTER_PORT}"],
             "init": True,
             "restart": "no",
+            "user": _USER,
         }
     }
     for spec in table:
         services[spec.name] = _service(spec)
     return {"services": services}
+
+
+def zenohd_document() -> dict:
+    """The override file (ZENOHD_FILE) that runs the router from the eclipse/zenoh image
+    (TANDEM_ROUTER_IMAGE) with the same configuration, instead of `tandem router`: for
+    hosts that reach Docker Hub."""
+    return {
+        "services": {
+            ROUTER_SERVICE: {
+                "image": _var("TANDEM_ROUTER_IMAGE", ZENOH_IMAGE),
+                "command": ["-c", ROUTER_CONFIG],
+            }
+        }
+    }
+
+
+ZENOHD_HEADER = (
+    "# Generated by `python -m tandem.sitl.deploy.compose --write docker/docker-compose.yml`:\n"
+    "# do not edit. The Zenoh router from the eclipse/zenoh image instead of `tandem router`:\n"
+    "#     docker compose -f docker/docker-compose.yml -f docker/docker-compose.zenohd.yml up\n"
+)
+
+
+def zenohd_yaml() -> str:
+    """The text of docker/docker-compose.zenohd.yml."""
+    return ZENOHD_HEADER + compose_yaml(zenohd_document())[len(HEADER) :]
 
 
 # --- the Zenoh router's access-control list and the two Zenoh configurations ----------
@@ -307,9 +376,26 @@ def service_keys() -> dict[str, ServiceKeys]:
             ),
         }  # fmt: skip
         tokens = {name: keys.alive(name) for name in out}
+        # how a run ends as one: a producer stopped by a signal says so, and ends on the
+        # recorder's abort or when the recorder's token goes (tandem.sitl.procs.common)
+        ending = {
+            name: ServiceKeys(puts=(keys.ABORT,), subscribes=(keys.stopping("*"),))
+            if name == "recorder" else
+            ServiceKeys(puts=(keys.stopping(name),), subscribes=(keys.ABORT,),
+                        watches=(keys.alive("recorder"),))
+            for name in out
+        }  # fmt: skip
     finally:
         keys.set_run_id(saved)
-    return {name: dataclasses.replace(k, puts=(*k.puts, tokens[name])) for name, k in out.items()}
+    return {
+        name: dataclasses.replace(
+            k,
+            puts=(*k.puts, *ending[name].puts, tokens[name]),
+            subscribes=(*k.subscribes, *ending[name].subscribes),
+            watches=(*k.watches, *ending[name].watches),
+        )
+        for name, k in out.items()
+    }
 
 
 def _meeting(exprs: tuple[str, ...], others: list[str]) -> tuple[str, ...]:
@@ -417,9 +503,10 @@ def client_config(secrets_dir: str = str(SECRETS_IN), service: str | None = None
 
 _CONFIG_HEADERS = {
     ROUTER_CONFIG_FILE: (
-        "// The Zenoh router of the docker compose SITL (docker/docker-compose.yml mounts it\n"
-        "// into the official eclipse/zenoh image as /etc/zenoh/zenoh-router.json5, and the\n"
-        "// secrets of docker/make-secrets.sh under /run/secrets). Every tandem process is a\n"
+        "// The Zenoh router of the docker compose SITL: docker/docker-compose.yml mounts it\n"
+        "// as /etc/zenoh/zenoh-router.json5 for `tandem router` (or for the eclipse/zenoh\n"
+        "// image, with docker-compose.zenohd.yml), and the secrets of make-secrets.sh under\n"
+        "// /run/secrets. Every tandem process is a\n"
         "// TLS client of it (tls/zenoh-router:7447) with its own certificate and password;\n"
         "// the access-control list lets each one use only its own keys.\n"
     ),
@@ -573,6 +660,10 @@ def _wheres(path: str, a, e):
         yield f"{path} is {json.dumps(a, default=str)}, expected {json.dumps(e, default=str)}"
 
 
+def _beside_text(name: str) -> str:
+    return zenohd_yaml() if name == ZENOHD_FILE else config_text(name)
+
+
 def check_file(path: Path) -> str | None:
     """None if the file, and the Zenoh configurations beside it, are what the generator
     writes, else one line saying what differs (the compose file's first difference first)."""
@@ -586,10 +677,10 @@ def check_file(path: Path) -> str | None:
         diff = "same content, different formatting"
     if diff is not None:
         return f"{path}: {diff}"
-    for name in (ROUTER_CONFIG_FILE, CLIENT_CONFIG_FILE):
+    for name in (ROUTER_CONFIG_FILE, CLIENT_CONFIG_FILE, ZENOHD_FILE):
         beside = Path(path).with_name(name)
         try:
-            same = beside.read_text() == config_text(name)
+            same = beside.read_text() == _beside_text(name)
         except OSError as exc:
             return f"{beside}: cannot read it ({exc.strerror})"
         if not same:
@@ -614,8 +705,8 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.write:
         a.write.write_text(compose_yaml())
-        for name in (ROUTER_CONFIG_FILE, CLIENT_CONFIG_FILE):
-            a.write.with_name(name).write_text(config_text(name))
+        for name in (ROUTER_CONFIG_FILE, CLIENT_CONFIG_FILE, ZENOHD_FILE):
+            a.write.with_name(name).write_text(_beside_text(name))
         return 0
     if a.check:
         try:

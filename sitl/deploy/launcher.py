@@ -67,14 +67,18 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tandem.comms.errors import CommsError
 from tandem.sitl.deploy.process_table import ProcessSpec, process_table
 from tandem.sitl.procs.common import (
+    EXIT_CUT_SHORT,
+    EXIT_OVERLOADED,
     EXIT_PEER_SILENT,
     LAUNCHER_PID_ENV,
     LIFELINE_FD_ENV,
     OUTCOME_FD_ENV,
 )
 from tandem.sitl.procs.options import SitlOptions
+from tandem.sitl.procs.priority import fifo_refusal, rt_priority
 
 __all__ = ["LaunchError", "LaunchStopped", "RunSecret", "launch"]
 
@@ -192,11 +196,22 @@ def _pin(name: str, pid: int) -> None:
             os.sched_setaffinity(pid, {cpus[pair]})
 
 
+def _failed(child: _Child) -> bool:
+    """Whether the child has ended with a failure: any status but 0, except the recorder's
+    EXIT_CUT_SHORT (it wrote the log of a run cut short: its summary says how)."""
+    code = child.proc.poll()
+    if code is None or code == 0:
+        return False
+    return not (child.spec.name == "recorder" and code == EXIT_CUT_SHORT)
+
+
 def _died(child: _Child) -> LaunchError:
     name, code = child.spec.name, child.proc.returncode
     how = exit_status(code)
     if code == EXIT_PEER_SILENT and name in ("quad-sim", "ugv-sim"):
         how = f"ended the run: a peer went silent ({how})"
+    elif code == EXIT_OVERLOADED and name in ("quad-sim", "ugv-sim"):
+        how = f"ended the run: it could not keep up with the wall clock ({how})"
     return LaunchError(f"{name} {how}; {child.last_lines()}",
                        ended_by=f"process_died:{name}", detail=f"{name} {how}")  # fmt: skip
 
@@ -414,6 +429,13 @@ def launch(
     out_dir = Path(out_dir)
     log_dir = out_dir / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
+    if opts.realtime:  # each process claims SCHED_FIFO itself; say once if it cannot
+        try:
+            why = fifo_refusal(rt_priority())
+        except ValueError as exc:  # (a bad TANDEM_RT_PRIORITY: one line, exit status 2)
+            raise CommsError(str(exc)) from None
+        if why:
+            print(f"tandem run: {why}", file=sys.stderr, flush=True)
     children: dict[str, _Child] = {}
     secret = RunSecret()
     t0 = time.perf_counter()
@@ -440,8 +462,7 @@ def launch(
             vehicle = [children[n] for n in ("quad-sim", "ugv-sim", "quad-ctrl", "ugv-ctrl")]
             while True:
                 for c in children.values():
-                    code = c.proc.poll()
-                    if code not in (None, 0):
+                    if _failed(c):
                         raise _died(c)
                 if "vehicles_done" not in marks and all(c.proc.poll() is not None for c in vehicle):
                     marks["vehicles_done"] = time.perf_counter() - t0
@@ -475,7 +496,7 @@ def _wait_ready(child: _Child, children: dict[str, _Child]) -> None:
     deadline = time.monotonic() + READY_TIMEOUT_S
     while not child.ready.wait(0.05):
         for c in children.values():
-            if c.proc.poll() is not None and not (c.ready.is_set() and c.proc.returncode == 0):
+            if c.proc.poll() is not None and (not c.ready.is_set() or _failed(c)):
                 raise _died(c)
         if time.monotonic() > deadline:
             what = f"{child.spec.name} not ready after {READY_TIMEOUT_S:g} s"

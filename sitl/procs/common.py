@@ -23,8 +23,11 @@ import zenoh
 from tandem.analysis.logformat.schema import TOPICS
 from tandem.comms import keys
 from tandem.comms.bus import BusConfig, RowPublisher, open_session
+from tandem.comms.errors import CommsError
 
 __all__ = [
+    "EXIT_CUT_SHORT",
+    "EXIT_OVERLOADED",
     "EXIT_PEER_SILENT",
     "OUTCOME_FD_ENV",
     "LogStreams",
@@ -49,6 +52,12 @@ OUTCOME_FD_ENV = "TANDEM_OUTCOME_FD"
 # a sim whose peer (its controller, or the other sim's true pose) stayed silent for
 # --peer-timeout: it logged one line naming the peer and ended the run
 EXIT_PEER_SILENT = 3
+# a real-time sim that stayed behind the wall clock for --overload-limit: it logged one
+# line and ended the run ("overloaded")
+EXIT_OVERLOADED = 4
+# the recorder wrote the log of a run that was cut short (or had no data): summary.json
+# says how (completed false); under docker compose this is the deployment's exit status
+EXIT_CUT_SHORT = 1
 STOP_DEADLINE_S = 10.0  # after a stop signal, SIGALRM ends a process that still runs
 ORPHAN_DEADLINE_S = 1.5  # ... this soon when the launcher is gone
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
@@ -86,6 +95,7 @@ class Stop:
             return
         self.requested = True
         _arm_deadline(ORPHAN_DEADLINE_S if _orphaned() else STOP_DEADLINE_S)
+        _say_stopping(signum)
         if _deferred["depth"]:  # a batch is being published: raise once it is out
             _deferred["pending"] = True
             return
@@ -117,6 +127,51 @@ class _LogPublisher(RowPublisher):
     def flush(self) -> None:
         with _no_interrupt():
             super().flush()
+
+
+def _say_stopping(signum: int) -> None:
+    """A producer stopped by a signal tells the recorder at once (keys.stopping): the run is
+    then recorded as interrupted, not as a death (docker compose's `down` sends SIGTERM to
+    one service after another, and a token gone without a done message reads as a death)."""
+    session, name = _bus.get("session"), _bus.get("name")
+    if session is None or name is None or name == "recorder" or _bus.get("done"):
+        return
+    with contextlib.suppress(Exception):  # (in a signal handler: never raise from here)
+        session.put(keys.stopping(str(name)), json.dumps({"signal": int(signum)}))  # type: ignore[attr-defined]
+
+
+def _end_on_run_cut(session: zenoh.Session, name: str) -> None:
+    """End this process (SIGTERM to itself, handled by `Stop`) when the recorder says the
+    run was cut short (keys.ABORT), or when the recorder's liveliness token vanishes before
+    this process published its done message: without a launcher (docker compose) a dead
+    service must not leave the others running."""
+
+    def end(why: str) -> None:
+        if _bus.get("done"):
+            return
+        log.warning("%s: %s: ending", name, why)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    def on_abort(sample: zenoh.Sample) -> None:
+        try:
+            word = json.loads(sample.payload.to_bytes())
+            why = f"run cut short ({word['ended_by']})"
+        except (ValueError, TypeError, KeyError):
+            why = "run cut short"
+        end(why)
+
+    def on_recorder(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            _bus["recorder_gone"] = True  # (publish_done: nobody left to confirm)
+            end("the recorder left the Zenoh network")
+
+    try:
+        _bus["abort_sub"] = session.declare_subscriber(keys.ABORT, on_abort)
+        _bus["recorder_sub"] = session.liveliness().declare_subscriber(
+            keys.alive("recorder"), on_recorder
+        )
+    except zenoh.ZError as exc:  # not fatal: tandem run's launcher still ends the run
+        log.warning("%s: cannot watch the run's end: %s", name, exc)
 
 
 def _orphaned() -> bool:
@@ -203,7 +258,7 @@ def wait_for(what: str, cond, timeout_s: float) -> None:
     pause = 0.002
     while not cond():
         if time.monotonic() > deadline:
-            raise OSError(f"timed out after {timeout_s:g} s waiting for {what}")
+            raise CommsError(f"timed out after {timeout_s:g} s waiting for {what}")
         time.sleep(pause)
         pause = min(2 * pause, 0.05)
 
@@ -229,10 +284,13 @@ def say_ready(name: str) -> None:
     lives as long as the session: the recorder sees it go when the process ends)."""
     session = _bus.get("session")
     if session is not None and "token" not in _bus:
+        _bus["name"] = name
         try:
             _bus["token"] = session.liveliness().declare_token(keys.alive(name))
         except zenoh.ZError as exc:  # not fatal: the recorder then cannot tell a death
             log.warning("%s: no liveliness token: %s", name, exc)
+        if name != "recorder":
+            _end_on_run_cut(session, name)  # type: ignore[arg-type]
     print(f"READY {name}", flush=True)
     ready_file = os.environ.get("TANDEM_READY_FILE")
     if ready_file:
@@ -255,12 +313,17 @@ def publish_done(
             pub.flush()
             rows[pub.key] = rows.get(pub.key, 0) + pub.sent_rows
     payload = {**info, "cpu_s": time.process_time(), "rows": rows}
+    _bus["done"] = True  # from here on, the recorder's end is not a cut of this process's run
     session.put(keys.done(name), json.dumps(payload),
                 congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
     if not rows:
         return True
+    # The recorder may end between two queries once it has everything (it then closes at
+    # once: a 5 s real-time run's end took it 13 ms): its token gone after our done
+    # message means it has all it will get of ours, so stop asking.
     try:
-        wait_for("the recorder to confirm", lambda: ask_yes(session, keys.RECORDER_COMPLETE),
+        wait_for("the recorder to confirm",
+                 lambda: _bus.get("recorder_gone") or ask_yes(session, keys.RECORDER_COMPLETE),
                  timeout_s)  # fmt: skip
     except OSError as exc:
         log.warning("%s: %s", name, exc)

@@ -23,12 +23,16 @@ from tandem.vehicles.controller_api import QuadSample, UgvSample
 
 __all__ = [
     "GCS_PORT",
+    "LAG_S",
+    "LAG_TAG",
+    "OVERLOAD_LIMIT_S",
     "QUAD_SIM_PORT",
     "QUAD_SYSID",
     "UGV_SIM_PORT",
     "UGV_SYSID",
     "SitlOptions",
     "add_common_arguments",
+    "add_overload_argument",
     "batch_rows",
     "check_peer_link",
     "counters_row",
@@ -41,6 +45,22 @@ QUAD_SIM_PORT, UGV_SIM_PORT = 14580, 14581  # onboard-controller links (UDP)
 GCS_PORT = 14550  # where QGroundControl / MAVProxy listen (PX4 SITL sends there)
 ZENOH_AUTH_ENV = "TANDEM_ZENOH_AUTH_FILE"
 ZENOH_CONFIG_ENV = "TANDEM_ZENOH_CONFIG_FILE"
+# Real time: a sim is "behind" when its sim time trails the wall clock (the run's epoch +
+# sim time) by more than this (s; why 0.1 s: `tandem.sitl.procs.sims`)
+LAG_S = 0.1
+# Real time: a sim that stays behind (LAG_S) for this many wall seconds in a row ends the run
+# "overloaded" (`--overload-limit`; 0: never). 10 s: far longer than the hiccups a loaded
+# machine causes and recovers from (a pause of the garbage collector, another process's
+# burst, a slow start of one process: a sim behind runs unpaced, at its lockstep speed of
+# about 2.4x real time here, and catches up a 1 s lag in under a second), so it is only
+# reached by a machine that cannot keep up; yet short enough that a run that cannot keep
+# up ends within seconds instead of recording minutes of a run whose delays are no longer
+# τ (a sender more than τ behind makes every radio sample late).
+OVERLOAD_LIMIT_S = 10.0
+# The tag of the warning lines of a real-time run that does not keep up (a sim behind the
+# wall clock, the radio's late samples): `tandem run` shows each of them on the terminal
+# while the run goes (it reads them from the processes' logs/NAME.log).
+LAG_TAG = "real time:"
 
 # internal streams (not log topics): name → columns
 RADIO_TX = {"quad": QuadSample._fields, "ugv": UgvSample._fields}  # float64 row columns
@@ -96,6 +116,9 @@ class SitlOptions:
     ugv_port: int = UGV_SIM_PORT
     gcs: str = f"127.0.0.1:{GCS_PORT}"
     peer_timeout_s: float = 20.0
+    # real time, sims: wall seconds behind the wall clock before the run ends
+    # "overloaded" (`OVERLOAD_LIMIT_S`; 0: never)
+    overload_limit_s: float = OVERLOAD_LIMIT_S
     sim_host: str | None = None  # controllers: where their sim is (default: host)
     quad_controller: str | None = None  # "pkg.module:Class" instead of the scenario's
     ugv_controller: str | None = None
@@ -156,6 +179,7 @@ class SitlOptions:
         out += ["--zenoh", self.endpoint, "--host", self.host]
         out += ["--quad-port", str(self.quad_port), "--ugv-port", str(self.ugv_port)]
         out += ["--gcs", self.gcs, "--peer-timeout", repr(self.peer_timeout_s)]
+        out += ["--overload-limit", repr(self.overload_limit_s)]
         if self.sim_host is not None:
             out += ["--sim-host", self.sim_host]
         if self.quad_controller is not None:
@@ -195,6 +219,28 @@ def _optional_float(text: str) -> float | None:
         raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
 
 
+def _limit_seconds(text: str) -> float:
+    """--overload-limit: seconds, finite and ≥ 0."""
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0.0):
+        raise argparse.ArgumentTypeError(f"expected seconds ≥ 0 (0: no limit), got {text!r}")
+    return value
+
+
+def add_overload_argument(p: argparse.ArgumentParser) -> None:
+    """--overload-limit S (`tandem run` and the process subcommands)."""
+    p.add_argument("--overload-limit", type=_limit_seconds, default=OVERLOAD_LIMIT_S,
+                   metavar="S",
+                   help="real time: end the run (ended_by overloaded) once a sim has been "
+                   f"more than {LAG_S:g} s behind the wall clock for S wall seconds in a row; 0: "
+                   f"never, only warn (default {OVERLOAD_LIMIT_S:g})")  # fmt: skip
+
+
 def sim_address(opts: SitlOptions, port: int) -> tuple[str, int]:
     """A controller's sim address, resolved once (sendto would look a name up each time)."""
     import socket
@@ -213,7 +259,8 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="built-in scenario name or .toml path")
     p.add_argument("--delay", type=_optional_float, metavar="S",
                    help="override τ (s); empty: the scenario's own")  # fmt: skip
-    p.add_argument("--duration", type=float, metavar="S", help="override the duration (s)")
+    p.add_argument("--duration", type=_optional_float, metavar="S",
+                   help="override the duration (s); empty: the scenario's own")  # fmt: skip
     p.add_argument("--seed", type=int, metavar="N", help="override the seed")
     p.add_argument("--zenoh", default=DEFAULT_ENDPOINT, help="Zenoh router endpoint")
     p.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=False,
@@ -226,6 +273,7 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
                    help="controllers: the host of their sim (default: --host)")  # fmt: skip
     p.add_argument("--peer-timeout", type=float, default=20.0, metavar="S",
                    help="wall seconds a lockstep peer may stay silent")  # fmt: skip
+    add_overload_argument(p)
     p.add_argument("--peer-link", default=None, metavar="ADDR",
                    help="controllers: exchange samples with the other vehicle over MAVLink on "
                    "udp:BIND_HOST:PORT (listen, answer the last sender) or udpout:HOST:PORT "
@@ -422,6 +470,7 @@ def options_from_args(a: argparse.Namespace) -> SitlOptions:
         ugv_port=a.ugv_port,
         gcs=a.gcs,
         peer_timeout_s=a.peer_timeout,
+        overload_limit_s=a.overload_limit,
         sim_host=a.sim_host,
         quad_controller=a.quad_controller,
         ugv_controller=a.ugv_controller,

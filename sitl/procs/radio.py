@@ -20,6 +20,9 @@ unchanged; otherwise only its valid frames are, re-packed (their own sysid, comp
 and payload; the radio's packet sequence numbers). Real time: due frames are
 re-packed, one message per direction and release.
 
+Real time: late samples (reaching the radio after stamp + τ: a sender behind the wall
+clock, or jitter beyond τ) are one warning line at the 1st, 10th, 100th, ... (`_LateWarnings`).
+
 Impairments (the scenario's `[radio]` table or this process' options; `tandem.comms.radio`)
 apply in both modes, drawn from the run's seed. In lockstep the radio then passes each
 sample on for its delivery step: on the sender's sample of step s it sends the
@@ -59,7 +62,7 @@ from tandem.comms.radio import (
     link_fates,
 )
 from tandem.sitl.procs.common import LogStreams, Stop, open_bus, publish_done, say_ready
-from tandem.sitl.procs.options import QUAD_SYSID, RADIO_TX, UGV_SYSID, SitlOptions
+from tandem.sitl.procs.options import LAG_TAG, QUAD_SYSID, RADIO_TX, UGV_SYSID, SitlOptions
 
 __all__ = ["radio_main"]
 
@@ -166,6 +169,7 @@ def radio_main(
     lock = None
     if fates is not None and not opts.realtime:
         lock = _Impaired(sc.delay_steps, sc.control_dt_s, fates, rx, buf.counts)
+    late = _LateWarnings(tau)
     t_start = time.monotonic()
     # a controller's done message may overtake its last tx message (other subscriber
     # callbacks, other threads): the radio's counts wait until every frame it says it sent
@@ -202,6 +206,8 @@ def radio_main(
                         due, status = buf.accept(d, item, now)
                         if status > LATE:  # lost: logged now (the others when passed on)
                             logs.add("/radio/link", (item[0], d, due, wall, status))
+                        elif status == LATE:
+                            late.count(who, item[0], now, due)
             elif kind == "done":
                 if who in _CONTROLLER:
                     sent[_CONTROLLER[who]] = _sent_frames(data)
@@ -231,6 +237,38 @@ def radio_main(
             p.undeclare()
         session.close()
         log.info("radio counts %s, frames %s", json.dumps(buf.counts), json.dumps(rx.as_dict()))
+
+
+class _LateWarnings:
+    """Real time: one warning line (tagged LAG_TAG, which `tandem run` shows on the
+    terminal while the run goes) at the 1st late sample, then at the 10th, the 100th, the
+    1000th... (a log that says when lateness starts and how it grows, never a flood).
+
+    A sample is late when it reaches the radio (plus its drawn jitter) after its due time
+    stamp + τ, so that it cannot be delivered at τ (the summary's radio_counts "late",
+    counted at delivery: the same samples). The line names the count and the latest late
+    sample: its sender, its stamp, how long after its stamp it reached the radio, and why:
+    past stamp + τ already on arrival, its sender is behind the wall clock (a process that
+    cannot keep up, the sims' warning says which); on time but for the radio's jitter
+    (`--jitter` beyond τ), the impairment asked for."""
+
+    def __init__(self, delay_s: float) -> None:
+        self.delay_s = delay_s
+        self.n = 0
+        self.next = 1  # the count of the next line
+
+    def count(self, who: str, stamp_s: float, now_s: float, due_s: float) -> None:
+        self.n += 1
+        if self.n < self.next:
+            return
+        self.next *= 10
+        tau = f"τ = {self.delay_s:g} s"
+        why = (f"past {tau}: its sender, {who}-ctrl, is behind the wall clock" if now_s > due_s
+               else f"and the radio's jitter took it past {tau}")  # fmt: skip
+        log.warning("radio: %s %d late sample%s so far (radio_counts late): the latest, %s→%s "
+                    "stamped %.3f s, reached the radio %.3f s after its stamp, %s", LAG_TAG,
+                    self.n, "" if self.n == 1 else "s", who, _PEER[who], stamp_s,
+                    now_s - stamp_s, why)  # fmt: skip
 
 
 class _Impaired:

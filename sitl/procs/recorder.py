@@ -51,6 +51,7 @@ import collections
 import json
 import logging
 import queue
+import signal
 import time
 from pathlib import Path
 
@@ -69,13 +70,20 @@ from tandem.analysis.logformat.writer import LogWriter
 from tandem.comms import keys
 from tandem.comms.bus import decode_rows
 from tandem.comms.errors import CommsError
-from tandem.sitl.procs.common import Stop, open_bus, say_ready, watch_launcher_word
+from tandem.sitl.procs.common import (
+    EXIT_CUT_SHORT,
+    Stop,
+    open_bus,
+    say_ready,
+    watch_launcher_word,
+)
 from tandem.sitl.procs.options import (
     PROCESS_CODE,
     RADIO_USED_COLUMNS,
     SitlOptions,
     writer_codes,
 )
+from tandem.sitl.procs.priority import release_realtime
 from tandem.sitl.sim.summary import NATURAL_ENDS, outcome, record_of_rows, summarize
 
 __all__ = [
@@ -216,6 +224,9 @@ def recorder_main(
             session.declare_subscriber(
                 keys.done("*"), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))
             ),
+            session.declare_subscriber(
+                keys.stopping("*"), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))
+            ),
             session.liveliness().declare_subscriber(
                 keys.alive("*"), _on_token(inbox), history=True
             ),
@@ -315,11 +326,20 @@ def recorder_main(
                 held[topic] = 0
         writer.flush()
 
+    def stopping(key: str, data: bytes) -> None:
+        name = key.rsplit("/", 1)[-1]
+        if name not in PRODUCERS:
+            reject(key, "unknown_key", len(data or b""))
+        else:
+            end.word("interrupted", f"{name} was stopped by {_signal_name(data)}")
+
     def handle(key: str, data) -> None:
         if key == _ALIVE:
             end.token(data[0], data[1], data[0] in done)
         elif key == _WORD:
             end.word(data.get("ended_by"), data.get("detail"))
+        elif key.startswith(keys.STOPPING):
+            stopping(key, data)
         elif key.startswith(keys.DONE):
             name = key.rsplit("/", 1)[-1]
             if name not in PRODUCERS:  # (no process of the run: would count as one)
@@ -390,8 +410,11 @@ def recorder_main(
         try:
             say_ready("recorder")
             all_done_at = None
+            aborted = False
             while not stop.requested:
                 end.settle(done)
+                if end.cause is not None and not aborted:  # every process ends with the run
+                    aborted = _say_abort(session, end)
                 if end.cause is not None:  # cut short: the vehicles' rows up to their end
                     if end.accounted(VEHICLES, done) and complete():
                         break
@@ -424,11 +447,13 @@ def recorder_main(
                 drain()
         except KeyboardInterrupt:
             end.interrupted()
+            _say_abort(session, end)
             # stopped by a signal (or the launcher's end) with the producers, which flush
             # their last rows as they stop: keep what already arrived and what is in
             # flight (later signals are ignored: `Stop`); briefly: an orphaned process is
             # ended ORPHAN_DEADLINE_S (1.5 s) after the launcher's death
             drain(STOPPED_DRAIN_MAX_S)
+        release_realtime()  # the run is over: what follows computes, it does not pace
         flush(force_all=True)
         rows = {
             t: np.concatenate(b) if b else np.empty((0, len(TOPICS[t].columns)))
@@ -467,7 +492,7 @@ def recorder_main(
                     live.close()
         finally:  # the session closes whatever happened above (its threads end with it)
             try:
-                session.put(keys.done("recorder"), json.dumps({"log": str(path)}))
+                session.put(keys.done("recorder"), json.dumps({"log": path.name}))
                 ready_q.undeclare()
                 complete_q.undeclare()
                 for s in subs:
@@ -475,18 +500,36 @@ def recorder_main(
             finally:
                 session.close()
     ports = port_drops(done, rows["/mavlink"])
-    summary = summarize(rec, str(path), detail=end.detail, port_drops=ports,
+    summary = summarize(rec, path.name, detail=end.detail, port_drops=ports,
                         rejected=rejected.table)  # fmt: skip
     loop = done.get("quad-sim", {}).get("loop_wall_s")
     summary["loop_wall_s"] = loop  # the sims' stepping alone, without start-up
-    if loop:
-        summary["real_time_factor"] = rec.end_time_s / loop
+    # (summarize's real_time_factor: sim time / the recorder's wall time, as in process)
+    summary["loop_real_time_factor"] = rec.end_time_s / loop if loop else None
+    summary["max_lag_s"] = {n: done.get(n, {}).get("max_lag_s") for n in ("quad-sim", "ugv-sim")}
     summary["radio_counts"] = done.get("radio", {}).get("counts")
     cpu = {name: info.get("cpu_s") for name, info in done.items()}
     cpu["recorder"] = time.process_time()
     summary["process_cpu_s"] = cpu  # CPU time of each process (the radio's at its end)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    return 0
+    return 0 if summary["completed"] else EXIT_CUT_SHORT
+
+
+def _signal_name(data: bytes | None) -> str:
+    """The name of a stopping message's signal ({"signal": 15}: SIGTERM), or "a signal"."""
+    try:
+        return signal.Signals(int(json.loads(data or b"{}")["signal"])).name
+    except (ValueError, TypeError, KeyError):
+        return "a signal"
+
+
+def _say_abort(session: zenoh.Session, end: _Ending) -> bool:
+    """Tell every process the run was cut short (keys.ABORT): they end as on SIGTERM."""
+    try:
+        session.put(keys.ABORT, json.dumps({"ended_by": end.cause, "detail": end.detail}))
+    except zenoh.ZError as exc:
+        log.warning("recorder: cannot tell the processes the run was cut: %s", exc)
+    return True
 
 
 def _no_data_detail(missing: list[str], rows: dict[str, np.ndarray]) -> str:

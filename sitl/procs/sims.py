@@ -5,7 +5,8 @@ engine), talks to its onboard controller over the lockstep MAVLink link
 (`tandem.comms.simlink`) and to ground stations (`tandem.comms.gcs`), and publishes
 its true state to the recorder. Lockstep: a sim sends the measured state of control
 step j and steps only when its controller answered for j. Real time (`--realtime`):
-each physics step is paced to the shared epoch plus its sim time.
+each control step is paced to the shared epoch plus its sim time (and its lag watched:
+"Keeping up" below).
 
 Ground stations (`tandem.comms.gcs`): each sim's GCS port offers its vehicle's
 parameters (`tandem.sitl.procs.vehicle_params`, values of the resolved scenario) and
@@ -19,14 +20,38 @@ logs it at its next control step.
 
 Every sim second each sim logs a /mavlink row of its controller link's counters and one of
 its GCS port's (process codes in `tandem.sitl.procs.options.PROCESS_CODE`), and one more of
-each at its end. Its done message says how its loop ended (`ended_by`: "duration", or
-"peer_silent:PEER"), the sim time it reached, its ports and their counters.
+each at its end. Its done message says how its loop ended (`ended_by`: "duration",
+"peer_silent:PEER" or "overloaded"), the sim time it reached, its ports and their counters.
 
 A silent peer (the controller does not answer a step, or the quad-sim gets no UGV true
 pose, for --peer-timeout wall seconds: a hung or dead peer that `tandem run` did not
 already stop the run for) is one line on stderr naming it and the sim time; the sim then
 sends its done message with ended_by "peer_silent:PEER" and exits with status
 `EXIT_PEER_SILENT` (3), so the run ends and the recorder records why.
+
+Keeping up (real time, `_Pacer`): at each control step a sim measures its lag, how far its
+sim time t trails the wall clock (lag = now − (epoch + t); a sim ahead sleeps, lag 0).
+It is "behind" while lag > `LAG_S` (0.1 s), and has been behind for B wall seconds, counted
+from when its lag passed LAG_S after the last control step at which it was not behind
+(sim time t_ok: B = now − (epoch + t_ok + LAG_S); so a sim stopped or starved between two
+steps counts the whole stretch, and one that catches up starts afresh). Why the lag and
+0.1 s: a real-time sim never runs ahead and runs unpaced when behind, so a real-time factor
+over a window is 1 whenever it keeps up and says nothing of the lag it carries, while the
+lag is what the others see: a ground station gets the vehicle that much late, and a
+sender more than τ − the radio's lead (τ ≥ 1 s in the built-in scenarios) behind makes
+its radio samples late; 0.1 s is far above the jitter of pacing on a loaded machine (the
+wake-up of a sleeping process: milliseconds) and still well under τ, so the warning comes
+before the radio's samples turn late. The first time it has been behind for
+`WARN_AFTER_S` (1 s; or the overload limit if shorter) the sim logs ONE warning line
+(tagged `LAG_TAG`, which `tandem run` shows on the terminal while the run goes) naming its
+lag, the sim time and how long it has been behind: one second, so that a hiccup it
+recovers from at once (a garbage collection, the start-up of a process that asked for the
+epoch late) says nothing. Behind for `--overload-limit` seconds in a row (default
+`OVERLOAD_LIMIT_S`, 10 s; 0: never): one error line, the done message with ended_by
+"overloaded" and an ended_detail sentence naming the lag, and exit status
+`EXIT_OVERLOADED` (4): non-zero, so `tandem run` stops the run at once (as for a silent
+peer) and the recorder, which has the done message first, records the run as cut short
+by "overloaded". Its done message also carries `max_lag_s`, the largest lag it measured.
 """
 
 from __future__ import annotations
@@ -49,6 +74,7 @@ from tandem.comms.gcs import GcsEndpoint, Telemetry
 from tandem.comms.signing import signing_from
 from tandem.comms.simlink import SimLink, StateMsg, mavlink
 from tandem.sitl.procs.common import (
+    EXIT_OVERLOADED,
     EXIT_PEER_SILENT,
     LogStreams,
     Stop,
@@ -58,7 +84,15 @@ from tandem.sitl.procs.common import (
     wait_recorder,
 )
 from tandem.sitl.procs.controller import SETUP_TIMEOUT_S
-from tandem.sitl.procs.options import QUAD_SYSID, UGV_SYSID, SitlOptions, batch_rows, counters_row
+from tandem.sitl.procs.options import (
+    LAG_S,
+    LAG_TAG,
+    QUAD_SYSID,
+    UGV_SYSID,
+    SitlOptions,
+    batch_rows,
+    counters_row,
+)
 from tandem.sitl.procs.vehicle_params import (
     LOCKSTEP_REFUSAL,
     VEHICLE_CODE,
@@ -70,9 +104,11 @@ from tandem.sitl.sim.control_step import controller_class
 from tandem.sitl.sim.plants import Normals, QuadPlant, UgvPlant, contact_row
 from tandem.vehicles.sensors import quad_sigmas, ugv_sigmas
 
-__all__ = ["quad_sim_main", "ugv_sim_main"]
+__all__ = ["WARN_AFTER_S", "quad_sim_main", "ugv_sim_main"]
 
 log = logging.getLogger(__name__)
+
+WARN_AFTER_S = 1.0  # real time: the warning once behind (LAG_S) this long (wall s)
 
 _ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
 _IN_AIR = mavlink.MAV_LANDED_STATE_IN_AIR
@@ -128,11 +164,62 @@ def _epoch(session, timeout_s: float) -> float:
     raise OSError("no epoch from the radio (is the radio process running?)")
 
 
-def _pace(epoch: float, t_s: float) -> None:
-    """Sleep until wall time epoch + t_s (real-time mode)."""
-    delay = epoch + t_s - time.time()
-    if delay > 0.0005:
-        time.sleep(delay)
+class _OverloadedError(Exception):
+    """The sim stayed behind the wall clock for longer than --overload-limit."""
+
+    def __init__(self, detail: str) -> None:
+        super().__init__(detail)
+        self.detail = detail
+
+
+class _Pacer:
+    """Real time: each control step paced to epoch + t, the lag watched (the module
+    docstring, "Keeping up"): one warning line, and _OverloadedError once behind for
+    limit_s (0: never)."""
+
+    def __init__(self, name: str, epoch: float, limit_s: float) -> None:
+        self.name, self.epoch, self.limit_s = name, epoch, limit_s
+        self.warn_s = min(WARN_AFTER_S, limit_s) if limit_s > 0 else WARN_AFTER_S
+        self.t_ok = 0.0  # the sim time of the latest control step at which it was not behind
+        self.warned = False
+        self.max_lag_s = 0.0
+
+    def pace(self, t_s: float) -> None:
+        """Sleep until wall time epoch + t_s; or, behind, watch how long it has been."""
+        now = time.time()
+        lag = now - (self.epoch + t_s)
+        if lag < -0.0005:
+            time.sleep(-lag)
+        if lag <= LAG_S:
+            self.t_ok = t_s
+            return
+        self.max_lag_s = max(self.max_lag_s, lag)
+        behind = now - (self.epoch + self.t_ok + LAG_S)  # wall s behind, in a row
+        limit = self.limit_s
+        if not self.warned and behind >= self.warn_s:
+            self.warned = True
+            then = (f"it ends overloaded after {limit:g} s behind (--overload-limit)"
+                    if limit > 0 else "--overload-limit 0: it goes on")  # fmt: skip
+            log.warning("%s: %s %.3f s behind the wall clock at t = %.3f s, more than %g s "
+                        "behind for %.1f s: the run is not keeping up; %s", self.name,
+                        LAG_TAG, lag, t_s, LAG_S, behind, then)  # fmt: skip
+        if limit > 0 and behind >= limit:
+            what = (
+                f"more than {LAG_S:g} s behind the wall clock for {behind:.1f} s "
+                f"(--overload-limit {limit:g} s), {lag:.3f} s behind at t = {t_s:.3f} s"
+            )
+            log.error("%s: %s overloaded: %s; ending the run", self.name, LAG_TAG, what)
+            raise _OverloadedError(f"{self.name}: {what}")
+
+
+def _lag_info(pacer: _Pacer | None) -> dict:
+    """The done message's `max_lag_s` (real time; nothing in lockstep)."""
+    return {} if pacer is None else {"max_lag_s": pacer.max_lag_s}
+
+
+def _overloaded(exc: _OverloadedError, t_s: float) -> dict:
+    """The done message's ending of a sim that could not keep up."""
+    return {"ended_by": "overloaded", "end_time_s": t_s, "ended_detail": exc.detail}
 
 
 class _ParamChanges:
@@ -184,6 +271,7 @@ def _quad_sim(opts: SitlOptions, sc, stop: Stop, stack: contextlib.ExitStack) ->
     ahead = 2 * sc.delay_steps * sc.physics_per_control + 100_000
     ugv = _UgvTruth(truth, sc.dt_s, ahead, opts.peer_timeout_s)
     t = 0.0
+    pacer: _Pacer | None = None  # real time: set at the epoch
     loop0 = time.perf_counter()
 
     def counters(t_s: float) -> None:
@@ -195,14 +283,16 @@ def _quad_sim(opts: SitlOptions, sc, stop: Stop, stack: contextlib.ExitStack) ->
         logs.flush()
         publish_done(session, "quad-sim", {**ending, **_ports_info("quad-sim", link, gcs),
                                            "loop_wall_s": time.perf_counter() - loop0,
-                                           "ugv_truth_rejected": ugv.rejected},
+                                           "ugv_truth_rejected": ugv.rejected,
+                                           **_lag_info(pacer)},
                      [logs])  # fmt: skip
 
     try:
         wait_recorder(session, SETUP_TIMEOUT_S)
         say_ready("quad-sim")
         link.wait_for_controller(SETUP_TIMEOUT_S)
-        epoch = _epoch(session, SETUP_TIMEOUT_S) if opts.realtime else 0.0
+        if opts.realtime:
+            pacer = _Pacer("quad-sim", _epoch(session, SETUP_TIMEOUT_S), opts.overload_limit_s)
         dt, ppc, n = sc.dt_s, sc.physics_per_control, sc.n_steps
         u = (0.0, 0.0, 0.0, 0.0)
         loop0 = time.perf_counter()
@@ -214,7 +304,7 @@ def _quad_sim(opts: SitlOptions, sc, stop: Stop, stack: contextlib.ExitStack) ->
                 break
             if k % ppc == 0:
                 if opts.realtime:
-                    _pace(epoch, t)
+                    pacer.pace(t)
                     changes.apply(t, k // ppc)
                 if k == 0:
                     loop0 = time.perf_counter()  # stepping starts (after the epoch wait)
@@ -248,6 +338,9 @@ def _quad_sim(opts: SitlOptions, sc, stop: Stop, stack: contextlib.ExitStack) ->
     except _PeerSilentError as exc:
         done(_silent("quad-sim", exc, t, opts.peer_timeout_s))
         return EXIT_PEER_SILENT
+    except _OverloadedError as exc:
+        done(_overloaded(exc, t))
+        return EXIT_OVERLOADED
     except KeyboardInterrupt:
         logs.flush()
         return 0
@@ -359,6 +452,7 @@ def _ugv_sim(opts: SitlOptions, sc, stop: Stop, stack: contextlib.ExitStack) -> 
     plant = UgvPlant(sc)
     changes = _ParamChanges(gcs, "ugv", session, logs, plant, ugv_sigmas)
     t = 0.0
+    pacer: _Pacer | None = None  # real time: set at the epoch
 
     def counters(t_s: float) -> None:
         logs.add("/mavlink", counters_row(t_s, "ugv-sim", link.counters))
@@ -367,14 +461,15 @@ def _ugv_sim(opts: SitlOptions, sc, stop: Stop, stack: contextlib.ExitStack) -> 
     def done(ending: dict) -> None:
         counters(t)
         logs.flush()
-        publish_done(session, "ugv-sim", {**ending, **_ports_info("ugv-sim", link, gcs)},
-                     [logs])  # fmt: skip
+        publish_done(session, "ugv-sim", {**ending, **_ports_info("ugv-sim", link, gcs),
+                                          **_lag_info(pacer)}, [logs])  # fmt: skip
 
     try:
         wait_recorder(session, SETUP_TIMEOUT_S)
         say_ready("ugv-sim")
         link.wait_for_controller(SETUP_TIMEOUT_S)
-        epoch = _epoch(session, SETUP_TIMEOUT_S) if opts.realtime else 0.0
+        if opts.realtime:
+            pacer = _Pacer("ugv-sim", _epoch(session, SETUP_TIMEOUT_S), opts.overload_limit_s)
         dt, ppc, n = sc.dt_s, sc.physics_per_control, sc.n_steps
         vc = (0.0, 0.0)
         stopped_state = _ON_GROUND
@@ -386,7 +481,7 @@ def _ugv_sim(opts: SitlOptions, sc, stop: Stop, stack: contextlib.ExitStack) -> 
                 break
             if k % ppc == 0:
                 if opts.realtime:
-                    _pace(epoch, t)
+                    pacer.pace(t)
                     changes.apply(t, k // ppc)
                 m = plant.measure()
                 north, east, yaw = frames.paper_to_ned_ugv_pose(m[0], m[1], m[2])
@@ -409,6 +504,9 @@ def _ugv_sim(opts: SitlOptions, sc, stop: Stop, stack: contextlib.ExitStack) -> 
     except _PeerSilentError as exc:
         done(_silent("ugv-sim", exc, t, opts.peer_timeout_s))
         return EXIT_PEER_SILENT
+    except _OverloadedError as exc:
+        done(_overloaded(exc, t))
+        return EXIT_OVERLOADED
     except KeyboardInterrupt:
         logs.flush()
         return 0

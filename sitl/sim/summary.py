@@ -9,6 +9,8 @@ same values: `outcome`):
   "process_died:NAME" (a process of the run ended without its done message: killed,
   crashed, or stopped on its own), "peer_silent:NAME" (a sim got no answer from NAME, its
   controller or the ugv-sim, for --peer-timeout wall seconds, and ended the run),
+  "overloaded" (real time: a sim stayed more than 0.1 s behind the wall clock for
+  --overload-limit wall seconds in a row, and ended the run; `tandem.sitl.procs.sims`),
   "bus_lost" (several processes vanished from Zenoh at once and nobody said why: the
   recorder lost its Zenoh router), "not_ready:NAME" (`tandem run`: NAME was not ready
   within 60 s), "no_data" (the SITL recorder got no row of a vehicle process's stream,
@@ -21,6 +23,12 @@ same values: `outcome`):
 - `port_drops`: the SITL's MAVLink ports, each with what it accepted and dropped
   (`tandem.sitl.procs.recorder.port_drops`); {} for the in-process engine, which has no
   ports.
+- `real_time_factor`: end_time_s / wall_s, the sim time over the wall time of the whole run
+  (the in-process engine's, log writing included; `tandem run`'s SITL, the start-up of its
+  processes included: the two figures it prints on one line). The SITL's summary also has
+  `loop_wall_s`, the quad-sim's stepping alone (from its first step), and
+  `loop_real_time_factor` = end_time_s / loop_wall_s (about 1 for a real-time run that kept
+  up); `tandem run` sets both factors.
 - `rejected`: what the SITL recorder dropped, per topic (`tandem.sitl.procs.recorder.
   Rejected`: batches, rows, bytes, reasons); {} when nothing was (and for the in-process
   engine, which receives nothing).
@@ -43,7 +51,7 @@ if TYPE_CHECKING:
 __all__ = ["ENDED_BY", "NATURAL_ENDS", "ended_by", "outcome", "record_of_rows", "summarize"]
 
 ENDED_BY = ("duration", "diverged", "interrupted", "process_died:NAME", "peer_silent:NAME",
-            "bus_lost", "not_ready:NAME", "no_data")  # fmt: skip
+            "overloaded", "bus_lost", "not_ready:NAME", "no_data")  # fmt: skip
 NATURAL_ENDS = ("duration", "diverged")
 
 
