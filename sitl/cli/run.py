@@ -306,7 +306,7 @@ def _run_inprocess(args: argparse.Namespace, sc, live) -> int:
     if rec is None:
         return _inprocess_interrupted(sc, out, time.perf_counter() - t0, detail, stopped[0])
     rec.wall_s = time.perf_counter() - t0  # including the log writing
-    summary = summarize(rec, str(log_path))
+    summary = summarize(rec, log_path.name)  # (named relative to its folder, as the SITL's)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if args.plots:
         from tandem.analysis.plots import plot_run
@@ -320,7 +320,7 @@ def _run_inprocess(args: argparse.Namespace, sc, live) -> int:
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
-        _print_human(summary)
+        _print_human(summary, out)
     return 0
 
 
@@ -422,7 +422,7 @@ def _inprocess_interrupted(sc, out: Path, wall_s: float, detail: str, signum: in
     log_path = out / "run.mcap"
     rec = record_of_rows(sc, "inprocess", read_log(log_path, SUMMARY_TOPICS).rows, wall_s)
     rec.ended_by = "interrupted"
-    summary = summarize(rec, str(log_path), detail=detail)
+    summary = summarize(rec, log_path.name, detail=detail)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     with contextlib.suppress(OSError):
         print(f"tandem run: interrupted at t = {rec.end_time_s:g} s ({detail}); what was "
@@ -629,7 +629,7 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
-        _print_human(summary)
+        _print_human(summary, out)
     if summary.get("ended_by") == "no_data":  # the recorder got nothing to judge
         print(f"tandem run: no_data: {summary.get('ended_detail')}", file=sys.stderr)
         return 1
@@ -666,13 +666,13 @@ def _summary_of_cut(out: Path, scenario: str, engine: str, exc) -> None:
         "scenario": scenario, "engine": engine,
         "completed": False, "ended_by": getattr(exc, "ended_by", None) or "interrupted",
         "ended_detail": getattr(exc, "detail", None), "summary_by": "launcher",
-        "log": str(log_path) if log_path.exists() else None,
+        "log": log_path.name if log_path.exists() else None,
     }  # fmt: skip
     with contextlib.suppress(OSError):
         path.write_text(json.dumps(summary, indent=2) + "\n")
 
 
-def _print_human(s: dict) -> None:
+def _print_human(s: dict, out: Path) -> None:
     end, wall, loop = s["end_time_s"], s["wall_s"], s.get("loop_wall_s")
     # each factor is the sim time over the wall time printed beside it
     simulated = f"{end:g} s in {wall:.2f} s wall ({_factor(end, wall)} real time"
@@ -691,7 +691,7 @@ def _print_human(s: dict) -> None:
             fmt_value(s["landed"]) + (f" at {s['touchdown_time_s']:.3f} s" if s["landed"] else ""),
         ),
         ("descents/aborts", f"{s['descents']}/{s['aborts']}"),
-        ("log", s["log"]),
+        ("log", str(out / s["log"]) if s.get("log") else "none"),
     ]
     if s.get("plots"):
         rows.append(("plots", ", ".join(s["plots"])))
