@@ -318,3 +318,24 @@ def test_a_silent_controller_in_real_time_ends_the_run_named(tmp_path):
     assert summary["ended_by"] == "peer_silent:quad-ctrl"
     assert summary["ended_detail"].startswith("quad-sim: quad-ctrl silent for 2 s at t = ")
     _assert_contiguous(log.rows["/quad/state"], "/quad/state")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("victim", ["recorder", "radio", "quad-ctrl"])
+def test_a_stopped_process_ends_the_run_named_with_the_log_closed(run, victim):
+    """SIGSTOP of one process mid-run: within 30 s the launcher ends the run naming that
+    process (not one that gave up waiting for it), and the recorder, woken for its stop,
+    closes the log with its footer and writes summary.json."""
+    proc, out = run.start("stopped", "--duration", "120")
+    _wait_until(lambda: _sim_time(out / "run.mcap") >= 3.0, 90, "3 s of sim time", proc)
+    os.kill(run.pid_of(victim), signal.SIGSTOP)
+    stopped = time.monotonic()
+    assert proc.wait(timeout=60) == 1
+    assert time.monotonic() - stopped < 30.0
+    err = run.stderr("stopped")
+    assert f"{victim} was stopped (state T)" in err, err
+    summary, _ = _outcome(out)
+    assert summary["completed"] is False
+    assert summary["ended_by"] == f"process_hung:{victim}", summary["ended_detail"]
+    assert summary["ended_detail"].startswith(f"{victim} was stopped (state T)")

@@ -84,6 +84,14 @@ __all__ = ["LaunchError", "LaunchStopped", "RunSecret", "launch"]
 
 READY_TIMEOUT_S = 60.0
 GRACE_S = 5.0
+# A process stopped (SIGSTOP, a debugger: state T) this long ends the run, named as hung;
+# under the processes' own waits for each other (--peer-timeout, 20 s), so the stopped
+# process is blamed, not the first one that gave up waiting for it.
+STOPPED_LIMIT_S = 10.0
+# Once the vehicle processes have ended, the recorder has this long to finish (draining,
+# the summary, the footer), plus RECORDER_FINISH_PER_S for each second of sim time.
+RECORDER_FINISH_S = 60.0
+RECORDER_FINISH_PER_S = 0.01
 
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -194,6 +202,63 @@ def _pin(name: str, pid: int) -> None:
     if pair is not None:
         with contextlib.suppress(OSError):
             os.sched_setaffinity(pid, {cpus[pair]})
+
+
+def _stopped(child: _Child) -> bool:
+    """Whether the child is stopped (SIGSTOP, SIGTSTP, a tracer: /proc state T or t)."""
+    try:
+        stat = Path(f"/proc/{child.proc.pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[-1].split()[:1] in (["T"], ["t"])
+
+
+class _Watch:
+    """The launcher's deadlines on its children: one stopped for STOPPED_LIMIT_S, a recorder
+    that does not finish after the vehicles' end. `check` raises the LaunchError naming the
+    process; a child that failed while another is stopped is blamed on the stopped one."""
+
+    def __init__(self, children: dict[str, _Child], duration_s: float) -> None:
+        self.children = children
+        self.since: dict[str, float] = {}  # name -> when it was first seen stopped
+        self.vehicles_done_at: float | None = None
+        self.finish_s = RECORDER_FINISH_S + RECORDER_FINISH_PER_S * duration_s
+
+    def check(self, vehicles: list[_Child] | None = None) -> None:
+        """Raise for a deadline missed; vehicles: the vehicle processes, once all are ready
+        (None: still starting, no recorder deadline yet)."""
+        now = time.monotonic()
+        for c in self.children.values():
+            if c.proc.poll() is None and _stopped(c):
+                self.since.setdefault(c.spec.name, now)
+            else:
+                self.since.pop(c.spec.name, None)
+        for name, since in self.since.items():
+            if now - since >= STOPPED_LIMIT_S:
+                raise _hung(self.children[name], f"was stopped (state T) for "
+                            f"{STOPPED_LIMIT_S:g} s")  # fmt: skip
+        for c in self.children.values():
+            if _failed(c):
+                if self.since:  # the stopped one is the cause: the others gave up on it
+                    name = next(iter(self.since))
+                    raise _hung(self.children[name], f"was stopped (state T); {c.spec.name} "
+                                f"then {exit_status(c.proc.returncode)}")  # fmt: skip
+                raise _died(c)
+        if vehicles is None:
+            return
+        if self.vehicles_done_at is None and all(c.proc.poll() is not None for c in vehicles):
+            self.vehicles_done_at = now
+        recorder = self.children["recorder"]
+        if (self.vehicles_done_at is not None and recorder.proc.poll() is None
+                and now - self.vehicles_done_at > self.finish_s):  # fmt: skip
+            raise _hung(recorder, f"did not finish within {self.finish_s:g} s of the "
+                        "vehicle processes' end")  # fmt: skip
+
+
+def _hung(child: _Child, how: str) -> LaunchError:
+    name = child.spec.name
+    return LaunchError(f"{name} {how}; {child.last_lines()}",
+                       ended_by=f"process_hung:{name}", detail=f"{name} {how}")  # fmt: skip
 
 
 def _failed(child: _Child) -> bool:
@@ -386,6 +451,10 @@ def _stop_all(children: list[_Child], signals: _Signals) -> None:
     the recorder (given GRACE_S to end by itself first), then the radio; each stage SIGINT,
     GRACE_S, SIGKILL (no waits after a second signal); then reap them all."""
     signals.stopping = True
+    for c in children:  # a stopped process could not take its SIGINT
+        if c.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(c.proc.pid, signal.SIGCONT)
     by_stage: list[list[_Child]] = [[], [], []]
     for c in children:
         by_stage[{"recorder": 1, "radio": 2}.get(c.spec.name, 0)].append(c)
@@ -456,14 +525,13 @@ def launch(
             os.close(lifeline_r)
             os.close(outcome_r)
             lifeline_r = outcome_r = -1
+            watch = _Watch(children, opts.resolve().duration_s)
             for c in children.values():
-                _wait_ready(c, children)
+                _wait_ready(c, children, watch)
             marks = {"ready": time.perf_counter() - t0}
             vehicle = [children[n] for n in ("quad-sim", "ugv-sim", "quad-ctrl", "ugv-ctrl")]
             while True:
-                for c in children.values():
-                    if _failed(c):
-                        raise _died(c)
+                watch.check(vehicle)
                 if "vehicles_done" not in marks and all(c.proc.poll() is not None for c in vehicle):
                     marks["vehicles_done"] = time.perf_counter() - t0
                 if all(c.proc.poll() is not None for c in [*vehicle, children["recorder"]]):
@@ -492,9 +560,10 @@ def launch(
                         os.close(fd)
 
 
-def _wait_ready(child: _Child, children: dict[str, _Child]) -> None:
+def _wait_ready(child: _Child, children: dict[str, _Child], watch: _Watch) -> None:
     deadline = time.monotonic() + READY_TIMEOUT_S
     while not child.ready.wait(0.05):
+        watch.check()
         for c in children.values():
             if c.proc.poll() is not None and (not c.ready.is_set() or _failed(c)):
                 raise _died(c)

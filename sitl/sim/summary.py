@@ -50,7 +50,8 @@ if TYPE_CHECKING:
 
 __all__ = ["ENDED_BY", "NATURAL_ENDS", "ended_by", "outcome", "record_of_rows", "summarize"]
 
-ENDED_BY = ("duration", "diverged", "interrupted", "process_died:NAME", "peer_silent:NAME",
+ENDED_BY = ("duration", "diverged", "interrupted", "process_died:NAME", "process_hung:NAME",
+            "peer_silent:NAME",
             "overloaded", "bus_lost", "not_ready:NAME", "no_data")  # fmt: skip
 NATURAL_ENDS = ("duration", "diverged")
 
