@@ -37,6 +37,14 @@ the same key and newer than their stream's last: a stranger that answers the han
 exactly, right ids and all, is refused. Refusals are counted (`rx_unsigned`,
 `rx_bad_signature`, `rx_replayed`; also in `rx_bad` and `rx_stale`) and named in the
 silent-peer error. Without a key nothing is signed, as before.
+
+The handshake alone (`hello_key`: a run's own key, `tandem run` makes one per run): the
+controller signs its HEARTBEAT with it and the sim takes a HEARTBEAT as a hello only if it
+is so signed, so no one without the key becomes a candidate; after the handshake the sim
+hears only its controller's address and the controller only its sim's (addresses a
+stranger cannot send from: another user cannot bind a port that is bound), and states and
+answers travel unsigned: no cost per step. Unsigned or wrongly signed hellos are counted as
+with full signing. `signing_key` (every frame) takes precedence.
 """
 
 from __future__ import annotations
@@ -195,6 +203,7 @@ class SimLink:
     def __init__(
         self, sysid: int, bind: tuple[str, int], peer_timeout_s: float = 10.0,
         resend_s: float = RESEND_S, signing_key: bytes | None = None,
+        hello_key: bytes | None = None,
     ) -> None:  # fmt: skip
         self.sysid = sysid
         self.sock = bind_udp(bind)
@@ -202,6 +211,10 @@ class SimLink:
         self.resend_s = resend_s
         self.sock.settimeout(resend_s)
         self.framer = Framer(sysid, SIM_COMPID, _signer(signing_key, SIM_LINK_ID + sysid))
+        # hellos are checked with the run's key (signing_key: every frame already is)
+        self.hello_framer = None
+        if signing_key is None and hello_key is not None:
+            self.hello_framer = Framer(sysid, SIM_COMPID, _signer(hello_key, SIM_LINK_ID + sysid))
         self.peer: tuple[str, int] | None = None  # the controller's address (its HEARTBEAT)
         self.counters = Counters()
         self._last = b""  # the last state datagram, re-sent until it is answered
@@ -235,7 +248,7 @@ class SimLink:
                     data, addr = self.sock.recvfrom(_RX_BYTES)
                 except _NOT_READY:
                     continue
-                for msgid, sysid, compid, v in _decode(self.framer, c, data):
+                for msgid, sysid, compid, v in _decode(self.hello_framer or self.framer, c, data):
                     if self._is_hello(msgid, sysid, compid, v):
                         self.peer = addr
                         self._candidates = [addr]
@@ -276,6 +289,12 @@ class SimLink:
         return (msgid == MSG_HEARTBEAT and sysid == self.sysid and compid == CTRL_COMPID
                 and v[1] == _ONBOARD)  # fmt: skip
 
+    def _signed_hello(self, data: bytes) -> bool:
+        """Whether data holds a hello the run's key signed (True without a hello key)."""
+        if self.hello_framer is None:
+            return True
+        return any(self._is_hello(*m) for m in _decode(self.hello_framer, self.counters, data))
+
     def _send_candidates(self, again: bool = False) -> None:
         for addr in self._candidates:
             self.sock.sendto(self._again() if again else self._last, addr)
@@ -291,6 +310,8 @@ class SimLink:
         hello = False
         for msgid, sid, compid, v in _decode(self.framer, c, data):
             if self._is_hello(msgid, sid, compid, v):
+                if not self._signed_hello(data):
+                    continue  # (counted by the hello framer: unsigned, wrongly signed)
                 hello = True
                 if addr not in cands and len(cands) < 64:
                     cands.append(addr)
@@ -379,6 +400,7 @@ class ControllerLink:
     def __init__(
         self, sysid: int, sim: tuple[str, int], bind: tuple[str, int] = ("127.0.0.1", 0),
         peer_timeout_s: float = 10.0, signing_key: bytes | None = None,
+        hello_key: bytes | None = None,
     ) -> None:  # fmt: skip
         self.sysid = sysid  # the vehicle's system id (ours is sysid, component 191)
         self.sim = sim
@@ -386,6 +408,11 @@ class ControllerLink:
         self.sock.settimeout(_HELLO_PERIOD_S)
         self.peer_timeout_s = peer_timeout_s
         self.framer = Framer(sysid, CTRL_COMPID, _signer(signing_key, CTRL_LINK_ID + sysid))
+        # the HEARTBEAT signed with the run's key (signing_key: every frame already is)
+        self.hello_framer = self.framer
+        if signing_key is None and hello_key is not None:
+            signer = _signer(hello_key, CTRL_LINK_ID + sysid)
+            self.hello_framer = Framer(sysid, CTRL_COMPID, signer)
         self.counters = Counters()
         self.peer: tuple[str, int] | None = None  # the sim's address (its first state)
         self._returned_ms = -1  # the step of the last state returned (not yet answered)
@@ -408,7 +435,7 @@ class ControllerLink:
 
     def _hello(self) -> None:
         self.sock.sendto(
-            self.framer.encode(MSG_HEARTBEAT, 0, mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+            self.hello_framer.encode(MSG_HEARTBEAT, 0, mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
                                mavlink.MAV_AUTOPILOT_INVALID, 0, mavlink.MAV_STATE_ACTIVE, 3),
             self.sim,
         )  # fmt: skip

@@ -14,6 +14,7 @@ ground-station links): over real loopback UDP sockets, then a whole lockstep run
 
 from __future__ import annotations
 
+import contextlib
 import json
 import socket
 import subprocess
@@ -216,3 +217,80 @@ def test_a_signed_decoder_takes_only_frames_signed_with_its_key(junk, at, flip):
         assert out == []
     elif b"\xfd" not in junk:  # (junk with a start marker may swallow the frame)
         assert out == [ref]
+
+
+# --- the handshake alone signed with the run's key (every tandem run) ------------------
+
+
+def test_a_stranger_who_answers_first_cannot_take_a_link_whose_handshake_is_signed():
+    """hello_key: the stranger's hello (unsigned, or signed with another key) makes it no
+    candidate, so its answer for the awaited step, sent before the controller's, is
+    dropped; the states and answers themselves travel unsigned."""
+    sim = SimLink(1, (LO, 0), peer_timeout_s=5.0, hello_key=KEY)
+    ctrl = ControllerLink(1, sim.address, peer_timeout_s=5.0, hello_key=KEY)
+    stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    stranger.bind((LO, 0))
+    try:
+        for framer in (Framer(1, 191), Framer(1, 191, FrameSigner(Signing(OTHER, 201)))):
+            for frame in _stranger_frames(framer, 0):
+                stranger.sendto(frame, sim.address)
+        got: dict = {}
+        started = threading.Event()
+
+        def controller() -> None:
+            started.wait(5)
+            st = ctrl.recv_state(first=True)
+            ctrl.send_controls(st.time_ms * 1000, (9.81, 0.0, 0.0, 0.0))
+            got["state"] = st
+
+        t = threading.Thread(target=controller)
+        t.start()
+        started.set()
+        sim.wait_for_controller(5.0)
+        sim.send_state(_state(0))
+        for framer in (Framer(1, 191), Framer(1, 191, FrameSigner(Signing(OTHER, 201)))):
+            for frame in _stranger_frames(framer, 0):  # hello and answer, before the real one
+                stranger.sendto(frame, sim.address)
+        controls = sim.recv_controls(0)
+        t.join(5)
+        assert controls[0] == pytest.approx(9.81, abs=1e-6)  # the controller's, not 99
+        assert sim.peer == ctrl.address
+        c = sim.counters
+        assert c.rx_unsigned >= 2 and c.rx_bad_signature >= 2  # the stranger's hellos
+        assert got["state"].north == pytest.approx(1.0)
+        # after the handshake nothing is signed: the state datagram is 3 unsigned frames
+        assert all(b[2] & 0x01 == 0 for b in _frames(sim._last))
+    finally:
+        stranger.close()
+        ctrl.close(linger_s=0)
+        sim.close()
+
+
+def _frames(datagram: bytes) -> list[bytes]:
+    """The MAVLink 2 frames of a datagram, unsigned ones (STX, len, flags ...)."""
+    out, i = [], 0
+    while i < len(datagram):
+        n = 12 + datagram[i + 1] + (13 if datagram[i + 2] & 0x01 else 0)
+        out.append(datagram[i : i + n])
+        i += n
+    return out
+
+
+def test_a_controller_without_the_run_key_gets_no_handshake():
+    sim = SimLink(2, (LO, 0), peer_timeout_s=2.0, hello_key=KEY)
+    ctrl = ControllerLink(2, sim.address, peer_timeout_s=2.0)  # unsigned hellos
+
+    def hello() -> None:
+        with contextlib.suppress(CommsError, OSError):  # (ends when the socket closes)
+            ctrl.recv_state(first=True)
+
+    t = threading.Thread(target=hello, daemon=True)
+    try:
+        t.start()
+        with pytest.raises(CommsError, match=r"no onboard controller.*unsigned"):
+            sim.wait_for_controller(1.0)
+        assert sim.peer is None and sim.counters.rx_unsigned > 0
+    finally:
+        ctrl.close(linger_s=0)
+        sim.close()
+        t.join(5)

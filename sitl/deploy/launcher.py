@@ -75,6 +75,7 @@ from tandem.sitl.procs.common import (
     EXIT_PEER_SILENT,
     LAUNCHER_PID_ENV,
     LIFELINE_FD_ENV,
+    LINK_KEY_ENV,
     OUTCOME_FD_ENV,
 )
 from tandem.sitl.procs.options import SitlOptions
@@ -166,10 +167,14 @@ class _Child:
         return f"last lines of {self.log_path}:\n{tail}"
 
 
-def _start(spec: ProcessSpec, log_dir: Path, lifeline: int, outcome: int) -> _Child:
+def _start(spec: ProcessSpec, log_dir: Path, lifeline: int, outcome: int,
+           link_key: Path | None = None) -> _Child:  # fmt: skip
     log_path = log_dir / f"{spec.name}.log"
     err = open(log_path, "w")  # noqa: SIM115 (the child owns it; closed at reap)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.pop(LINK_KEY_ENV, None)
+    if link_key is not None and spec.name in VEHICLES:  # the handshake of their links
+        env[LINK_KEY_ENV] = str(link_key)
     env[LAUNCHER_PID_ENV] = str(os.getpid())
     env[LIFELINE_FD_ENV] = str(lifeline)
     fds = (lifeline,)
@@ -333,6 +338,7 @@ class RunSecret:
     """
 
     FILE = "zenoh-auth"
+    LINK_KEY_FILE = "link-key"  # the sims' and controllers' handshake key (simlink)
     PREFIX = "tandem-zenoh-"
     _NAME = re.compile(r"tandem-zenoh-(\d{1,9})-[0-9a-f]{16}")
 
@@ -353,21 +359,32 @@ class RunSecret:
                     return Path(runtime)
         return Path(tempfile.gettempdir())
 
+    def _ensure_dir(self) -> Path:
+        if self.dir is None:
+            base = self.base_dir()
+            self.sweep(base)
+            self.dir = base / f"{self.PREFIX}{os.getpid()}-{secrets.token_hex(8)}"
+            os.mkdir(self.dir, 0o700)  # fails if it exists: never someone else's directory
+            self._lock_fd = os.open(self.dir, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW)
+            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return self.dir
+
+    def _write(self, name: str, text: str) -> Path:
+        path = self._ensure_dir() / name
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        return path
+
     def create(self) -> Path:
         """Write a fresh secret (one `user:password` line); return the file's path.
         OSError if the directory or the file cannot be made."""
-        base = self.base_dir()
-        self.sweep(base)
-        self.dir = base / f"{self.PREFIX}{os.getpid()}-{secrets.token_hex(8)}"
-        os.mkdir(self.dir, 0o700)  # fails if it exists: never someone else's directory
-        self._lock_fd = os.open(self.dir, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW)
-        fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        path = self.dir / self.FILE
         user, password = f"tandem-{secrets.token_hex(4)}", secrets.token_urlsafe(24)
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
-        with os.fdopen(fd, "w") as f:
-            f.write(f"{user}:{password}\n")
-        return path
+        return self._write(self.FILE, f"{user}:{password}\n")
+
+    def create_link_key(self) -> Path:
+        """Write a fresh passphrase for the sim<->controller handshake (LINK_KEY_FILE)."""
+        return self._write(self.LINK_KEY_FILE, secrets.token_urlsafe(32) + "\n")
 
     def remove(self) -> None:
         if self.dir is not None:
@@ -431,6 +448,18 @@ def _with_secret(opts: SitlOptions, secret: RunSecret) -> SitlOptions:
         return dataclasses.replace(opts, zenoh_auth=str(secret.create()))
     except OSError as exc:
         raise LaunchError(f"cannot write the run's Zenoh secret under {secret.base_dir()}: "
+                          f"{exc.strerror or exc}") from None  # fmt: skip
+
+
+def _link_key(opts: SitlOptions, secret: RunSecret) -> Path | None:
+    """The run's own key for the sim<->controller handshakes (every run, so that no other
+    local user can take a vehicle's link; `--signing-key` signs every frame instead)."""
+    if opts.signing_key is not None:
+        return None
+    try:
+        return secret.create_link_key()
+    except OSError as exc:
+        raise LaunchError(f"cannot write the run's link key under {secret.base_dir()}: "
                           f"{exc.strerror or exc}") from None  # fmt: skip
 
 
@@ -515,13 +544,14 @@ def launch(
     with _Signals() as signals:
         try:
             opts = _with_secret(opts, secret)
+            link_key = _link_key(opts, secret)
             table = process_table(opts, out_dir, embedded_router=True, force=force,
                                   foxglove=foxglove)  # fmt: skip
             # All at once: each process waits for what it needs itself (the Zenoh client
             # retries until the router listens, the readiness queries, the controllers'
             # re-sent HEARTBEAT), so imports overlap and start-up takes one process's time.
             for spec in table:
-                children[spec.name] = _start(spec, log_dir, lifeline_r, outcome_r)
+                children[spec.name] = _start(spec, log_dir, lifeline_r, outcome_r, link_key)
             os.close(lifeline_r)
             os.close(outcome_r)
             lifeline_r = outcome_r = -1

@@ -24,6 +24,7 @@ from tandem.analysis.logformat.schema import TOPICS
 from tandem.comms import keys
 from tandem.comms.bus import BusConfig, RowPublisher, open_session
 from tandem.comms.errors import CommsError
+from tandem.comms.signing import read_key_file
 
 __all__ = [
     "EXIT_CUT_SHORT",
@@ -34,6 +35,7 @@ __all__ = [
     "Stop",
     "ask_yes",
     "bind_to_launcher",
+    "link_hello_key",
     "say_ready",
     "set_bus_auth",
     "wait_for",
@@ -61,6 +63,10 @@ EXIT_CUT_SHORT = 1
 STOP_DEADLINE_S = 10.0  # after a stop signal, SIGALRM ends a process that still runs
 ORPHAN_DEADLINE_S = 1.5  # ... this soon when the launcher is gone
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+# tandem run's per-run key file of the sim<->controller handshake (sims and controllers)
+LINK_KEY_ENV = "TANDEM_LINK_KEY_FILE"
+_link_key: dict[str, bytes | None] = {}
 
 _bound: dict[str, int] = {}  # "launcher": the pid of the launcher this process belongs to
 _bus: dict[str, object] = {}  # "session": the session open_bus opened; "token": our liveliness
@@ -185,6 +191,17 @@ def _arm_deadline(seconds: float) -> None:
     left = signal.getitimer(signal.ITIMER_REAL)[0]
     if left == 0.0 or left > seconds:
         signal.setitimer(signal.ITIMER_REAL, seconds)
+
+
+def link_hello_key() -> bytes | None:
+    """The key the sim<->controller handshake is signed with (`tandem.comms.simlink`,
+    hello_key): from the file $TANDEM_LINK_KEY_FILE names, which `tandem run` writes per
+    run beside its Zenoh secret (mode 0600); None without it (the variable is taken out of
+    the environment at the first call, so no grandchild inherits it)."""
+    if "key" not in _link_key:
+        path = os.environ.pop(LINK_KEY_ENV, None)
+        _link_key["key"] = read_key_file(path) if path else None
+    return _link_key["key"]
 
 
 def bind_to_launcher() -> None:

@@ -57,6 +57,7 @@ from tandem.sitl.procs.common import (
     LogStreams,
     Stop,
     ask_yes,
+    link_hello_key,
     open_bus,
     publish_done,
     say_ready,
@@ -485,7 +486,8 @@ def controller_main(opts: SitlOptions, v: _Vehicle) -> int:
         signing = signing_from(opts.signing_key, 0)  # (the link ids are the link's)
         link = ControllerLink(v.sysid, sim_address(opts, port), bind=(opts.host, 0),
                               peer_timeout_s=opts.peer_timeout_s,
-                              signing_key=None if signing is None else signing.key)  # fmt: skip
+                              signing_key=None if signing is None else signing.key,
+                              hello_key=link_hello_key())  # fmt: skip
         emit = {topic: logs.pubs[topic].add for topic in v.topics}
         step = QuadStep(quad_ctrl, emit) if v.me == "quad" else UgvStep(ugv_ctrl, emit)
         radio = RadioIn(rx, _delivered, sc.control_dt_s, opts.peer_timeout_s, rx_decode.slots,

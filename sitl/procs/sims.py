@@ -78,6 +78,7 @@ from tandem.sitl.procs.common import (
     EXIT_PEER_SILENT,
     LogStreams,
     Stop,
+    link_hello_key,
     open_bus,
     publish_done,
     say_ready,
@@ -361,7 +362,8 @@ def _open(stack: contextlib.ExitStack, opts: SitlOptions, sc, sysid: int, vehicl
     closed by `stack` (the GCS endpoint's close stops and joins its thread)."""
     signing = signing_from(opts.signing_key, sysid)
     link = SimLink(sysid, (opts.host, port), opts.peer_timeout_s,
-                   signing_key=None if signing is None else signing.key)  # fmt: skip
+                   signing_key=None if signing is None else signing.key,
+                   hello_key=link_hello_key())  # fmt: skip
     stack.callback(link.close)
     gcs = GcsEndpoint(
         sysid, "quadrotor" if vehicle == "quad" else "rover", remote=opts.gcs_address,
