@@ -68,7 +68,17 @@ from tandem.comms.mavframe import (
 )
 from tandem.comms.signing import FrameSigner, Signing
 
-__all__ = ["CommsError", "ControllerLink", "Counters", "SimLink", "StateMsg", "mavlink"]
+__all__ = [
+    "INHERITED_UDP_ENV",
+    "CommsError",
+    "ControllerLink",
+    "Counters",
+    "SimLink",
+    "StateMsg",
+    "bind_udp",
+    "inherited_udp_spec",
+    "mavlink",
+]
 
 _HELLO_PERIOD_S = 0.05
 RESEND_S = 0.03  # wall seconds without an answer before the sim re-sends its state
@@ -97,8 +107,42 @@ def _refused_hint(c: Counters) -> str:
             "have the same --signing-key?)")  # fmt: skip
 
 
+# HOST:PORT=FD,...: UDP sockets a launcher bound and handed down (`tandem run` binds the
+# sims' link ports itself, so no port is ever free between its choice and its use)
+INHERITED_UDP_ENV = "TANDEM_INHERITED_UDP"
+_inherited: dict[tuple[str, int], int] = {}
+
+
+def _take_inherited() -> None:
+    """Read INHERITED_UDP_ENV once (taken out of the environment: no grandchild gets it)."""
+    text = os.environ.pop(INHERITED_UDP_ENV, "")
+    for item in filter(None, text.split(",")):
+        where, _, fd = item.rpartition("=")
+        host, _, port = where.rpartition(":")
+        if fd.isdigit() and port.isdigit():
+            _inherited[(host, int(port))] = int(fd)
+
+
+def inherited_udp_spec(sock: socket.socket) -> str:
+    """The INHERITED_UDP_ENV item of a bound socket (HOST:PORT=FD)."""
+    host, port = sock.getsockname()[:2]
+    return f"{host}:{port}={sock.fileno()}"
+
+
 def bind_udp(addr: tuple[str, int]) -> socket.socket:
-    """A UDP socket bound to addr; a port in use is a CommsError naming it."""
+    """A UDP socket bound to addr (the one a launcher handed down for addr, if any); a port
+    in use is a CommsError naming it."""
+    _take_inherited()
+    fd = _inherited.pop((addr[0], addr[1]), None)
+    if fd is not None:
+        try:
+            sock = socket.socket(fileno=fd)
+        except OSError:
+            pass  # not a socket after all: bind as usual
+        else:
+            if sock.type == socket.SOCK_DGRAM and sock.getsockname()[:2] == addr:
+                return sock
+            sock.close()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         sock.bind(addr)

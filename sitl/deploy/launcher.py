@@ -58,6 +58,7 @@ import re
 import secrets
 import shutil
 import signal
+import socket
 import stat
 import subprocess
 import sys
@@ -68,6 +69,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from tandem.comms.errors import CommsError
+from tandem.comms.simlink import INHERITED_UDP_ENV, bind_udp, inherited_udp_spec
 from tandem.sitl.deploy.process_table import ProcessSpec, process_table
 from tandem.sitl.procs.common import (
     EXIT_CUT_SHORT,
@@ -167,20 +169,26 @@ class _Child:
         return f"last lines of {self.log_path}:\n{tail}"
 
 
-def _start(spec: ProcessSpec, log_dir: Path, lifeline: int, outcome: int,
-           link_key: Path | None = None) -> _Child:  # fmt: skip
+def _start(
+    spec: ProcessSpec, log_dir: Path, lifeline: int, outcome: int,
+    link_key: Path | None = None, link_sock: socket.socket | None = None,
+) -> _Child:  # fmt: skip
     log_path = log_dir / f"{spec.name}.log"
     err = open(log_path, "w")  # noqa: SIM115 (the child owns it; closed at reap)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.pop(LINK_KEY_ENV, None)
+    env.pop(INHERITED_UDP_ENV, None)
     if link_key is not None and spec.name in VEHICLES:  # the handshake of their links
         env[LINK_KEY_ENV] = str(link_key)
     env[LAUNCHER_PID_ENV] = str(os.getpid())
     env[LIFELINE_FD_ENV] = str(lifeline)
-    fds = (lifeline,)
+    fds: tuple[int, ...] = (lifeline,)
     if spec.name == "recorder":  # only the recorder hears how the run ended
         env[OUTCOME_FD_ENV] = str(outcome)
         fds = (lifeline, outcome)
+    if link_sock is not None:  # a sim: its link port, bound here (`_bind_link_ports`)
+        env[INHERITED_UDP_ENV] = inherited_udp_spec(link_sock)
+        fds = (*fds, link_sock.fileno())
     proc = subprocess.Popen(
         spec.command(), stdout=subprocess.PIPE, stderr=err, text=True, env=env,
         start_new_session=True, pass_fds=fds,
@@ -359,7 +367,8 @@ class RunSecret:
                     return Path(runtime)
         return Path(tempfile.gettempdir())
 
-    def _ensure_dir(self) -> Path:
+    def ensure_dir(self) -> Path:
+        """The run's directory (mode 0700), made and locked at the first call."""
         if self.dir is None:
             base = self.base_dir()
             self.sweep(base)
@@ -370,7 +379,7 @@ class RunSecret:
         return self.dir
 
     def _write(self, name: str, text: str) -> Path:
-        path = self._ensure_dir() / name
+        path = self.ensure_dir() / name
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
         with os.fdopen(fd, "w") as f:
             f.write(text)
@@ -451,6 +460,32 @@ def _with_secret(opts: SitlOptions, secret: RunSecret) -> SitlOptions:
                           f"{exc.strerror or exc}") from None  # fmt: skip
 
 
+def _own_endpoint(secret: RunSecret) -> str:
+    """The embedded Zenoh endpoint of a run: a Unix socket in the run's secret directory,
+    which no other user can reach, nor take before the radio listens on it."""
+    try:
+        return f"unixsock-stream/{secret.ensure_dir() / 'zenoh.sock'}"
+    except OSError as exc:
+        raise LaunchError(f"cannot make the run's directory under {secret.base_dir()}: "
+                          f"{exc.strerror or exc}") from None  # fmt: skip
+
+
+def _bind_link_ports(opts: SitlOptions, own: bool) -> tuple[SitlOptions, dict[str, socket.socket]]:
+    """The sims' link ports, bound here and handed down to each sim (`bind_udp` takes
+    them): the kernel's free ports when `own`, else the options' (a taken one is a
+    CommsError now, before anything starts); opts with the ports bound."""
+    socks: dict[str, socket.socket] = {}
+    try:
+        for sim, port in (("quad-sim", opts.quad_port), ("ugv-sim", opts.ugv_port)):
+            socks[sim] = bind_udp((opts.host, 0 if own else port))
+    except BaseException:
+        for sock in socks.values():
+            sock.close()
+        raise
+    ports = {s: sock.getsockname()[1] for s, sock in socks.items()}
+    return dataclasses.replace(opts, quad_port=ports["quad-sim"], ugv_port=ports["ugv-sim"]), socks
+
+
 def _link_key(opts: SitlOptions, secret: RunSecret) -> Path | None:
     """The run's own key for the sim<->controller handshakes (every run, so that no other
     local user can take a vehicle's link; `--signing-key` signs every frame instead)."""
@@ -517,12 +552,17 @@ def launch(
     force: bool = False,
     progress=None,
     foxglove: str | None = None,
+    own_bus: bool = False,
+    own_ports: bool = False,
 ) -> float:
     """Run the SITL; return the wall time (s). Raises LaunchError if a process fails,
     LaunchStopped on SIGINT, SIGTERM or SIGHUP (after stopping every process).
 
     progress: called as progress(sim_time_s) while the run goes (e.g. a status line).
     foxglove: HOST:PORT where the recorder serves the live view (`tandem run --foxglove`).
+    own_bus: the Zenoh endpoint is the run's own Unix socket (opts.endpoint is not used);
+    own_ports: the sims' link ports are the kernel's free ones (opts' are not used).
+    Either way the launcher binds the link ports itself and hands them to the sims.
     """
     out_dir = Path(out_dir)
     log_dir = out_dir / "logs"
@@ -541,17 +581,24 @@ def launch(
     # gives non-inheritable descriptors; pass_fds hands over the read end alone).
     lifeline_r, lifeline_w = os.pipe()
     outcome_r, outcome_w = os.pipe()  # how the run ended, to the recorder
+    link_socks: dict[str, socket.socket] = {}
     with _Signals() as signals:
         try:
             opts = _with_secret(opts, secret)
             link_key = _link_key(opts, secret)
+            if own_bus:  # a socket file in the run's own directory (mode 0700)
+                opts = dataclasses.replace(opts, endpoint=_own_endpoint(secret))
+            opts, link_socks = _bind_link_ports(opts, own_ports)
             table = process_table(opts, out_dir, embedded_router=True, force=force,
                                   foxglove=foxglove)  # fmt: skip
             # All at once: each process waits for what it needs itself (the Zenoh client
             # retries until the router listens, the readiness queries, the controllers'
             # re-sent HEARTBEAT), so imports overlap and start-up takes one process's time.
             for spec in table:
-                children[spec.name] = _start(spec, log_dir, lifeline_r, outcome_r, link_key)
+                children[spec.name] = _start(spec, log_dir, lifeline_r, outcome_r, link_key,
+                                             link_socks.get(spec.name))  # fmt: skip
+            for sock in link_socks.values():  # (each sim holds its own now)
+                sock.close()
             os.close(lifeline_r)
             os.close(outcome_r)
             lifeline_r = outcome_r = -1
@@ -585,6 +632,8 @@ def launch(
                 _stop_all(list(children.values()), signals)
             finally:  # the secret goes even if stopping failed
                 secret.remove()
+                for sock in link_socks.values():
+                    sock.close()
                 for fd in (lifeline_r, lifeline_w, outcome_r, outcome_w):
                     if fd >= 0:
                         os.close(fd)
