@@ -223,6 +223,7 @@ services:
       TANDEM_READY_FILE: /tmp/ready
       TANDEM_ZENOH_AUTH_FILE: /run/secrets/zenoh-auth
       TANDEM_ZENOH_CONFIG_FILE: /etc/tandem/zenoh-client.json5
+      TANDEM_LINK_KEY_FILE: /run/secrets/link.key
     healthcheck:
       test:
       - CMD
@@ -259,6 +260,10 @@ services:
     - type: bind
       source: ${TANDEM_SECRETS:-./secrets}/quad-sim.auth
       target: /run/secrets/zenoh-auth
+      read_only: true
+    - type: bind
+      source: ${TANDEM_SECRETS:-./secrets}/quad-link.key
+      target: /run/secrets/link.key
       read_only: true
     extra_hosts:
     - host.docker.internal:host-gateway
@@ -300,6 +305,7 @@ services:
       TANDEM_READY_FILE: /tmp/ready
       TANDEM_ZENOH_AUTH_FILE: /run/secrets/zenoh-auth
       TANDEM_ZENOH_CONFIG_FILE: /etc/tandem/zenoh-client.json5
+      TANDEM_LINK_KEY_FILE: /run/secrets/link.key
     healthcheck:
       test:
       - CMD
@@ -336,6 +342,10 @@ services:
     - type: bind
       source: ${TANDEM_SECRETS:-./secrets}/ugv-sim.auth
       target: /run/secrets/zenoh-auth
+      read_only: true
+    - type: bind
+      source: ${TANDEM_SECRETS:-./secrets}/ugv-link.key
+      target: /run/secrets/link.key
       read_only: true
     extra_hosts:
     - host.docker.internal:host-gateway
@@ -381,6 +391,7 @@ services:
       TANDEM_READY_FILE: /tmp/ready
       TANDEM_ZENOH_AUTH_FILE: /run/secrets/zenoh-auth
       TANDEM_ZENOH_CONFIG_FILE: /etc/tandem/zenoh-client.json5
+      TANDEM_LINK_KEY_FILE: /run/secrets/link.key
     healthcheck:
       test:
       - CMD
@@ -417,6 +428,10 @@ services:
     - type: bind
       source: ${TANDEM_SECRETS:-./secrets}/quad-ctrl.auth
       target: /run/secrets/zenoh-auth
+      read_only: true
+    - type: bind
+      source: ${TANDEM_SECRETS:-./secrets}/quad-link.key
+      target: /run/secrets/link.key
       read_only: true
   ugv-ctrl:
     image: ${TANDEM_IMAGE:-tandem:latest}
@@ -460,6 +475,7 @@ services:
       TANDEM_READY_FILE: /tmp/ready
       TANDEM_ZENOH_AUTH_FILE: /run/secrets/zenoh-auth
       TANDEM_ZENOH_CONFIG_FILE: /etc/tandem/zenoh-client.json5
+      TANDEM_LINK_KEY_FILE: /run/secrets/link.key
     healthcheck:
       test:
       - CMD
@@ -496,4 +512,8 @@ services:
     - type: bind
       source: ${TANDEM_SECRETS:-./secrets}/ugv-ctrl.auth
       target: /run/secrets/zenoh-auth
+      read_only: true
+    - type: bind
+      source: ${TANDEM_SECRETS:-./secrets}/ugv-link.key
+      target: /run/secrets/link.key
       read_only: true

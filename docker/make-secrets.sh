@@ -23,6 +23,7 @@
 #   SERVICE.pem, SERVICE.key    a client certificate whose CN is the service (mTLS)
 #   SERVICE.auth                SERVICE:PASSWORD, the service's --zenoh-auth file
 #   zenoh-users                 every SERVICE:PASSWORD, the router's dictionary_file
+#   quad-link.key, ugv-link.key the handshake key of each vehicle's sim<->controller link
 # for SERVICE in radio recorder quad-sim ugv-sim quad-ctrl ugv-ctrl (the services of
 # docker-compose.yml; the router's access-control list gives each one its own keys).
 # Certificates are ECDSA P-256, valid for DAYS days ($TANDEM_SECRETS_DAYS, default 365).
@@ -125,6 +126,12 @@ extendedKeyUsage=clientAuth"
     ossl rand -hex 24
     printf '%s:%s\n' "$s" "$out" > "$tmp/$s.auth"
     printf '%s:%s\n' "$s" "$out" >> "$tmp/zenoh-users"
+done
+# the sim<->controller handshake keys, one per vehicle (quad-sim and quad-ctrl share
+# quad-link.key, the UGV pair ugv-link.key): a passphrase each (TANDEM_LINK_KEY_FILE)
+for v in quad ugv; do
+    ossl rand -hex 32
+    printf '%s\n' "$out" > "$tmp/$v-link.key"
 done
 rm -f "$tmp/ca.srl"
 chmod 600 "$tmp"/*.key "$tmp"/*.auth "$tmp/zenoh-users"

@@ -64,12 +64,16 @@ def test_committed_file_follows_the_process_table():
         for dep in spec.depends_on:
             assert svc["depends_on"][dep] == {"condition": "service_healthy"}
             assert "healthcheck" in services[dep]
+        vehicle = {"quad-sim": "quad", "quad-ctrl": "quad", "ugv-sim": "ugv",
+                   "ugv-ctrl": "ugv"}.get(spec.name)  # fmt: skip
         assert svc["environment"] == {
             "TANDEM_READY_FILE": compose.READY_FILE,
             "TANDEM_ZENOH_AUTH_FILE": "/run/secrets/zenoh-auth",
             "TANDEM_ZENOH_CONFIG_FILE": compose.CLIENT_CONFIG,
             # the radio's release lead: empty (its default) unless the host sets it
             **({"TANDEM_RADIO_LEAD_S": "${TANDEM_RADIO_LEAD_S:-}"} if spec.name == "radio" else {}),
+            # a sim and its controller: their link's handshake key
+            **({"TANDEM_LINK_KEY_FILE": "/run/secrets/link.key"} if vehicle else {}),
         }
         assert svc["restart"] == "no"
         # its own certificate, key and password (make-secrets.sh's names), and the CA, all
@@ -82,6 +86,7 @@ def test_committed_file_follows_the_process_table():
             "/run/secrets/client.pem": f"{sec}/{spec.name}.pem",
             "/run/secrets/client.key": f"{sec}/{spec.name}.key",
             "/run/secrets/zenoh-auth": f"{sec}/{spec.name}.auth",
+            **({"/run/secrets/link.key": f"{sec}/{vehicle}-link.key"} if vehicle else {}),
         }
         # a CPU weight that holds real time on a loaded host, under the chosen cgroup
         assert svc["cpu_shares"] == compose.CPU_SHARES

@@ -121,6 +121,8 @@ GCS_HOST = "host.docker.internal"
 # a controller reaches its sim by the sim's service name
 CONTROLLER_SIM = {"quad-ctrl": "quad-sim", "ugv-ctrl": "ugv-sim"}
 SIMS = ("quad-sim", "ugv-sim")
+# which vehicle's link key a service holds (the sim and its controller share one)
+_LINK_OF = {"quad-sim": "quad", "quad-ctrl": "quad", "ugv-sim": "ugv", "ugv-ctrl": "ugv"}
 
 HEADER = (
     "# Generated from sitl/deploy/process_table.py by "
@@ -226,6 +228,10 @@ def _service(spec: ProcessSpec) -> dict:
             _bind(f"{SECRETS}/{spec.name}.auth", SECRETS_IN / "zenoh-auth"),
         ],
     }
+    link = _LINK_OF.get(spec.name)
+    if link is not None:  # its vehicle's sim<->controller handshake key (make-secrets.sh)
+        svc["environment"]["TANDEM_LINK_KEY_FILE"] = str(SECRETS_IN / "link.key")
+        svc["volumes"].append(_bind(f"{SECRETS}/{link}-link.key", SECRETS_IN / "link.key"))
     if spec.name in SIMS:
         svc["extra_hosts"] = [f"{GCS_HOST}:host-gateway"]
     if spec.name == "recorder":
