@@ -553,16 +553,20 @@ def test_forged_samples_for_far_steps_are_counted_not_held(quiet, tmp_path):
 
 
 def test_garbage_ugv_truth_rows_are_dropped_by_the_quad_sim(quiet, tmp_path):
-    """Rows on /ugv/state that cannot be the UGV's (t_s NaN, negative, or a day ahead),
+    """Rows on /ugv/state that cannot be the UGV's (t_s NaN, negative, a day ahead or 1e308;
+    a pose that is NaN),
     put by a client with the run's secret: quad-sim (which reads the UGV's true pose for
     the deck contact) drops and counts them instead of crashing or keeping them; the
     quadrotor's trajectory is the one it is alone."""
     net = Net.free()
     ncols = len(TOPICS["/ugv/state"].columns)
-    bad = np.zeros((300, ncols))
+    bad = np.zeros((500, ncols))
     bad[:100, 0] = np.nan
     bad[100:200, 0] = -1.0
-    bad[200:, 0] = 86_400.0 + np.arange(100)  # far ahead: never the UGV's next poses
+    bad[200:300, 0] = 86_400.0 + np.arange(100)  # far ahead: never the UGV's next poses
+    bad[300:400, 0] = 1e308  # (t / dt overflowed)
+    bad[400:, 0] = 2.0 + 0.001 * np.arange(100)  # steps to come, with a pose that is NaN
+    bad[400:, 1] = np.nan
     with started(tmp_path / "run", *net.args()) as run, Watch(net) as w:
         w.wait_sim_time(1.0, run)
         for k in range(0, len(bad), 50):
@@ -570,6 +574,6 @@ def test_garbage_ugv_truth_rows_are_dropped_by_the_quad_sim(quiet, tmp_path):
                           congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
         assert run.finish() == 0, run.stderr()[-3000:]
         w.wait(lambda: "quad-sim" in w.done, "quad-sim's done message", run, 10)
-    assert w.done["quad-sim"]["ugv_truth_rejected"] == 300
+    assert w.done["quad-sim"]["ugv_truth_rejected"] == 500
     rows = run.rows()
     assert rows["/quad/state"].tobytes() == quiet.rows["/quad/state"].tobytes()

@@ -391,8 +391,9 @@ class _UgvTruth:
     """The UGV's true poses (its /ugv/state rows, keyed by physics step) for the deck
     contact. Bounded memory: poses older than the step in use are forgotten (and not
     stored when they arrive late), and rows that cannot be the UGV's — a t_s not finite and
-    ≥ 0, or a step more than `ahead` beyond the current one (the UGV sim is at most the
-    radio's lookahead ahead) — are dropped and counted (`rejected`, in the done message)."""
+    ≥ 0, a step more than `ahead` beyond the current one (the UGV sim is at most the
+    radio's lookahead ahead), a value that is not finite — are dropped and counted
+    (`rejected`, in the done message)."""
 
     def __init__(self, sub: RowSubscriber, dt: float, ahead: int, timeout_s: float) -> None:
         self.sub, self.dt, self.ahead, self.timeout_s = sub, dt, ahead, timeout_s
@@ -401,9 +402,11 @@ class _UgvTruth:
 
     def _store(self, arr: np.ndarray, k: int) -> None:
         rows, dt, last = self.rows, self.dt, k + self.ahead
+        t_max = (last + 1) * dt  # (a t_s such as 1e308 is checked before it is divided)
         for row in arr.tolist():
             t = row[0]
-            s = round(t / dt) if math.isfinite(t) and t >= 0.0 else -1
+            ok = math.isfinite(t) and 0.0 <= t <= t_max and all(map(math.isfinite, row[1:]))
+            s = round(t / dt) if ok else -1
             if k <= s <= last:
                 rows[s] = row
             elif s < 0 or s > last:  # (a pose of a step already past is not needed)
