@@ -194,14 +194,20 @@ def _cut_short(log: RunLog) -> tuple[Findings, float | None]:
     return Findings((Reason(Finding.CUT_SHORT, message, fails=False),)), upto
 
 
+_DAMAGE_NOTES = 5  # a damaged log's problems named in the notes (the rest counted)
+
+
 def _log_notes(log: RunLog) -> Findings:
     notes = []
     if log.truncated:
-        notes.append(
-            f"log truncated (writer did not close it): checked up to {log.last_time_s:.3f} s"
-        )
+        how = "writer did not close it" if log.cut in ("", "no footer") else log.cut
+        notes.append(f"log truncated ({how}): checked up to {log.last_time_s:.3f} s")
     if log.skipped_chunks:
         notes.append(f"{log.skipped_chunks} damaged chunk(s) skipped")
+    notes += [f"log damaged: {d}" for d in log.damage[:_DAMAGE_NOTES]]
+    if len(log.damage) > _DAMAGE_NOTES:
+        notes.append(f"log damaged: {len(log.damage) - _DAMAGE_NOTES} more problems "
+                     "(tandem log info --json lists them)")  # fmt: skip
     return Findings(notes=tuple(notes))
 
 

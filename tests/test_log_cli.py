@@ -33,6 +33,7 @@ def test_check_consistent_exits_0_with_json(capsys):
     assert d["observed"]["delay_s"]["max"] == pytest.approx(1.0)
     assert d["observed"]["landed"] is True
     assert d["truncated"] is False
+    assert d["log_state"] == "complete" and d["damage"] == []
 
 
 def test_check_forged_delay_exits_1_and_names_the_delay(capsys):
@@ -94,6 +95,7 @@ def test_log_info(capsys):
     assert code == 0
     d = json.loads(out)
     assert d["truncated"] is False
+    assert d["state"] == "complete" and d["damage"] == [] and d["cut"] is None
     assert d["scenario"]["name"] == "ideal-delay-1s" and d["scenario"]["delay_s"] == 1.0
     topics = {t["topic"]: t for t in d["topics"]}
     assert topics["/relative"]["count"] == 120001
@@ -101,7 +103,11 @@ def test_log_info(capsys):
     assert topics["/radio"]["first_s"] == pytest.approx(1.0)
     assert all(t["gaps"] == 0 for t in topics.values())
     code, out, _ = _run(capsys, "log", "info", str(truncated_log()))
-    assert code == 0 and "TRUNCATED" in out
+    assert code == 0
+    state = next(ln for ln in out.splitlines() if ln.startswith("state"))
+    assert state.split(None, 1)[1].startswith("TRUNCATED (no footer: the file ends inside a ")
+    code, out, _ = _run(capsys, "log", "info", str(truncated_log()), "--json")
+    assert code == 0 and json.loads(out)["state"] == "truncated"
 
 
 def test_the_rate_of_30_hz_frames_on_the_1_ms_grid_is_30_hz():

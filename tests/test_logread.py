@@ -103,6 +103,7 @@ def test_reads_back_what_the_writer_wrote(run_of):
     rec = run_of("ideal-delay-1s")
     log = read_log(ideal_log())
     assert not log.truncated
+    assert log.state == "complete" and log.damage == () and log.cut == ""
     assert log.scenario == _jsonable(rec.scenario.to_dict())
     assert log.design == _jsonable(rec.scenario.design.to_dict())
     assert log.engine == {"engine": "inprocess"}
@@ -175,13 +176,14 @@ def test_reads_other_writers_by_json(tmp_path):
     np.testing.assert_allclose(rel[:, 1], np.arange(50) * 0.5)
     np.testing.assert_allclose(rel[:, 2], -np.arange(50))
     assert np.isnan(rel[:, 4]).all()  # height_above_deck_m missing
-    assert not log.truncated
+    assert not log.truncated and log.damage == ()  # its indexes and CRCs check out
 
 
 def test_truncated_log_is_read_up_to_the_break(run_of):
     rec = run_of("ideal-delay-1s")
     log = read_log(truncated_log())
-    assert log.truncated
+    assert log.truncated and log.state == "truncated" and log.damage == ()
+    assert log.cut.startswith("no footer: the file ends inside a record at byte ")
     assert 10.0 < log.last_time_s < rec.end_time_s - 10.0
     assert log.max_time_s >= log.last_time_s
     for topic, rows in log.rows.items():

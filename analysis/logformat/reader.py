@@ -22,6 +22,19 @@ matched by name (a missing field is NaN).
 
 Times: `t_s` of each message (the sim time); the MCAP log time is used only where a
 message has no `t_s`.
+
+Hostile or damaged files (`RunLog.damage`, `RunLog.cut`): the file is read only if it is
+a regular file of at most `MAX_LOG_BYTES`. A chunk is decompressed to at most its
+declared uncompressed size (plus one byte, to see that it lies): one declaring more than
+`MAX_CHUNK_BYTES`, or more than its compression can expand its bytes to, or whose data
+decompress to another size or fail its CRC, is skipped with one line naming its offset.
+A message index is used only if it fits its chunk (log times within the chunk's start
+and end, record offsets within its size, and its chunk index agreeing); else that chunk
+is read record by record, so a damaged index loses no message. The summary (chunk and
+metadata indexes, statistics, summary offsets), the footer, the closing magic and any
+CRC the writer wrote are checked against the records: what disagrees is one line of
+`damage`. Not checked without decompressing: that the index entries point at the
+records they name (`tandem log info` reads indexes, not chunks).
 """
 
 from __future__ import annotations
@@ -29,6 +42,8 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
+import stat
 import struct
 import zlib
 from collections import defaultdict
@@ -53,6 +68,8 @@ from tandem.analysis.logformat.schema import (
 __all__ = [
     "EVENT_TOPICS",
     "MAGIC",
+    "MAX_CHUNK_BYTES",
+    "MAX_LOG_BYTES",
     "RunLog",
     "TopicTimes",
     "column",
@@ -75,9 +92,18 @@ _NULL_FIELD = b"null".rjust(NUMBER_WIDTH)
 _NAN_FIELD = b"nan".rjust(NUMBER_WIDTH)
 _FLOAT_MAX_INT = int(np.finfo(np.float64).max)  # larger JSON integers overflow float()
 _PARSE_BLOCK = 16384  # rows per vectorized parse (keeps the temporaries in cache)
-# The largest chunk read (uncompressed): the writer's are 256 KiB, the mcap library's
-# 1 MiB by default; a length field claiming more is refused, never allocated.
-MAX_CHUNK_BYTES = 1 << 30
+_MAX_OPCODE = 0x0F  # the last opcode of the MCAP specification (DataEnd)
+# The largest log read. It is read whole into memory: a 120 s run at 1 kHz with every
+# topic is about 55 MB, so this is some 5 hours of such a run.
+MAX_LOG_BYTES = 8 << 30
+# The largest chunk read (uncompressed), which bounds the memory one decompression takes:
+# the writer's chunks are 256 KiB, the mcap library's 1 MiB by default; a chunk declaring
+# more is skipped, never allocated.
+MAX_CHUNK_BYTES = 256 << 20
+# The most a compressed chunk's bytes can expand: an lz4 match grows by at most 255 bytes
+# a byte of input, a zstd block of at most 128 KiB takes at least 4 bytes (an RLE block).
+# A chunk declaring a larger uncompressed size is lying (refused before decompressing).
+_MAX_RATIO = {"lz4": 256, "zstd": 32768}
 
 
 @dataclass(frozen=True)
@@ -103,10 +129,15 @@ class RunLog:
     rows: topic → float array (n, len(TOPICS[topic].columns)), time-ordered, for every
     topic asked for (empty (0, m) when the log has none).
     topics: every channel's log times (also topics that were not parsed, and foreign ones).
-    truncated: no footer (the writer did not close the file); last_time_s is then the time
-    up to which every periodic topic is intact (the minimum over them of their last
-    message), max_time_s the latest message read.
-    skipped_chunks: chunks that could not be decompressed or failed their CRC.
+    truncated: the file does not end with its footer and the closing magic (the writer did
+    not close it, or the file was cut; `cut` says how), or its records could not be read
+    up to them; last_time_s is then the time up to which every periodic topic is intact
+    (the minimum over them of their last message), max_time_s the latest message read.
+    skipped_chunks: chunks that could not be read (refused, or failed their CRC).
+    damage: one line per thing found wrong that a cut does not explain: a skipped chunk
+    (its offset and why), a message index that does not fit its chunk (the chunk's records
+    are read instead, so no message is lost to it), a chunk index, statistics, footer or
+    CRC that disagrees with the records. Empty for a log as its writer wrote it.
     outcome: the `outcome` metadata record ({"completed", "ended_by", "end_time_s",
     "detail"}; see `tandem.analysis.logformat.schema`), {} if the log has none.
     """
@@ -123,15 +154,70 @@ class RunLog:
     skipped_chunks: int = 0
     metadata: dict[str, dict] = field(default_factory=dict)
     outcome: dict = field(default_factory=dict)
+    damage: tuple[str, ...] = ()
+    cut: str = ""  # how a truncated log ends ("no footer", …); "" when not truncated
 
     def column(self, topic: str, name: str) -> np.ndarray:
         """One column (n,) of a parsed topic."""
         return column(self.rows, topic, name)
 
+    @property
+    def state(self) -> str:
+        """One word: damaged (anything in `damage`), else truncated, else complete."""
+        return "damaged" if self.damage else "truncated" if self.truncated else "complete"
+
 
 def column(rows: dict[str, np.ndarray], topic: str, name: str) -> np.ndarray:
     """Column `name` (n,) of `rows[topic]` (columns as in `schema.TOPICS`)."""
     return rows[topic][:, TOPICS[topic].columns.index(name)]
+
+
+# ---------------------------------------------------------------- the file
+
+
+_KINDS = (
+    (stat.S_ISDIR, "a folder"),
+    (stat.S_ISFIFO, "a FIFO (named pipe)"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+    (stat.S_ISSOCK, "a socket"),
+)
+
+
+def _regular(path: str, mode: int) -> None:
+    if not stat.S_ISREG(mode):
+        kind = next((k for test, k in _KINDS if test(mode)), "not a file")
+        raise AnalysisError(f"{path}: {kind}, not a regular file (a log is read from a file)")
+
+
+def _read_file(path: str) -> memoryview:
+    """The bytes of the log at `path`, read once with a bound: a regular file of at most
+    MAX_LOG_BYTES (its size when opened; bytes appended while it is read are not read).
+    A FIFO, a device, a socket or a folder is refused (AnalysisError) before a byte is
+    read: it could block or never end. Opened non-blocking, so that a FIFO swapped in
+    between the stat and the open does not hang the open either (its fstat refuses it)."""
+    _regular(path, os.stat(path).st_mode)  # OSError (no such file, no permission): the caller's
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
+    with open(os.open(path, flags), "rb", buffering=0) as f:
+        st = os.fstat(f.fileno())
+        _regular(path, st.st_mode)
+        if st.st_size > MAX_LOG_BYTES:
+            raise AnalysisError(f"{path}: {st.st_size} bytes, more than the {MAX_LOG_BYTES} "
+                                "bytes a log is read up to")  # fmt: skip
+        try:
+            parts = [f.read(st.st_size)]
+            got = len(parts[0])
+            while got < st.st_size:  # a short read (2 GiB at most a call on Linux)
+                more = f.read(st.st_size - got)
+                if not more:  # shorter than when opened (cut meanwhile): what is there
+                    break
+                parts.append(more)
+                got += len(more)
+            data = parts[0] if len(parts) == 1 else b"".join(parts)
+        except MemoryError:
+            raise AnalysisError(f"{path}: not enough memory to read its {st.st_size} bytes") \
+                from None  # fmt: skip
+    return memoryview(data)
 
 
 # ---------------------------------------------------------------- record walk
@@ -141,12 +227,45 @@ def column(rows: dict[str, np.ndarray], topic: str, name: str) -> np.ndarray:
 class _Chunk:
     """A chunk found by the walk (mutable while the walk runs)."""
 
+    offset: int  # of the Chunk record in the file
+    end: int  # just after the record
+    start_ns: int  # its header's message_start_time, message_end_time
+    end_ns: int
     start: int  # offset of the compressed records in the file
     length: int
     compression: str
     uncompressed_size: int
     crc: int
     index: dict[int, np.ndarray] = field(default_factory=dict)  # channel → log times (ns)
+    index_at: dict[int, int] = field(default_factory=dict)  # channel → its MessageIndex record
+    index_end: int = 0  # just after its last MessageIndex record (0: none)
+    bad: str = ""  # why it cannot be read at all (a skipped chunk)
+    trusted: bool = True  # its message indexes passed every check (else: its records are read)
+
+
+@dataclass(frozen=True)
+class _ChunkIndex:
+    at: int  # offset of the record
+    start_ns: int
+    end_ns: int
+    chunk_offset: int
+    chunk_length: int
+    index_offsets: dict[int, int]
+    index_length: int
+    compression: str
+    compressed_size: int
+    uncompressed_size: int
+
+
+@dataclass(frozen=True)
+class _Statistics:
+    at: int
+    message_count: int
+    metadata_count: int
+    chunk_count: int
+    start_ns: int
+    end_ns: int
+    channel_counts: dict[int, int]
 
 
 @dataclass
@@ -155,12 +274,30 @@ class _Walk:
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     chunks: list[_Chunk] = field(default_factory=list)
     loose: list[tuple[int, int, bytes]] = field(default_factory=list)  # messages outside chunks
-    complete: bool = False
+    metadata_at: dict[int, tuple[str, int]] = field(default_factory=dict)  # offset → name, size
+    damage: list[str] = field(default_factory=list)
+    # the end: the footer (offset, summary_start, summary_offset_start, summary_crc), and
+    # why the file does not end with a footer and the closing magic ("" when it does)
+    footer: tuple[int, int, int, int] | None = None
+    cut: str = ""
+    data_end: tuple[int, int] | None = None  # (offset, data_section_crc) of DataEnd
+    summary: list[tuple[int, int, int]] = field(default_factory=list)  # (offset, op, end)
+    chunk_indexes: list[_ChunkIndex] = field(default_factory=list)
+    statistics: _Statistics | None = None
+    metadata_indexes: list[tuple[int, int, int, str]] = field(default_factory=list)
+    summary_offsets: list[tuple[int, int, int, int]] = field(default_factory=list)
+
+    @property
+    def complete(self) -> bool:
+        """The walk reached the footer, and the closing magic follows it."""
+        return self.footer is not None and not self.cut
 
 
 def _string(buf, pos: int) -> tuple[str, int]:
     (n,) = _U32.unpack_from(buf, pos)
     pos += 4
+    if pos + n > len(buf):
+        raise ValueError(f"a string of {n} bytes overruns the record")
     return bytes(buf[pos : pos + n]).decode("utf-8", "replace"), pos + n
 
 
@@ -168,12 +305,24 @@ def _string_map(buf, pos: int) -> tuple[dict[str, str], int]:
     (n,) = _U32.unpack_from(buf, pos)
     pos += 4
     end = pos + n
+    if end > len(buf):
+        raise ValueError(f"a map of {n} bytes overruns the record")
     out = {}
     while pos < end:
         k, pos = _string(buf, pos)
         v, pos = _string(buf, pos)
         out[k] = v
     return out, end
+
+
+def _u64_map(buf, pos: int) -> tuple[dict[int, int], int]:
+    """A Map<uint16, uint64> (chunk indexes' message index offsets, statistics' counts)."""
+    (n,) = _U32.unpack_from(buf, pos)
+    pos += 4
+    if n % 10 or pos + n > len(buf):
+        raise ValueError(f"a map of {n} bytes in a record of {len(buf)}")
+    pairs = struct.iter_unpack("<HQ", buf[pos : pos + n])
+    return dict(pairs), pos + n
 
 
 def _channel(buf, pos: int) -> tuple[int, str, str]:
@@ -183,91 +332,379 @@ def _channel(buf, pos: int) -> tuple[int, str, str]:
     return cid, topic, enc
 
 
+def _chunk_index(rec, at: int) -> _ChunkIndex:
+    t0, t1, off, length = struct.unpack_from("<QQQQ", rec, 0)
+    offsets, p = _u64_map(rec, 32)
+    (mi_length,) = _U64.unpack_from(rec, p)
+    comp, p = _string(rec, p + 8)
+    csize, usize = struct.unpack_from("<QQ", rec, p)
+    return _ChunkIndex(at, t0, t1, off, length, offsets, mi_length, comp, csize, usize)
+
+
+def _statistics(rec, at: int) -> _Statistics:
+    n, _, _, _, metadata, chunks, t0, t1 = struct.unpack_from("<QHIIIIQQ", rec, 0)
+    counts, _ = _u64_map(rec, 42)
+    return _Statistics(at, n, metadata, chunks, t0, t1, counts)
+
+
+def _s(t_ns) -> str:
+    return f"{int(t_ns) * 1e-9:.6g} s"
+
+
+def _message_index(ch: _Chunk, rec, at: int, w: _Walk) -> None:
+    """A MessageIndex record of chunk `ch`: its log times kept if they pass the checks a
+    reader can make without decompressing the chunk (entries fill the record; log times
+    within the chunk's start and end; record offsets within its uncompressed size; one
+    index a channel); else the chunk's records are read instead (`_Chunk.trusted`)."""
+    cid, n = struct.unpack_from("<HI", rec, 0)
+    ch.index_end = at + _REC_HEAD + len(rec)
+    if ch.bad:  # not read anyway
+        ch.index_at.setdefault(cid, at)
+        return
+    where = f"message index at byte {at} (channel {cid}) of the chunk at byte {ch.offset}"
+    wrong = ""
+    if n % 16 or 6 + n != len(rec):
+        wrong = f"{n} bytes of entries in a record of {len(rec)}"
+    elif cid in ch.index_at:
+        wrong = f"a second index of channel {cid}"
+    else:
+        pairs = np.frombuffer(rec, dtype="<u8", count=n // 8, offset=6).reshape(-1, 2)
+        lo, hi = (pairs.min(axis=0), pairs.max(axis=0)) if n else ((0, 0), (0, 0))
+        if n and (int(lo[0]) < ch.start_ns or int(hi[0]) > ch.end_ns):
+            wrong = (f"log times {_s(lo[0])} … {_s(hi[0])}, outside the chunk's "
+                     f"{_s(ch.start_ns)} … {_s(ch.end_ns)}")  # fmt: skip
+        elif n and int(hi[1]) + _REC_HEAD + _MSG_FIXED > ch.uncompressed_size:
+            wrong = f"a record offset {int(hi[1])} past the chunk's {ch.uncompressed_size} bytes"
+        else:
+            ch.index[cid] = pairs[:, 0]
+    ch.index_at.setdefault(cid, at)
+    if wrong:
+        ch.trusted = False
+        w.damage.append(f"{where}: {wrong}; the chunk's records are read instead")
+
+
+def _chunk(rec, at: int, body: int) -> _Chunk:
+    try:
+        t0, t1, usize, crc = struct.unpack_from("<QQQI", rec, 0)
+        comp, p = _string(rec, 28)
+        (rlen,) = _U64.unpack_from(rec, p)
+    except (struct.error, ValueError) as exc:
+        return _Chunk(at, body + len(rec), 0, 0, 0, 0, "", 0, 0, bad=f"malformed header ({exc})")
+    ch = _Chunk(at, body + len(rec), t0, t1, body + p + 8, rlen, comp, usize, crc)
+    if p + 8 + rlen != len(rec):
+        ch.bad = f"its records ({rlen} bytes) do not fill its record ({len(rec) - p - 8} bytes)"
+    elif t0 > t1:
+        ch.trusted = False  # its message indexes cannot be checked against its times
+    return ch
+
+
+def _tail_is_footer(data: memoryview) -> bool:
+    """The file ends with a Footer record and the closing magic."""
+    end = len(data) - len(MAGIC) - _REC_HEAD - 20
+    if end <= len(MAGIC) or bytes(data[-len(MAGIC) :]) != MAGIC:
+        return False
+    return data[end] == Opcode.FOOTER and _U64.unpack_from(data, end + 1)[0] == 20
+
+
+def _stopped(w: _Walk, data: memoryview, pos: int) -> None:
+    """The walk cannot go on at `pos`, before any footer: why (`_Walk.cut`, `damage`)."""
+    size = len(data)
+    if pos < size - len(MAGIC) - _REC_HEAD - 20 and _tail_is_footer(data):
+        # a footer is there: something between it and the last record read is not a record
+        op = data[pos]
+        (length,) = _U64.unpack_from(data, pos + 1)
+        w.cut = f"its records are unreadable from byte {pos}"
+        w.damage.append(f"unreadable record at byte {pos} (opcode 0x{op:02x}, length {length}): "
+                        f"the {size - pos} bytes from it to the end are not read")  # fmt: skip
+    elif pos >= size:
+        w.cut = "no footer"
+    elif pos + _REC_HEAD <= size and (data[pos] == 0 or data[pos] > _MAX_OPCODE):
+        w.cut = f"no footer: the {size - pos} bytes from byte {pos} are not records"
+    else:
+        w.cut = f"no footer: the file ends inside a record at byte {pos}"
+
+
 def _walk(data: memoryview, path: str) -> _Walk:
-    """Top-level records of the file, up to the footer or the last intact record."""
+    """Top-level records of the file, up to the footer or the last intact record.
+
+    A record whose length field frames it but whose fields do not parse is damage (one
+    line in `_Walk.damage`), and the walk goes on after it; a record that is not framed
+    (no such opcode, or a length past the end of the file) ends the walk."""
     if len(data) < len(MAGIC) or bytes(data[: len(MAGIC)]) != MAGIC:
         raise AnalysisError(f"{path}: not an MCAP file")
     w = _Walk()
     pos, size = len(MAGIC), len(data)
     last: _Chunk | None = None
-    while pos + _REC_HEAD <= size:
+    while True:
+        if pos + _REC_HEAD > size:
+            _stopped(w, data, pos)
+            break
         op = data[pos]
         (length,) = _U64.unpack_from(data, pos + 1)
         body = pos + _REC_HEAD
-        if op == 0 or op > 0x0F or body + length > size:
-            break  # a partial record (writer killed) or garbage after the last record
+        if op == 0 or op > _MAX_OPCODE or length > size - body:
+            _stopped(w, data, pos)  # a partial record (writer killed) or garbage
+            break
+        rec = data[body : body + length]
+        if w.data_end is not None:
+            w.summary.append((pos, op, body + length))
         try:
             if op == Opcode.CHANNEL:
-                cid, topic, enc = _channel(data, body)
-                w.channels[cid] = (topic, enc)
+                cid, topic, enc = _channel(rec, 0)
+                known = w.channels.setdefault(cid, (topic, enc))
+                if known != (topic, enc):
+                    w.damage.append(f"channel record at byte {pos}: channel {cid} is {topic!r}, "
+                                    f"{known[0]!r} before it (that one is kept)")  # fmt: skip
             elif op == Opcode.METADATA:
-                name, p = _string(data, body)
-                w.metadata[name], _ = _string_map(data, p)
+                name, p = _string(rec, 0)
+                w.metadata[name], _ = _string_map(rec, p)
+                w.metadata_at[pos] = (name, _REC_HEAD + length)
             elif op == Opcode.CHUNK:
-                usize, crc = struct.unpack_from("<QI", data, body + 16)
-                comp, p = _string(data, body + 28)
-                (rlen,) = _U64.unpack_from(data, p)
-                last = _Chunk(p + 8, rlen, comp, usize, crc)
-                if p + 8 + rlen > body + length:
-                    break
+                last = _chunk(rec, pos, body)
                 w.chunks.append(last)
-            elif op == Opcode.MESSAGE_INDEX and last is not None:
-                (cid,) = _U16.unpack_from(data, body)
-                (n,) = _U32.unpack_from(data, body + 2)
-                pairs = np.frombuffer(data, dtype="<u8", count=n // 8, offset=body + 6)
-                last.index[cid] = pairs[0::2]
+                if not last.bad and last.start_ns > last.end_ns:
+                    w.damage.append(f"chunk at byte {pos}: message times {_s(last.start_ns)} "
+                                    f"… {_s(last.end_ns)} (the start after the end); its "
+                                    "records are read, not its message indexes")  # fmt: skip
+            elif op == Opcode.MESSAGE_INDEX:
+                if last is None:
+                    w.damage.append(f"message index at byte {pos} follows no chunk (not used)")
+                else:
+                    _message_index(last, rec, pos, w)
             elif op == Opcode.MESSAGE:
-                cid, _, lt = struct.unpack_from("<HIQ", data, body)
-                w.loose.append((cid, lt, bytes(data[body + _MSG_FIXED : body + length])))
-            elif op == Opcode.FOOTER:
-                w.complete = True
-                break
+                cid, _, lt = struct.unpack_from("<HIQ", rec, 0)
+                if length < _MSG_FIXED:
+                    raise ValueError(f"{length} bytes, fewer than a message's header")
+                w.loose.append((cid, lt, bytes(rec[_MSG_FIXED:])))
             elif op == Opcode.DATA_END:
+                w.data_end = (pos, _U32.unpack_from(rec, 0)[0])
                 last = None
+            elif op == Opcode.CHUNK_INDEX:
+                w.chunk_indexes.append(_chunk_index(rec, pos))
+            elif op == Opcode.STATISTICS:
+                w.statistics = _statistics(rec, pos)
+            elif op == Opcode.METADATA_INDEX:
+                off, mlen = struct.unpack_from("<QQ", rec, 0)
+                w.metadata_indexes.append((pos, off, mlen, _string(rec, 16)[0]))
+            elif op == Opcode.SUMMARY_OFFSET:
+                w.summary_offsets.append((pos, *struct.unpack_from("<BQQ", rec, 0)))
+            elif op == Opcode.FOOTER:
+                w.footer = (pos, *struct.unpack_from("<QQI", rec, 0))
+                if length != 20:
+                    w.damage.append(f"footer at byte {pos}: {length} bytes long, not 20")
+                _closing(w, data, body + length)
+                break
         except (struct.error, ValueError) as exc:
             log.warning("%s: malformed record (opcode %d) at byte %d: %s", path, op, pos, exc)
-            break
+            w.damage.append(f"malformed record (opcode 0x{op:02x}) at byte {pos}: {exc}")
         pos = body + length
     return w
 
 
+def _closing(w: _Walk, data: memoryview, pos: int) -> None:
+    """What follows the footer: the closing magic, and nothing else."""
+    tail = bytes(data[pos : pos + len(MAGIC) + 1])
+    if tail == MAGIC:
+        return
+    if MAGIC.startswith(tail):
+        w.cut = (f"the file ends {len(tail)} bytes into its {len(MAGIC)}-byte closing magic"
+                 if tail else "no closing magic after the footer")  # fmt: skip
+    elif tail.startswith(MAGIC):
+        w.damage.append(f"{len(data) - pos - len(MAGIC)} bytes after the closing magic")
+    else:
+        w.damage.append(f"the {len(data) - pos} bytes after the footer are not the closing magic")
+
+
+# ------------------------------------------------------------ summary checks
+
+
+def _check_summary(w: _Walk, data: memoryview) -> None:
+    """The summary section and the footer against the records the walk found: damage
+    lines in `w.damage`; a chunk whose chunk index disagrees with its times or its message
+    indexes gets `trusted = False` (its records are read instead of its indexes)."""
+    assert w.footer is not None
+    fpos, summary_start, offsets_start, summary_crc = w.footer
+    first = w.summary[0][0] if w.summary else fpos
+    if summary_start and summary_start != first:
+        w.damage.append(f"footer: summary_start {summary_start}, but the summary section "
+                        f"starts at byte {first}")  # fmt: skip
+    first_offset = next((at for at, op, _ in w.summary if op == Opcode.SUMMARY_OFFSET), fpos)
+    if offsets_start and offsets_start != first_offset:
+        w.damage.append(f"footer: summary_offset_start {offsets_start}, but the summary "
+                        f"offsets start at byte {first_offset}")  # fmt: skip
+    if summary_crc and 0 < summary_start <= fpos:
+        crc = zlib.crc32(data[summary_start : fpos + _REC_HEAD + 16])
+        if crc != summary_crc:
+            w.damage.append(f"summary CRC {crc:#010x}, the footer says {summary_crc:#010x}")
+    if w.data_end is not None and w.data_end[1]:
+        crc = zlib.crc32(data[: w.data_end[0]])
+        if crc != w.data_end[1]:
+            w.damage.append(f"data section CRC {crc:#010x}, the data end record says "
+                            f"{w.data_end[1]:#010x}")  # fmt: skip
+    by_offset = {ch.offset: ch for ch in w.chunks}
+    indexed = set()
+    for ci in w.chunk_indexes:
+        ch = by_offset.get(ci.chunk_offset)
+        if ch is None:
+            w.damage.append(f"chunk index at byte {ci.at} points at byte {ci.chunk_offset}, "
+                            "where no chunk starts")  # fmt: skip
+            continue
+        indexed.add(ch.offset)
+        wrong = _chunk_index_wrong(ci, ch)
+        if wrong:
+            w.damage.append(f"chunk index at byte {ci.at} (the chunk at byte {ch.offset}): "
+                            + "; ".join(wrong))  # fmt: skip
+    if w.chunk_indexes and len(indexed) < len(w.chunks):
+        w.damage.append(f"the summary indexes {len(indexed)} of the {len(w.chunks)} chunks")
+    for at, off, size, name in w.metadata_indexes:
+        if w.metadata_at.get(off) != (name, size):
+            w.damage.append(f"metadata index at byte {at} points at byte {off} ({size} bytes), "
+                            f"where no metadata record {name!r} of that size starts")  # fmt: skip
+    records = {at: (op, end) for at, op, end in w.summary}
+    for at, group, start, length in w.summary_offsets:
+        pos, ok = start, start in records
+        while ok and pos < start + length:
+            op, pos = records.get(pos, (-1, start + length + 1))
+            ok = op == group
+        if not ok or pos != start + length:
+            w.damage.append(f"summary offset at byte {at}: bytes {start} … {start + length} "
+                            f"are not a group of opcode 0x{group:02x} records")  # fmt: skip
+
+
+def _chunk_index_wrong(ci: _ChunkIndex, ch: _Chunk) -> list[str]:
+    """How a chunk index differs from its chunk (and, for its times and message index
+    offsets, marks the chunk's message indexes as not to be trusted)."""
+    wrong = []
+    if (ci.start_ns, ci.end_ns) != (ch.start_ns, ch.end_ns):
+        wrong.append(f"message times {_s(ci.start_ns)} … {_s(ci.end_ns)}, the chunk's "
+                     f"{_s(ch.start_ns)} … {_s(ch.end_ns)}")  # fmt: skip
+    if ci.index_offsets != ch.index_at:
+        wrong.append(f"message indexes at {_offsets(ci.index_offsets)}, found at "
+                     f"{_offsets(ch.index_at)}")  # fmt: skip
+    if wrong and ch.trusted:
+        ch.trusted = False
+        wrong[-1] += "; the chunk's records are read instead"
+    pairs = (
+        ("chunk_length", ci.chunk_length, ch.end - ch.offset),
+        ("message_index_length", ci.index_length, ch.index_end - ch.end if ch.index_end else 0),
+        ("compressed_size", ci.compressed_size, ch.length),
+        ("uncompressed_size", ci.uncompressed_size, ch.uncompressed_size),
+    )
+    wrong += [f"{name} {a}, the chunk's {b}" for name, a, b in pairs if a != b]
+    if ci.compression != ch.compression:
+        wrong.append(f"compression {ci.compression!r}, the chunk's {ch.compression!r}")
+    return wrong
+
+
+def _offsets(m: dict[int, int]) -> str:
+    return "{" + ", ".join(f"channel {k}: byte {v}" for k, v in sorted(m.items())) + "}"
+
+
+def _check_statistics(st: _Statistics, w: _Walk, counts: dict[int, int], span, channels) -> str:
+    """How the Statistics record differs from the messages read ("" if it does not)."""
+    wrong = []
+    total = sum(counts.values())
+    if st.message_count != total:
+        wrong.append(f"message_count {st.message_count}, the log holds {total}")
+    for cid in sorted(set(st.channel_counts) | set(counts)):
+        a, b = st.channel_counts.get(cid, 0), counts.get(cid, 0)
+        if a != b:
+            topic = channels.get(cid, (f"channel {cid}",))[0]
+            wrong.append(f"{a} messages on {topic}, the log {b}")
+    if total and (st.start_ns, st.end_ns) != span:
+        wrong.append(f"message times {_s(st.start_ns)} … {_s(st.end_ns)}, the messages' "
+                     f"{_s(span[0])} … {_s(span[1])}")  # fmt: skip
+    # (not its schema and channel counts: those records may be inside chunks not read)
+    for name, a, b in (
+        ("chunk_count", st.chunk_count, len(w.chunks)),
+        ("metadata_count", st.metadata_count, len(w.metadata_at)),
+    ):
+        if a != b:
+            wrong.append(f"{name} {a}, the log {b}")
+    if len(wrong) > 4:
+        wrong[4:] = [f"and {len(wrong) - 4} more"]
+    return f"statistics at byte {st.at}: " + "; ".join(wrong) if wrong else ""
+
+
+# ------------------------------------------------------------- decompression
+
+
 def _decompress(data: memoryview, ch: _Chunk) -> bytes:
-    """A chunk's records. Nothing is allocated on the word of a length field alone: a
-    chunk claiming more than MAX_CHUNK_BYTES, or a compressed frame whose header claims
-    another size than the chunk's, is refused (ValueError) before decompressing."""
+    """A chunk's records, at most its declared uncompressed_size of them: nothing is
+    allocated on the word of a length field alone, and decompression stops one byte past
+    the declared size. Refused (ValueError naming what is wrong): a declared size over
+    MAX_CHUNK_BYTES, or more than the compression can expand its bytes to (`_MAX_RATIO`);
+    a compressed frame whose header claims another size than the chunk's; data that
+    decompresses to more or to less than declared; a CRC that does not match."""
     raw = data[ch.start : ch.start + ch.length]
-    if ch.uncompressed_size > MAX_CHUNK_BYTES:
-        raise ValueError(f"chunk claims {ch.uncompressed_size} bytes uncompressed "
-                         f"(more than {MAX_CHUNK_BYTES})")  # fmt: skip
+    usize = ch.uncompressed_size
+    if usize > MAX_CHUNK_BYTES:
+        raise ValueError(f"declares {usize} bytes uncompressed (more than the "
+                         f"{MAX_CHUNK_BYTES} a chunk is read up to)")  # fmt: skip
+    ratio = _MAX_RATIO.get(ch.compression)
+    if ratio is not None and usize > ratio * len(raw):
+        raise ValueError(f"declares {usize} bytes uncompressed from {len(raw)} bytes of "
+                         f"{ch.compression}, which expand {ratio} times at most")  # fmt: skip
     if ch.compression == "":
+        if len(raw) != usize:
+            raise ValueError(f"holds {len(raw)} bytes, declares {usize} (uncompressed_size)")
         out = bytes(raw)
     elif ch.compression == "zstd":
-        try:
-            claimed = zstandard.frame_content_size(raw)
-        except zstandard.ZstdError:
-            claimed = -1  # no frame header: decompress() says what is wrong
-        if claimed >= 0 and claimed != ch.uncompressed_size:
-            raise ValueError(f"zstd frame claims {claimed} bytes, the chunk header "
-                             f"{ch.uncompressed_size}")  # fmt: skip
-        out = zstandard.ZstdDecompressor().decompress(raw, max_output_size=ch.uncompressed_size)
+        out = _zstd(raw, usize)
     elif ch.compression == "lz4":
-        try:
-            import lz4.frame
-        except ImportError:
-            raise ValueError("lz4 chunk, and the lz4 package is not installed") from None
-        claimed = lz4.frame.get_frame_info(bytes(raw[:32]))["content_size"] if len(raw) >= 7 \
-            else 0  # fmt: skip
-        if claimed and claimed != ch.uncompressed_size:
-            raise ValueError(f"lz4 frame claims {claimed} bytes, the chunk header "
-                             f"{ch.uncompressed_size}")  # fmt: skip
-        out = lz4.frame.decompress(bytes(raw))
+        out = _lz4(raw, usize)
     else:
         raise ValueError(f"unsupported chunk compression {ch.compression!r}")
-    if len(out) != ch.uncompressed_size:
-        raise ValueError("uncompressed size differs from the chunk header")
+    if len(out) > usize:
+        raise ValueError(f"{ch.compression} data decompresses to more than the {usize} bytes "
+                         "it declares (uncompressed_size)")  # fmt: skip
+    if len(out) < usize:
+        raise ValueError(f"{ch.compression} data decompresses to {len(out)} bytes, it declares "
+                         f"{usize} (uncompressed_size)")  # fmt: skip
     if ch.crc and zlib.crc32(out) != ch.crc:
         raise ValueError("chunk CRC mismatch")
     return out
+
+
+def _zstd(raw: memoryview, usize: int) -> bytes:
+    """zstd frames (one or more) decompressed to at most usize + 1 bytes."""
+    try:
+        claimed = zstandard.frame_content_size(raw)
+    except zstandard.ZstdError:
+        claimed = -1  # no frame header: the reader says what is wrong
+    if claimed >= 0 and claimed != usize:
+        raise ValueError(f"zstd frame claims {claimed} bytes, the chunk header {usize}")
+    reader = zstandard.ZstdDecompressor().stream_reader(raw, read_across_frames=True)
+    parts, got = [], 0
+    while got <= usize:
+        part = reader.read(usize + 1 - got)
+        if not part:
+            break
+        parts.append(part)
+        got += len(part)
+    return b"".join(parts)
+
+
+def _lz4(raw: memoryview, usize: int) -> bytes:
+    """lz4 frames (one or more) decompressed to at most usize + 1 bytes."""
+    try:
+        import lz4.frame
+    except ImportError:
+        raise ValueError("lz4 chunk, and the lz4 package is not installed") from None
+    rest = bytes(raw)
+    claimed = lz4.frame.get_frame_info(rest[:32])["content_size"] if len(rest) >= 7 else 0
+    if claimed and claimed != usize:
+        raise ValueError(f"lz4 frame claims {claimed} bytes, the chunk header {usize}")
+    parts, got = [], 0
+    while rest and got <= usize:
+        d = lz4.frame.LZ4FrameDecompressor()
+        part = d.decompress(rest, max_length=usize + 1 - got)
+        parts.append(part)
+        got += len(part)
+        if not d.eof:  # cut short, or stopped at the bound (more than declared)
+            break
+        rest = d.unused_data
+    return b"".join(parts)
 
 
 # ------------------------------------------------------------- chunk records
@@ -316,7 +753,11 @@ def _records(buf: bytes, out: dict[int, _Blocks], channels: dict, wanted) -> Non
         body = pos + _REC_HEAD
         if body + length > size:
             raise ValueError("record overruns its chunk")
+        if op == 0:  # (zeros: not records, and 9 of their bytes a step would take long)
+            raise ValueError(f"no record at byte {pos} of the chunk (opcode 0)")
         if op == Opcode.MESSAGE:
+            if length < _MSG_FIXED:
+                raise ValueError(f"a message record of {length} bytes in the chunk")
             cid, _, lt = struct.unpack_from("<HIQ", buf, body)
             if wanted is None or cid not in channels or channels[cid][0] in wanted:
                 blocks = out.setdefault(cid, _Blocks())
@@ -474,9 +915,10 @@ def read_log(
     unknown = wanted - set(TOPICS)
     if unknown:
         raise AnalysisError(f"unknown topic(s): {', '.join(sorted(unknown))}")
-    with open(path, "rb") as f:
-        data = memoryview(f.read())
+    data = _read_file(path)
     w = _walk(data, path)
+    if w.footer is not None:
+        _check_summary(w, data)
     meta = {
         name: _metadata_json(w, name, path, require_metadata)
         for name in (METADATA_SCENARIO, METADATA_DESIGN, METADATA_ENGINE)
@@ -484,6 +926,7 @@ def read_log(
     channels = dict(w.channels)
     parsed: dict[int, list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
     index_times: dict[int, list[np.ndarray]] = defaultdict(list)
+    damage = list(w.damage)
     skipped = 0
 
     def take(found: dict[int, _Blocks], with_times: bool) -> None:
@@ -496,19 +939,28 @@ def read_log(
             if topic in wanted:
                 parsed[cid].append(_parse_blocks(topic, b))
 
+    def skip(ch: _Chunk, why) -> None:
+        nonlocal skipped
+        skipped += 1
+        log.warning("%s: chunk at byte %d skipped: %s", path, ch.offset, why)
+        damage.append(f"chunk at byte {ch.offset} skipped: {why}")
+
     for ch in w.chunks:
-        known = bool(ch.index) and all(c in channels for c in ch.index)
+        if ch.bad:
+            skip(ch, ch.bad)
+            continue
+        index = ch.index if ch.trusted else {}  # else: its records, read one by one
+        known = bool(index) and all(c in channels for c in index)
         if known:
-            for cid, t in ch.index.items():
+            for cid, t in index.items():
                 index_times[cid].append(t)
-            if not any(channels[c][0] in wanted for c in ch.index):
+            if not any(channels[c][0] in wanted for c in index):
                 continue
         found: dict[int, _Blocks] = {}
         try:
             _records(_decompress(data, ch), found, channels, wanted if known else None)
         except (ValueError, zstandard.ZstdError, RuntimeError, struct.error) as exc:
-            skipped += 1
-            log.warning("%s: chunk at byte %d skipped: %s", path, ch.start, exc)
+            skip(ch, exc)
             continue
         take(found, with_times=not known)
     loose: dict[int, _Blocks] = {}
@@ -518,10 +970,19 @@ def read_log(
     by_topic = {topic: cid for cid, (topic, _) in channels.items()}
     rows = {t: _topic_rows(t, parsed.get(by_topic.get(t, -1), [])) for t in TOPICS if t in wanted}
     times: dict[str, TopicTimes] = {}
+    counts: dict[int, int] = {}
+    span = [2**64, 0]  # the earliest and latest log time (ns) of every message
     for cid, parts in index_times.items():
         topic, enc = channels.get(cid, (f"<channel {cid}>", ""))
-        t = np.sort(np.concatenate(parts).astype(np.int64)) * 1e-9
-        times[topic] = TopicTimes(topic, enc, t)
+        ns = np.sort(np.concatenate(parts))  # uint64: no wrap to negative times
+        counts[cid] = ns.size
+        if ns.size:
+            span = [min(span[0], int(ns[0])), max(span[1], int(ns[-1]))]
+        times[topic] = TopicTimes(topic, enc, ns * 1e-9)
+    if w.statistics is not None and w.footer is not None and not skipped:
+        wrong = _check_statistics(w.statistics, w, counts, tuple(span), channels)
+        if wrong:
+            damage.append(wrong)
     last, latest = _intact_until(times, w.complete)
     return RunLog(
         path=path,
@@ -536,6 +997,8 @@ def read_log(
         skipped_chunks=skipped,
         metadata={k: dict(v) for k, v in w.metadata.items()},
         outcome=_metadata_json(w, METADATA_OUTCOME, path, required=False),
+        damage=tuple(damage),
+        cut=w.cut,
     )
 
 

@@ -51,7 +51,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     lg = sub.add_parser("log", help="inspect or export a run's log")
     lsub = lg.add_subparsers(dest="log_command", metavar="SUBCOMMAND", parser_class=type(lg))
     lsub.required = True
-    i = lsub.add_parser("info", help="duration, topics, rates, gaps, scenario")
+    i = lsub.add_parser(
+        "info",
+        help="duration, topics, rates, gaps, scenario; complete, truncated or damaged",
+        description=(
+            "Describe a run's log: its state, time span, topics (count, rate, gaps) and "
+            "scenario. The state is complete (the file as its writer closed it), TRUNCATED "
+            "(the file does not end with its footer and closing magic: the writer was killed "
+            "or the file was cut; how is said, and up to when every periodic topic is "
+            "intact) or DAMAGED (something in it disagrees with its records: a chunk that "
+            "cannot be read, a message index, chunk index, statistics record, footer or CRC; "
+            "one line each). The times and counts are those of the records: a chunk whose "
+            "message indexes do not fit it is read record by record instead. Exit 0 when "
+            "the log could be read, whatever its state (as for a truncated log); 2 when it "
+            "cannot be read (not a regular file, not MCAP, no run metadata)."
+        ),
+    )
     i.add_argument("log", type=Path, help="run.mcap")
     i.add_argument("--json", action="store_true", help="print as JSON")
     i.set_defaults(func=info_main)
@@ -113,6 +128,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _read(path: Path, topics=None):
+    """The log at `path` (`read_log`: a regular file only, read with a size bound; a FIFO,
+    a device or a folder is one line and exit 2, before anything is read from it)."""
     from tandem.analysis.logformat.reader import read_log
 
     if path.is_dir():
@@ -120,6 +137,27 @@ def _read(path: Path, topics=None):
     if not path.exists():
         raise CliError(f"no such file: {path}")
     return read_log(path, topics)
+
+
+_DAMAGE_ROWS = 10  # the damaged log's problems listed by `log info` (--json: every one)
+
+
+def _state_text(log) -> str:
+    """The one-line state of a log: complete, TRUNCATED (how) or DAMAGED (how many)."""
+    parts = []
+    if log.damage:
+        n = len(log.damage)
+        parts.append(f"DAMAGED ({n} problem{'s' if n > 1 else ''}, below)")
+    if log.truncated:
+        parts.append(f"TRUNCATED ({log.cut}): intact up to {log.last_time_s:.3f} s")
+    return ", ".join(parts) or "complete"
+
+
+def _damage_rows(log) -> list[tuple[str, str]]:
+    rows = [("damage", d) for d in log.damage[:_DAMAGE_ROWS]]
+    if len(log.damage) > _DAMAGE_ROWS:
+        rows.append(("damage", f"… and {len(log.damage) - _DAMAGE_ROWS} more (--json)"))
+    return rows
 
 
 def _print_table(rows: list[tuple[str, str]]) -> None:
@@ -140,6 +178,7 @@ def check_main(args: argparse.Namespace) -> int:
     log = _read(args.log, CHECK_TOPICS)
     result = check_run(log)
     out = result.to_dict()
+    out["log_state"], out["damage"] = log.state, list(log.damage)
     if args.report:
         from tandem.analysis.report import write_report
 
@@ -208,10 +247,14 @@ def _print_check(d: dict) -> None:
                 f"{r['tolerance_m']:.3g} m{'' if r['judged'] else ', not judged: drag on'})",
             )
         )
+    state = d.get("log_state") or ("truncated" if d["truncated"] else "complete")
+    n = len(d.get("damage") or ())
+    damaged = f" ({n} problem{'s' if n > 1 else ''}: see the notes)" if n else ""
     rows.append(
         (
             "log",
-            ("truncated, read up to " if d["truncated"] else "complete, ")
+            f"{state}{damaged}, "
+            + ("read up to " if d["truncated"] else "")
             + f"{d['last_time_s']:.3f} s",
         )
     )
@@ -270,7 +313,9 @@ def _topic_info(name: str, times_s: np.ndarray, encoding: str) -> dict:
 
 
 def info_main(args: argparse.Namespace) -> int:
-    """`tandem log info LOG`: like `mcap info`, with the scenario."""
+    """`tandem log info LOG`: like `mcap info`, with the scenario and the log's state
+    (complete, truncated or damaged, and what is damaged). Exit 0 whenever the log could
+    be read, damaged or truncated too: the state line says which (2: it could not be)."""
     log = _read(args.log, ())
     sc, design = log.scenario, log.design
     topics = [_topic_info(k, v.times_s, v.message_encoding) for k, v in log.topics.items()]
@@ -279,7 +324,10 @@ def info_main(args: argparse.Namespace) -> int:
     info = {
         "path": str(args.log),
         "size_bytes": args.log.stat().st_size,
+        "state": log.state,
         "truncated": log.truncated,
+        "cut": log.cut or None,
+        "damage": list(log.damage),
         "skipped_chunks": log.skipped_chunks,
         "start_s": start,
         "end_s": log.max_time_s,
@@ -318,15 +366,8 @@ def info_main(args: argparse.Namespace) -> int:
     _print_table(
         [
             ("log", f"{info['path']} ({info['size_bytes'] / 1e6:.1f} MB)"),
-            (
-                "state",
-                (
-                    f"TRUNCATED (no footer): intact up to {log.last_time_s:.3f} s"
-                    if log.truncated
-                    else "complete"
-                )
-                + (f", {log.skipped_chunks} damaged chunks skipped" if log.skipped_chunks else ""),
-            ),
+            ("state", _state_text(log)),
+            *_damage_rows(log),
             ("time", f"{start:.3f} – {log.max_time_s:.3f} s ({info['duration_s']:.3f} s)"),
             ("messages", str(info["messages"])),
             (
@@ -380,7 +421,8 @@ def log_export_main(args: argparse.Namespace) -> int:
         )
         written.append({"topic": topic, "rows": int(rows.shape[0]), "path": str(path)})
     if args.json:
-        print(json.dumps({"truncated": log.truncated, "files": written}, indent=2))
+        print(json.dumps({"truncated": log.truncated, "state": log.state,
+                          "damage": list(log.damage), "files": written}, indent=2))  # fmt: skip
     else:
         for w in written:
             print(f"{w['topic']:<16} {w['rows']:>8} rows  {w['path']}")
@@ -389,6 +431,8 @@ def log_export_main(args: argparse.Namespace) -> int:
                 f"(log truncated: topics may end at different times; intact up to "
                 f"{log.last_time_s:.3f} s)"
             )
+        if log.damage:
+            print(f"(log damaged, {len(log.damage)} problems: tandem log info lists them)")
     return EXIT_OK
 
 
