@@ -32,6 +32,7 @@ import zenoh
 
 from tandem.comms.address import AddressError, locator_address, split_host_port
 from tandem.comms.errors import CommsError
+from tandem.comms.files import MAX_DEPTH, check_regular_file, json5_depth, read_text
 
 __all__ = [
     "DEFAULT_ENDPOINT",
@@ -144,14 +145,12 @@ def read_auth_file(path: str) -> tuple[str, str]:
     no such line.
     """
     import stat
-    from pathlib import Path
 
+    text = read_text(path, "Zenoh auth file")  # a regular file of at most 1 MiB
     try:
-        mode = Path(path).stat().st_mode
-        text = Path(path).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
-        raise CommsError(f"Zenoh auth file {path}: cannot read it: {reason}") from None
+        mode = os.stat(path).st_mode
+    except OSError as exc:
+        raise CommsError(f"Zenoh auth file {path}: cannot read it: {exc.strerror}") from None
     if mode & (stat.S_IRWXG | stat.S_IRWXO):
         raise CommsError(f"Zenoh auth file {path}: readable by others (mode "
                          f"{stat.S_IMODE(mode):o}); chmod 600 it")  # fmt: skip
@@ -207,11 +206,10 @@ def _read_config_text(path: str) -> str:
     CommsError (one line) if not."""
     from pathlib import Path
 
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
-        raise CommsError(f"Zenoh config {path}: cannot read it: {reason}") from None
+    text = read_text(path, "Zenoh config")  # a regular file of at most 1 MiB
+    if json5_depth(text) > MAX_DEPTH:  # Zenoh's parser would overflow its stack (a crash)
+        raise CommsError(f"Zenoh config {path}: nested deeper than {MAX_DEPTH} levels of "
+                         "objects and arrays")  # fmt: skip
     try:
         conf = zenoh.Config.from_json5(text)
     except zenoh.ZError as exc:
@@ -223,6 +221,8 @@ def _read_config_text(path: str) -> str:
         file = Path(value)  # Zenoh takes a relative path from the working directory
         if not file.is_file() or not os.access(file, os.R_OK):
             raise CommsError(f"Zenoh config {path}: {key} {value}: no such readable file")
+        # Zenoh reads it whole: a regular file (is_file) of at most 1 MiB, as ours
+        check_regular_file(file, f"Zenoh config {path}: {key}")
         if key in _SECRET_FILES and (mode := _open_to_others(file)) is not None:
             raise CommsError(f"Zenoh config {path}: {key} {value}: readable by others "
                              f"(mode {mode:o}); chmod 600 it")  # fmt: skip

@@ -25,6 +25,8 @@ same samples. Knows nothing of what the rows mean.
 
 from __future__ import annotations
 
+import bisect
+import functools
 import heapq
 import math
 from dataclasses import dataclass, field
@@ -35,6 +37,9 @@ __all__ = [
     "DELIVERED",
     "DROPPED",
     "LATE",
+    "MAX_JITTER_S",
+    "MAX_OUTAGES",
+    "MAX_OUTAGE_S",
     "OUTAGE",
     "Impairments",
     "LinkFates",
@@ -48,9 +53,21 @@ _STREAM = 7919  # the radio's stream key beside the run's seed (the plants use o
 _BLOCK = 1024  # uniforms drawn at a time, per direction
 
 
+# Bounds of the impairments (sim s): jitter and outages within a day, the longest run
+# (`tandem.sitl.scenario.MAX_DURATION_S`): a larger value changes nothing a run can show,
+# and a jitter of 1e308 s overflows the step arithmetic. Outages: at most 10,000 (one
+# every 8.6 s over a day; each is an --outage argument of every SITL process).
+MAX_JITTER_S = 86_400.0
+MAX_OUTAGE_S = 86_400.0
+MAX_OUTAGES = 10_000
+
+
 @dataclass(frozen=True)
 class Impairments:
-    """Link impairments (off by default). Times in sim seconds."""
+    """Link impairments (off by default). Times in sim seconds.
+
+    `in_outage` is O(log n): the outages, merged where they overlap, sorted by start,
+    searched by bisection (`_spans`, computed once)."""
 
     jitter_s: float = 0.0  # extra latency, uniform in [0, jitter_s]
     loss: float = 0.0  # probability a sample is dropped
@@ -60,25 +77,49 @@ class Impairments:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.jitter_s) and self.jitter_s >= 0.0):
             raise ValueError(f"radio jitter_s must be finite and non-negative, got {self.jitter_s}")
+        if self.jitter_s > MAX_JITTER_S:
+            raise ValueError(f"radio jitter_s must be at most {MAX_JITTER_S:g} s (a day), "
+                             f"got {self.jitter_s:g}")  # fmt: skip
         if not 0.0 <= self.loss < 1.0:
             raise ValueError(f"radio loss probability must be in [0, 1), got {self.loss}")
+        if len(self.outages) > MAX_OUTAGES:
+            raise ValueError(f"radio outages: at most {MAX_OUTAGES:,}, got {len(self.outages):,}")
         for out in self.outages:
             if len(out) != 2:
                 raise ValueError(f"radio outage must be (start_s, length_s), got {out!r}")
             start, length = out
-            if not (math.isfinite(start) and start >= 0.0):
-                raise ValueError(f"radio outage start must be finite and ≥ 0 s, got {start}")
-            if not (math.isfinite(length) and length > 0.0):
-                raise ValueError(f"radio outage length must be finite and > 0 s, got {length}")
+            if not (math.isfinite(start) and 0.0 <= start <= MAX_OUTAGE_S):
+                raise ValueError(f"radio outage start must be finite and in [0, "
+                                 f"{MAX_OUTAGE_S:g}] s, got {start:g}")  # fmt: skip
+            if not (math.isfinite(length) and 0.0 < length <= MAX_OUTAGE_S):
+                raise ValueError(f"radio outage length must be finite and > 0 s, at most "
+                                 f"{MAX_OUTAGE_S:g} s, got {length:g}")  # fmt: skip
 
     @property
     def active(self) -> bool:
         """Whether any impairment is on."""
         return bool(self.loss or self.jitter_s or self.outages)
 
+    @functools.cached_property
+    def _spans(self) -> tuple[list[float], list[float]]:
+        """(starts, ends) of the outages' union: disjoint [start, end) spans, sorted (those
+        that overlap or touch merged: the union of half-open spans is unchanged)."""
+        starts: list[float] = []
+        ends: list[float] = []
+        for start, length in sorted(self.outages):
+            end = start + length
+            if ends and start <= ends[-1]:
+                ends[-1] = max(ends[-1], end)
+            else:
+                starts.append(start)
+                ends.append(end)
+        return starts, ends
+
     def in_outage(self, stamp_s: float) -> bool:
-        """Whether a sample stamped stamp_s falls in an outage."""
-        return any(start <= stamp_s < start + length for start, length in self.outages)
+        """Whether a sample stamped stamp_s falls in an outage (O(log n): `_spans`)."""
+        starts, ends = self._spans
+        i = bisect.bisect_right(starts, stamp_s) - 1
+        return i >= 0 and stamp_s < ends[i]
 
 
 class LinkFates:

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from tandem.comms.errors import CommsError
+from tandem.comms.files import KEY_LIMIT, read_text
 
 __all__ = [
     "REJECT_REASONS",
@@ -60,11 +61,7 @@ def key_from_passphrase(passphrase: str) -> bytes:
 def read_key_file(path: str | Path) -> bytes:
     """The secret key of the passphrase held in a file (CommsError, one line, if unusable)."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
-        raise CommsError(f"signing key file {p}: cannot read it: {reason}") from None
+    text = read_text(p, "signing key file", KEY_LIMIT)  # a regular file of at most 64 KiB
     if not text.strip():
         raise CommsError(f"signing key file {p}: holds no passphrase")
     return key_from_passphrase(text)

@@ -38,6 +38,15 @@ run's delay (a design for one τ tried at another). Results are cached per machi
 (`tandem.sitl.design_cache`): the first load costs the optimization, later ones a file
 read.
 
+Bounds, checked on load before anything is allocated or run (`validate`; the reasons
+beside each constant): the file is a regular file of at most 1 MiB whose tables and arrays
+nest at most 32 levels (`tandem.comms.files`); the name is printable (it names the run's
+default folder, runs/NAME-TIMESTAMP, made one plain folder name there); the physics rate
+at most `MAX_RATE_HZ` (10 kHz), the control rate dividing it, and the run at most
+`MAX_STEPS` physics steps (86.4 M, a day at 1 kHz) and `MAX_DURATION_S`; initial positions
+within ±`MAX_POSITION_M` (1e6 m), angles within ±`MAX_ANGLE_DEG` (360°); the radio's
+jitter and outages within a day, at most 10,000 outages (`tandem.comms.radio`).
+
 A controller reference is resolved on load (module importable with the current folder
 and the scenario file's folder on the import path, class with the interface of
 `tandem.vehicles.controller_api`), so a bad one is a ScenarioError before anything runs.
@@ -47,11 +56,20 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field, fields
 from importlib import resources
 from pathlib import Path
 
+from tandem.comms.files import (
+    MAX_DEPTH,
+    SOURCE_LIMIT,
+    FileReadError,
+    check_regular_file,
+    nesting_depth,
+    read_text,
+)
 from tandem.comms.radio import Impairments
 from tandem.sitl.sim.control_step import ControllerError, controller_class
 from tandem.vehicles.controllers import (
@@ -77,7 +95,11 @@ from tandem.vehicles.ugv import UgvParams
 from tandem.vehicles.wind import DrydenParams
 
 __all__ = [
+    "MAX_ANGLE_DEG",
     "MAX_DURATION_S",
+    "MAX_POSITION_M",
+    "MAX_RATE_HZ",
+    "MAX_STEPS",
     "ControllerSpec",
     "Scenario",
     "ScenarioError",
@@ -108,6 +130,8 @@ class ControllerSpec:
 
     def check(self) -> None:
         """Import both references and check their interface (ScenarioError if bad)."""
+        for ref in (self.quad, self.ugv):
+            _check_controller_file(ref)
         try:
             controller_class(self.quad, "quad", self.search_path)
             controller_class(self.ugv, "ugv", self.search_path)
@@ -115,9 +139,40 @@ class ControllerSpec:
             raise ScenarioError(str(exc)) from None
 
 
+def _check_controller_file(ref) -> None:
+    """A `path/file.py:Class` reference (a module part ending in .py or holding a /) names
+    a regular .py file of at most 16 MiB (ScenarioError if not): Python imports only such a
+    file, and reading a FIFO or a device would hang or never end. A missing file is left
+    to `controller_class` to say."""
+    if not isinstance(ref, str) or ref.count(":") != 1:
+        return
+    module = ref.split(":")[0]
+    if not (module.endswith(".py") or "/" in module) or not os.path.lexists(module):
+        return
+    if not module.endswith(".py"):
+        raise ScenarioError(f"controller {ref!r}: {module} is not a Python file (a file "
+                            "reference is 'path/file.py:Class')")  # fmt: skip
+    try:
+        check_regular_file(module, f"controller {ref!r}: file", SOURCE_LIMIT)
+    except FileReadError as exc:
+        raise ScenarioError(str(exc)) from None
+
+
 # The longest run accepted (s): a day of sim time (86.4 M physics steps at 1 kHz).
 MAX_DURATION_S = 86_400.0
-MAX_RATE_HZ = 1_000_000  # the fastest physics rate accepted (a 1 µs step)
+# The fastest physics rate accepted: a 0.1 ms Euler step, ten times the paper's 1 kHz (the
+# plants' fastest mode, the attitude loop, is resolved at 1 kHz already); the control rate
+# divides it, so it is at most as fast.
+MAX_RATE_HZ = 10_000
+# The most physics steps a run may take: a day at the default 1 kHz (the longest run
+# accepted before rates above 1 kHz were), i.e. 8640 s at 10 kHz. Checked with the rates,
+# before anything is allocated: the in-process engine keeps 40 B a physics step for the
+# summary (/relative), 3.5 GB at this bound, and with --plots ~0.3 kB (the states too).
+MAX_STEPS = 86_400_000
+# Initial states: positions within 1000 km of the origin (the in-process engine stops a
+# run once the vehicles are 1 km apart), angles within a turn either way.
+MAX_POSITION_M = 1e6
+MAX_ANGLE_DEG = 360.0
 
 
 @dataclass(frozen=True)
@@ -482,6 +537,8 @@ def _resolve(raw: dict, source: str, default_name: str) -> Scenario:
     desc = raw.get("description", "")
     if not isinstance(name, str) or not isinstance(desc, str):
         raise ScenarioError("name and description must be strings")
+    if not name or not name.isprintable():  # it names the run's folder and prints on a line
+        raise ScenarioError(f"name: must be printable text, no control characters, got {name!r}")
     for sec in ("run", "environment"):
         if not isinstance(raw.get(sec, {}), dict):
             raise ScenarioError(f"{sec}: expected a table, got {raw[sec]!r}")
@@ -539,7 +596,7 @@ def validate(s: Scenario) -> None:
         raise ScenarioError(f"run.control_rate_hz: must be positive, got {s.control_rate_hz}")
     if s.physics_rate_hz > MAX_RATE_HZ:
         raise ScenarioError(
-            f"run.physics_rate_hz: at most {MAX_RATE_HZ:g} Hz, got {s.physics_rate_hz:g}"
+            f"run.physics_rate_hz: at most {MAX_RATE_HZ} Hz, got {s.physics_rate_hz}"
         )
     if s.physics_rate_hz % s.control_rate_hz:
         raise ScenarioError(
@@ -552,6 +609,12 @@ def validate(s: Scenario) -> None:
         raise ScenarioError(
             f"run.duration_s: {s.duration_s:g} s is longer than the longest run, "
             f"{MAX_DURATION_S:g} s"
+        )
+    if s.duration_s * s.physics_rate_hz > MAX_STEPS:
+        raise ScenarioError(
+            f"run.duration_s: {s.duration_s:g} s at run.physics_rate_hz {s.physics_rate_hz} Hz "
+            f"is {s.duration_s * s.physics_rate_hz:.4g} physics steps, more than the most a "
+            f"run may take, {MAX_STEPS:,} (a day at 1 kHz)"
         )
     if abs(s.duration_s * s.physics_rate_hz - round(s.duration_s * s.physics_rate_hz)) > 1e-6:
         raise ScenarioError(f"run.duration_s: {s.duration_s} s is not a whole number of steps")
@@ -571,8 +634,22 @@ def validate(s: Scenario) -> None:
         raise ScenarioError(f"run.delay_s: must be at least one control step, got {s.delay_s}")
     if s.seed < 0:
         raise ScenarioError(f"run.seed: must be non-negative, got {s.seed}")
+    for where, values, bound, unit in (
+        ("quadrotor.position_m", s.quad_position_m, MAX_POSITION_M, "m"),
+        ("quadrotor.attitude_deg", s.quad_attitude_deg, MAX_ANGLE_DEG, "°"),
+        ("ugv.position_m", s.ugv_position_m, MAX_POSITION_M, "m"),
+        ("ugv.heading_deg", (s.ugv_heading_deg,), MAX_ANGLE_DEG, "°"),
+    ):
+        for v in values:
+            if not (math.isfinite(v) and abs(v) <= bound):
+                raise ScenarioError(
+                    f"{where}: each value must be within ±{bound:g} {unit}, got {v:.7g}"
+                )
     if s.quad_position_m[2] <= 0.0:
         raise ScenarioError("quadrotor.position_m: initial height must be positive")
+
+
+_TOO_DEEP = object()  # what a parse that recursed too deep gives
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
@@ -588,11 +665,17 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
                 f"no scenario named {text_path!r} (built-in: {', '.join(builtin)}) and no such file"
             )
     try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+        text = read_text(path)  # a regular file (not a FIFO or a device) of at most 1 MiB
+    except FileReadError as exc:
+        raise ScenarioError(str(exc)) from None
+    try:
+        raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError(f"{path}: cannot read: {exc}") from None
+    except RecursionError:  # (Python's parsers recurse: past ~1000 levels)
+        raw = _TOO_DEEP
+    if raw is _TOO_DEEP or nesting_depth(raw) > MAX_DEPTH:
+        raise ScenarioError(f"{path}: tables and arrays nested deeper than {MAX_DEPTH} levels")
     return _resolve(raw, str(path), path.stem)
 
 
@@ -611,14 +694,18 @@ def read_gains(path: str | Path, option: str = "--gains") -> GainDesign:
 
     p = Path(path)
     try:
-        raw = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as exc:
-        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
-        raise ScenarioError(f"{option} {p}: cannot read it: {reason}") from None
+        raw = json.loads(read_text(p, option))  # a regular file of at most 1 MiB
+    except FileReadError as exc:
+        raise ScenarioError(str(exc)) from None
     except json.JSONDecodeError as exc:
         raise ScenarioError(
             f"{option} {p}: invalid JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})"
         ) from None
+    except RecursionError:  # (Python's parsers recurse: past ~1000 levels)
+        raw = _TOO_DEEP
+    if raw is _TOO_DEEP or nesting_depth(raw) > MAX_DEPTH:
+        raise ScenarioError(f"{option} {p}: arrays and objects nested deeper than "
+                            f"{MAX_DEPTH} levels")  # fmt: skip
     if not isinstance(raw, dict) or "K" not in raw:
         raise ScenarioError(
             f'{option} {p}: expected a JSON object {{"K": [[4 numbers], [4 numbers]]}}'

@@ -71,21 +71,34 @@ def _complex_arg(text: str) -> complex:
 
 
 def _read_json(path: Path, option: str):
-    text = path.read_text(encoding="utf-8")  # OSError → one line from tandem.sitl.cli.main
+    from tandem.comms.files import MAX_DEPTH, nesting_depth, read_text
+
+    text = read_text(path, option)  # a regular file of at most 1 MiB (else one line, exit 2)
+    deep = False
     try:
-        return json.loads(text)
+        raw = json.loads(text)
     except json.JSONDecodeError as exc:
         raise AnalysisError(
             f"{option} {path}: invalid JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})"
         ) from None
+    except RecursionError:  # (Python's parser recurses: past ~1000 levels)
+        deep = True
+    if deep or nesting_depth(raw) > MAX_DEPTH:
+        raise AnalysisError(f"{option} {path}: arrays nested deeper than {MAX_DEPTH} levels")
+    return raw
 
 
 def _read_matrix(path_text: str, option: str) -> np.ndarray:
     path = Path(path_text)
     if path.suffix == ".npy":
+        import io
+
+        from tandem.comms.files import ARRAY_LIMIT, read_file
+
+        data = read_file(path, option, ARRAY_LIMIT)  # a regular file of at most 16 MiB
         try:
-            raw = np.load(path, allow_pickle=False)
-        except ValueError as exc:
+            raw = np.load(io.BytesIO(data), allow_pickle=False)
+        except (ValueError, EOFError, OSError) as exc:
             raise AnalysisError(f"{option} {path}: not a readable .npy array: {exc}") from None
     else:
         raw = _read_json(path, option)

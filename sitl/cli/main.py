@@ -3,17 +3,23 @@
 Each command module exposes `register(subparsers)`, which adds its subparsers and
 sets `func` (a callable taking the parsed namespace and returning an exit status).
 Expected errors (bad input) are `CliError` or one of the packages' own error types
-(`EXPECTED_ERRORS`): one line on stderr and exit status 2, never a traceback.
+(`EXPECTED_ERRORS`): one line on stderr and exit status 2, never a traceback. A failure of
+the machine rather than of the input, an OSError of a full disk, an exhausted quota or a
+file system gone read-only (`ENVIRONMENT_ERRNOS`), is one line too, "No space left on
+device: PATH", and exit status 1.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
+import re
 import sys
+import time
 from pathlib import Path
 
-__all__ = ["CliError", "main", "writable_folder"]
+__all__ = ["ENVIRONMENT_ERRNOS", "CliError", "default_run_folder", "main", "writable_folder"]
 
 EXIT_OK = 0
 EXIT_NEGATIVE = 1
@@ -23,8 +29,28 @@ EXIT_BAD_INPUT = 2
 PROCESS_EXIT_GRACE_S = 3.0
 
 
+# OSErrors that say the machine, not the input, failed: one line, exit status 1
+ENVIRONMENT_ERRNOS = frozenset(
+    e for e in (errno.ENOSPC, getattr(errno, "EDQUOT", None), errno.EROFS) if e is not None
+)
+
+
 class CliError(Exception):
     """Bad input from the user: printed as one line, exit status 2."""
+
+
+# the longest folder name a run's default folder takes from its scenario's name
+_FOLDER_NAME_CHARS = 100
+
+
+def default_run_folder(name: str, prefix: str = "") -> Path:
+    """runs/PREFIXNAME-YYYYmmdd-HHMMSS, the default output folder of a run of the scenario
+    `name`, always a folder directly under runs/: the name is the scenario file's, so it
+    is made one plain file name (anything but letters, digits, '.', '_' and '-' becomes
+    '_', leading and trailing dots and underscores dropped: no '..', no '/', no NUL; at
+    most 100 characters; "scenario" if nothing is left)."""
+    safe = re.sub(r"[^\w.-]+", "_", name).strip("._")[:_FOLDER_NAME_CHARS] or "scenario"
+    return Path("runs") / f"{prefix}{safe}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
 def writable_folder(folder: Path, what: str, files: tuple[str, ...] = ()) -> Path:
@@ -47,6 +73,8 @@ def writable_folder(folder: Path, what: str, files: tuple[str, ...] = ()) -> Pat
     try:
         fd, trial = tempfile.mkstemp(prefix=".tandem-write-test-", dir=folder)
     except OSError as exc:
+        if exc.errno in ENVIRONMENT_ERRNOS and exc.errno != errno.EROFS:  # a full disk
+            raise OSError(exc.errno, exc.strerror, str(folder)) from None
         raise CliError(f"{what} {folder}: cannot write in the folder ({_reason(exc)})") from None
     os.close(fd)
     os.unlink(trial)
@@ -186,3 +214,9 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
+    except OSError as exc:  # a full disk (and the like): the machine's failure, one line
+        if exc.errno not in ENVIRONMENT_ERRNOS:
+            raise
+        where = f": {exc.filename}" if exc.filename is not None else ""
+        print(f"tandem {args.command}: error: {exc.strerror}{where}", file=sys.stderr)
+        return EXIT_NEGATIVE

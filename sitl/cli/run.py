@@ -16,8 +16,9 @@ import time
 from pathlib import Path
 
 from tandem.analysis.textfmt import fmt_value
+from tandem.comms.files import SUMMARY_LIMIT, FileReadError, read_text, write_atomic
 from tandem.comms.signing import SIGNING_KEY_ENV, read_key_file
-from tandem.sitl.cli.main import CliError, writable_folder
+from tandem.sitl.cli.main import ENVIRONMENT_ERRNOS, CliError, default_run_folder, writable_folder
 from tandem.sitl.cli.radio_args import add_radio_arguments, radio_override
 from tandem.sitl.procs.options import (
     LAG_TAG,
@@ -212,7 +213,7 @@ class _LagLines:
 def _out_dir(args: argparse.Namespace, name: str) -> Path:
     """The run's folder, created and tried for writing (CliError, one line, if it cannot
     be): an existing run.mcap is kept unless --force, and then must be writable."""
-    out = args.out or Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    out = args.out or default_run_folder(name)  # (a name confined to one folder in runs/)
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out}: exists and is not a folder")
     if (out / "run.mcap").exists() and not args.force:
@@ -251,63 +252,89 @@ def run_main(args: argparse.Namespace) -> int:
 
 
 def _run_inprocess(args: argparse.Namespace, sc, live) -> int:
-    """The in-process run (log, summary, plots), its rows also served by `live` if any."""
-    from tandem.analysis.logformat.writer import BackgroundLogWriter
+    """The in-process run (log, summary, plots), its rows also served by `live` if any.
+
+    SIGINT, SIGTERM and SIGHUP (`_StopSignals`), also when sent to the whole process group
+    (Ctrl-C, `timeout`): the log writer's child does not see them (`_start_writer`), the
+    simulation stops, the log gets its outcome and footer, summary.json says
+    "interrupted", one line, exit status 128 + N. A full disk (the log writer's, or the
+    summary's): OSError ENOSPC naming the file (one line, exit status 1: `main`), the log
+    keeping what the writer wrote, summary.json never half written (`write_atomic`)."""
+    from tandem.analysis.logformat.schema import (
+        METADATA_DESIGN,
+        METADATA_ENGINE,
+        METADATA_OUTCOME,
+        METADATA_SCENARIO,
+    )
     from tandem.sitl.sim.engine import SUMMARY_TOPICS, run_inprocess
-    from tandem.sitl.sim.summary import summarize
+    from tandem.sitl.sim.summary import outcome, summarize
 
     out = _out_dir(args, sc.name)
     log_path = out / "run.mcap"
     progress = _Progress(not args.quiet)
-    # writes in a child process while we simulate: the flat topics and Foxglove's ones
-    writer = BackgroundLogWriter(log_path, foxglove=True)
     # watched live: the engine hands rows over every ~1 s of sim time (~0.02-0.3 s of
     # wall), the writer still gets them in blocks of _FLUSH_STEPS: the same log bytes
     flush = _FLUSH_STEPS if live is None else _live_flush_steps(sc.physics_rate_hz)
-    sink = writer if live is None else _Tee(writer, live, _FLUSH_STEPS // flush)
-    stopped: list[int] = []  # the signal that interrupted the run
+    stop = _StopSignals()
+    rec, t0 = None, time.perf_counter()
     try:
-        from tandem.analysis.logformat.schema import (
-            METADATA_DESIGN,
-            METADATA_ENGINE,
-            METADATA_OUTCOME,
-            METADATA_SCENARIO,
-        )
-        from tandem.sitl.sim.summary import outcome
-
-        writer.metadata(METADATA_SCENARIO, sc.to_dict())
-        writer.metadata(METADATA_DESIGN, sc.design.to_dict())
-        writer.metadata(METADATA_ENGINE, {"engine": "inprocess"})
-        t0 = time.perf_counter()
-        try:
-            with _interrupting_signals(stopped):
-                # every row goes to the log; the record keeps what the summary (and the
-                # figures) read: a 3600 s run peaks at 0.24 GB, not 4.4 (bench_memory.py)
-                keep = _PLOT_TOPICS if args.plots else SUMMARY_TOPICS
-                rec = run_inprocess(sc, sink=sink, progress=progress, keep=keep,
-                                    flush_steps=flush)  # fmt: skip
-                if sink is not writer:
-                    sink.finish()
-        except KeyboardInterrupt:  # Ctrl-C, SIGTERM, SIGHUP: the log keeps what was written
-            rec = None
-            stopped[:] = stopped or [signal.SIGINT]
-            detail = f"tandem run got {signal.Signals(stopped[0]).name}"
-            if sink is not writer:
-                sink.finish()  # the rows the engine handed over, all of them in the log
-            writer.metadata(METADATA_OUTCOME, {
-                "completed": False, "ended_by": "interrupted",
-                "end_time_s": writer.last_time_s.get("/relative", 0.0), "detail": detail,
-            })  # fmt: skip
-        else:
-            writer.metadata(METADATA_OUTCOME, outcome(rec))
-    finally:
-        writer.close()  # whatever happened, what was recorded stays readable
-        progress.done()
-    if rec is None:
-        return _inprocess_interrupted(sc, out, time.perf_counter() - t0, detail, stopped[0])
-    rec.wall_s = time.perf_counter() - t0  # including the log writing
-    summary = summarize(rec, log_path.name)  # (named relative to its folder, as the SITL's)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        with stop:
+            # writes in a child process while we simulate: the flat topics and Foxglove's
+            writer, mask = _start_writer(log_path)
+            sink = writer if live is None else _Tee(writer, live, _FLUSH_STEPS // flush)
+            try:
+                try:
+                    stop.armed = True  # from here a signal interrupts the run
+                    signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # (one held lands here)
+                    if stop.got is not None:  # one came before the writer was started
+                        raise KeyboardInterrupt
+                    writer.metadata(METADATA_SCENARIO, sc.to_dict())
+                    writer.metadata(METADATA_DESIGN, sc.design.to_dict())
+                    writer.metadata(METADATA_ENGINE, {"engine": "inprocess"})
+                    t0 = time.perf_counter()
+                    # every row goes to the log; the record keeps what the summary (and
+                    # the figures) read: a 3600 s run peaks at 0.24 GB, not 4.4
+                    # (bench_memory.py)
+                    keep = _PLOT_TOPICS if args.plots else SUMMARY_TOPICS
+                    rec = run_inprocess(sc, sink=sink, progress=progress, keep=keep,
+                                        flush_steps=flush)  # fmt: skip
+                    if sink is not writer:
+                        sink.finish()
+                    stop.armed = False
+                except KeyboardInterrupt:  # Ctrl-C, SIGTERM, SIGHUP: the log keeps it all
+                    stop.armed, rec = False, None
+                    stop.got = stop.got or signal.SIGINT
+                    if sink is not writer:
+                        sink.finish()  # the rows the engine handed over, all in the log
+                    writer.metadata(METADATA_OUTCOME, {
+                        "completed": False, "ended_by": "interrupted",
+                        "end_time_s": writer.last_time_s.get("/relative", 0.0),
+                        "detail": stop.detail,
+                    })  # fmt: skip
+                else:
+                    writer.metadata(METADATA_OUTCOME, outcome(rec))
+            finally:
+                stop.armed = False
+                try:
+                    writer.close()  # whatever happened, what was recorded stays readable
+                finally:
+                    progress.done()
+            if rec is None:
+                return _inprocess_interrupted(sc, out, time.perf_counter() - t0, stop.detail,
+                                              stop.got)  # fmt: skip
+            rec.wall_s = time.perf_counter() - t0  # including the log writing
+            summary = summarize(rec, log_path.name)  # (relative to its folder, as the SITL's)
+            write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    except RuntimeError as exc:  # the log writer's child failed: a full disk is one line
+        failure = _log_write_failure(exc, log_path)
+        if failure is None:
+            raise
+        raise failure from None
+    if stop.got is not None:  # a signal while the log was closed and the summary written
+        with contextlib.suppress(OSError):
+            print(f"tandem run: got {stop.name} as the run ended; its log and summary are "
+                  f"complete in {out}", file=sys.stderr)  # fmt: skip
+        return 128 + stop.got
     if args.plots:
         from tandem.analysis.plots import plot_run
 
@@ -315,13 +342,61 @@ def _run_inprocess(args: argparse.Namespace, sc, live) -> int:
         if sc.noise_on or sc.wind_on or sc.drag_on:
             ideal = dataclasses.replace(sc, noise_on=False, wind_on=False, drag_on=False)
             twin = run_inprocess(ideal, keep=_TWIN_TOPICS).rows
-        summary["plots"] = [str(p) for p in plot_run(rec.rows, out, sc.name, twin=twin)]
-        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        with _naming(out):  # a full disk: one line naming the folder
+            summary["plots"] = [str(p) for p in plot_run(rec.rows, out, sc.name, twin=twin)]
+        write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
         _print_human(summary, out)
     return 0
+
+
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+@contextlib.contextmanager
+def _naming(path: Path):
+    """An OSError of a full disk (ENVIRONMENT_ERRNOS) that names no file (matplotlib's
+    writes), raised naming path: `main` prints it as one line, exit status 1."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.errno not in ENVIRONMENT_ERRNOS or exc.filename is not None:
+            raise
+        raise OSError(exc.errno, exc.strerror, str(path)) from None
+
+
+def _start_writer(log_path: Path):
+    """(the in-process run's BackgroundLogWriter, the signal mask to restore): its child is
+    started with SIGINT, SIGTERM and SIGHUP blocked, a mask it keeps (a child inherits it,
+    exec keeps it), so a signal to the whole process group (Ctrl-C, `timeout`, a closed
+    terminal) reaches this process only, which then ends the child through its pipe once
+    the log has its footer. The caller restores the mask (a signal that came meanwhile is
+    delivered then), inside its handling of an interruption."""
+    from tandem.analysis.logformat.writer import BackgroundLogWriter
+
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+    try:
+        return BackgroundLogWriter(log_path, foxglove=True), mask
+    except BaseException:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        raise
+
+
+def _log_write_failure(exc: RuntimeError, log_path: Path) -> OSError | None:
+    """The OSError of a full disk (ENVIRONMENT_ERRNOS), naming the log, if that is why the
+    log writer's child failed (its RuntimeError carries the child's traceback, whose
+    "[Errno N]" says); None otherwise."""
+    import re
+
+    text = str(exc)
+    if not text.startswith(f"{log_path}: the log writer process"):
+        return None
+    m = re.search(r"\[Errno (\d+)\]", text)
+    if m is None or int(m[1]) not in ENVIRONMENT_ERRNOS:
+        return None
+    return OSError(int(m[1]), os.strerror(int(m[1])), str(log_path))
 
 
 def _live_view(port: int, sc):
@@ -393,23 +468,41 @@ class _Tee:
             )
 
 
-@contextlib.contextmanager
-def _interrupting_signals(got: list[int]):
-    """In-process run: SIGTERM and SIGHUP interrupt it as Ctrl-C does (KeyboardInterrupt),
-    so the log and the summary say so; the signal number goes into got."""
+class _StopSignals:
+    """In-process run: SIGINT, SIGTERM and SIGHUP handled while inside `with` (the previous
+    handlers back after). The first one is kept (`got`); while `armed` (the simulation) it
+    interrupts the run as Ctrl-C does (KeyboardInterrupt), so that the log and the summary
+    say so; outside it (the log closing, the summary written) it is kept for the end, so
+    what is being written is written whole. Later ones are ignored."""
 
-    def handler(signum, frame):
-        got[:] = got or [signum]
-        raise KeyboardInterrupt
+    def __init__(self) -> None:
+        self.got: int | None = None
+        self.armed = False
+        self._saved: dict = {}
 
-    saved = {}
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        with contextlib.suppress(ValueError):  # not the main thread: leave them alone
-            saved[sig] = signal.signal(sig, handler)
-    try:
-        yield
-    finally:
-        for sig, h in saved.items():
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.got or signal.SIGINT).name
+
+    @property
+    def detail(self) -> str:
+        return f"tandem run got {self.name}"
+
+    def _handler(self, signum, frame) -> None:
+        if self.got is None:
+            self.got = signum
+        if self.armed:
+            self.armed = False
+            raise KeyboardInterrupt
+
+    def __enter__(self) -> _StopSignals:
+        for sig in _STOP_SIGNALS:
+            with contextlib.suppress(ValueError):  # not the main thread: leave them alone
+                self._saved[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, h in self._saved.items():
             signal.signal(sig, h)
 
 
@@ -423,7 +516,7 @@ def _inprocess_interrupted(sc, out: Path, wall_s: float, detail: str, signum: in
     rec = record_of_rows(sc, "inprocess", read_log(log_path, SUMMARY_TOPICS).rows, wall_s)
     rec.ended_by = "interrupted"
     summary = summarize(rec, log_path.name, detail=detail)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     with contextlib.suppress(OSError):
         print(f"tandem run: interrupted at t = {rec.end_time_s:g} s ({detail}); what was "
               f"recorded is in {log_path}", file=sys.stderr)  # fmt: skip
@@ -589,7 +682,7 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
         if cut.get("ended_by") == "overloaded":  # a sim ended it (its exit status made exc)
             print(_overloaded_line(cut, out), file=sys.stderr)
         else:
-            print(f"tandem run: {exc}", file=sys.stderr)
+            print(_disk_full_line(out) or f"tandem run: {exc}", file=sys.stderr)
         return 1
     except LaunchStopped as exc:  # SIGINT, SIGTERM, SIGHUP: every process stopped and reaped
         with contextlib.suppress(OSError):  # after SIGHUP the terminal may be gone
@@ -604,10 +697,12 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
     if lag_lines is not None:
         lag_lines.poll(final=True)
     summary_path = out / "summary.json"
-    if not summary_path.exists():
-        print(f"tandem run: the recorder wrote no {summary_path}", file=sys.stderr)
+    summary = _read_summary(out)
+    if not summary:
+        said = (f"'s {summary_path} is not a readable summary" if summary_path.exists()
+                else f" wrote no {summary_path}")  # fmt: skip
+        print(_disk_full_line(out) or f"tandem run: the recorder{said}", file=sys.stderr)
         return 1
-    summary = json.loads(summary_path.read_text())
     # the whole run, start-up of the processes included, and the factor of that wall time
     # (the one `tandem run` prints beside it); the sims' stepping alone: loop_wall_s
     summary["wall_s"] = wall
@@ -624,8 +719,9 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
             ideal = dataclasses.replace(sc, noise_on=False, wind_on=False, drag_on=False)
             twin = run_inprocess(ideal, keep=_TWIN_TOPICS).rows
         rows = read_log(out / "run.mcap", _PLOT_TOPICS).rows
-        summary["plots"] = [str(p) for p in plot_run(rows, out, sc.name, twin=twin)]
-    summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+        with _naming(out):  # a full disk: one line naming the folder
+            summary["plots"] = [str(p) for p in plot_run(rows, out, sc.name, twin=twin)]
+    write_atomic(summary_path, json.dumps(summary, indent=2) + "\n")
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -639,11 +735,29 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
     return 0
 
 
+# free space under which a SITL run whose recorder failed is taken to have filled its disk
+_FULL_DISK_BYTES = 1024 * 1024
+
+
+def _disk_full_line(out: Path) -> str | None:
+    """A SITL run that failed (a process's exit status, or no summary from the recorder):
+    the one line to say if the run's folder is on a full disk (under 1 MiB free). The
+    processes cannot say it themselves: their stderr goes to DIR/logs/, on the same disk."""
+    try:
+        st = os.statvfs(out)
+    except OSError:
+        return None
+    if st.f_bavail * st.f_frsize >= _FULL_DISK_BYTES:
+        return None
+    return (f"tandem run: error: No space left on device: {out} (the run's processes could "
+            f"not write their files; what was recorded is in {out / 'run.mcap'})")  # fmt: skip
+
+
 def _read_summary(out: Path) -> dict:
     """DIR/summary.json, or {} if there is none readable."""
     try:
-        summary = json.loads((out / "summary.json").read_text())
-    except (OSError, ValueError):
+        summary = json.loads(read_text(out / "summary.json", "summary", SUMMARY_LIMIT))
+    except (FileReadError, ValueError, RecursionError):
         return {}
     return summary if isinstance(summary, dict) else {}
 
@@ -659,7 +773,7 @@ def _summary_of_cut(out: Path, scenario: str, engine: str, exc) -> None:
     """A run cut short: the recorder's summary.json says how it ended (kept as it is); if
     the recorder wrote none (it died, or never started), the launcher's own account."""
     path = out / "summary.json"
-    if path.exists():
+    if _read_summary(out):  # (not an empty one a full disk left)
         return
     log_path = out / "run.mcap"
     summary = {
@@ -669,7 +783,7 @@ def _summary_of_cut(out: Path, scenario: str, engine: str, exc) -> None:
         "log": log_path.name if log_path.exists() else None,
     }  # fmt: skip
     with contextlib.suppress(OSError):
-        path.write_text(json.dumps(summary, indent=2) + "\n")
+        write_atomic(path, json.dumps(summary, indent=2) + "\n")
 
 
 def _print_human(s: dict, out: Path) -> None:

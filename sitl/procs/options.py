@@ -356,10 +356,9 @@ def check_run_usrpwd(config: str | None) -> None:
     run's router (the radio) and every process read the same file: with a dictionary_file
     and no user the processes cannot log in, with a user and no dictionary_file the router
     admits no one; either way the run would wait for its router and fail."""
-    from pathlib import Path
-
     from tandem.comms.bus import read_zenoh_config, usrpwd_settings
     from tandem.comms.errors import CommsError
+    from tandem.comms.files import read_text
 
     if config is None:
         return
@@ -373,12 +372,8 @@ def check_run_usrpwd(config: str | None) -> None:
                          "it: give dictionary_file, user and password, or none of them (a "
                          "per-run secret)")  # fmt: skip
     users, user = got["dictionary_file"], got["user"]
-    try:
-        lines = Path(users).read_text(encoding="utf-8").splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        why = getattr(exc, "strerror", None) or exc
-        raise CommsError(f"Zenoh config {config}: dictionary_file {users}: cannot read it: "
-                         f"{why}") from None  # fmt: skip
+    # a regular file of at most 1 MiB (FileReadError, a CommsError: one line naming it)
+    lines = read_text(users, f"Zenoh config {config}: dictionary_file").splitlines()
     if f"{user}:{got['password']}" not in (ln.strip() for ln in lines):
         raise CommsError(f"Zenoh config {config}: transport/auth/usrpwd user {user} with its "
                          f"password is not in dictionary_file {users}: the run's processes "
