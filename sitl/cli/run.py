@@ -526,13 +526,6 @@ def _inprocess_interrupted(sc, out: Path, wall_s: float, detail: str, signum: in
 _LOOPBACK = "127.0.0.1"
 
 
-def _free_port(kind: int) -> int:
-    """A loopback port free right now (bound, read, released; the kernel picks it)."""
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind((_LOOPBACK, 0))
-        return s.getsockname()[1]
-
-
 def _check_free(what: str, kind: int, host: str, port: int) -> None:
     """CliError (one line) unless host:port can be bound now: a taken explicit port fails
     before anything starts, and the run already holding it is never disturbed."""
@@ -603,9 +596,11 @@ def _check_endpoint(endpoint: str) -> None:
 def _run_sitl(args: argparse.Namespace, sc) -> int:
     """The multi-process SITL on loopback (lockstep, or --realtime).
 
-    Runs side by side: unless given, the Zenoh endpoint and the sims' ports are free
-    loopback ports picked now, and the run id (the Zenoh key prefix) is random; explicit
-    ones are checked by binding them before anything starts.
+    Runs side by side: unless given, the Zenoh endpoint is a Unix socket in the run's own
+    directory and the sims' ports are free ports the launcher binds itself and hands down
+    (no other user can reach the bus, nor take a port between its choice and its use), and
+    the run id (the Zenoh key prefix) is random; explicit ones are checked by binding them
+    before anything starts.
     """
     from tandem.comms.keys import check_run_id
     from tandem.sitl.deploy.launcher import LaunchError, LaunchStopped, launch
@@ -625,8 +620,7 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
     if args.zenoh:
         _check_endpoint(args.zenoh)
         extra["endpoint"] = args.zenoh
-    else:
-        extra["endpoint"] = f"tcp/{_LOOPBACK}:{_free_port(socket.SOCK_STREAM)}"
+    # else: the run's own Unix socket, made by the launcher (`own_bus`)
     if args.ports:
         try:
             extra["quad_port"], extra["ugv_port"] = (int(p) for p in args.ports.split(","))
@@ -636,11 +630,7 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
             raise CliError(f"--ports {args.ports}: the two ports must differ")
         for sim, port in (("quad-sim", extra["quad_port"]), ("ugv-sim", extra["ugv_port"])):
             _check_free(f"--ports {args.ports} ({sim})", socket.SOCK_DGRAM, _LOOPBACK, port)
-    else:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as held:  # held: distinct
-            held.bind((_LOOPBACK, 0))
-            ugv_port = _free_port(socket.SOCK_DGRAM)
-            extra["quad_port"], extra["ugv_port"] = held.getsockname()[1], ugv_port
+    # else: free ports the launcher binds and hands to the sims (`own_ports`)
     try:
         extra["run_id"] = check_run_id(args.run_id) if args.run_id else secrets.token_hex(4)
     except ValueError as exc:
@@ -672,7 +662,8 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
 
     engine = "sitl-realtime" if args.realtime else "sitl-lockstep"
     try:
-        wall = launch(opts, out, force=args.force, foxglove=live, progress=progress)
+        wall = launch(opts, out, force=args.force, foxglove=live, progress=progress,
+                      own_bus=not args.zenoh, own_ports=not args.ports)  # fmt: skip
     except LaunchError as exc:
         status.done()
         if lag_lines is not None:
