@@ -63,6 +63,7 @@ services:
     - '20.0'
     - --overload-limit
     - '10.0'
+    - ${TANDEM_GCS_CONTROL:---no-gcs-control}
     - ${TANDEM_CLOCK:---realtime}
     depends_on:
       zenoh-router:
@@ -135,6 +136,7 @@ services:
     - '20.0'
     - --overload-limit
     - '10.0'
+    - ${TANDEM_GCS_CONTROL:---no-gcs-control}
     - ${TANDEM_CLOCK:---realtime}
     - --out
     - /runs/${TANDEM_RUN:-compose}
@@ -211,6 +213,7 @@ services:
     - '20.0'
     - --overload-limit
     - '10.0'
+    - ${TANDEM_GCS_CONTROL:---no-gcs-control}
     - ${TANDEM_CLOCK:---realtime}
     depends_on:
       zenoh-router:
@@ -293,6 +296,7 @@ services:
     - '20.0'
     - --overload-limit
     - '10.0'
+    - ${TANDEM_GCS_CONTROL:---no-gcs-control}
     - ${TANDEM_CLOCK:---realtime}
     depends_on:
       zenoh-router:
@@ -375,6 +379,7 @@ services:
     - '20.0'
     - --overload-limit
     - '10.0'
+    - ${TANDEM_GCS_CONTROL:---no-gcs-control}
     - ${TANDEM_CLOCK:---realtime}
     - --sim-host
     - quad-sim
@@ -459,6 +464,7 @@ services:
     - '20.0'
     - --overload-limit
     - '10.0'
+    - ${TANDEM_GCS_CONTROL:---no-gcs-control}
     - ${TANDEM_CLOCK:---realtime}
     - --sim-host
     - ugv-sim

@@ -40,6 +40,7 @@ from tandem.sitl.procs.controller import ParamsIn
 from tandem.sitl.procs.vehicle_params import (
     LOCKSTEP_REFUSAL,
     PARAMS,
+    UNSIGNED_REFUSAL,
     VEHICLE_CODE,
     gcs_params,
     param_by_name,
@@ -679,7 +680,7 @@ def test_realtime_set_is_applied_at_the_next_step_logged_and_used(tmp_path):
     }  # fmt: skip
     try:
         with TandemRun(out, "seed-delay-1s", "--realtime", "--duration", str(RT_DURATION_S),
-                       gcs_port=gs.port) as run:  # fmt: skip
+                       "--gcs-control", gcs_port=gs.port) as run:  # fmt: skip
             _wait_both(gs)
             for sysid, items in sets.items():
                 for name, value in items:
@@ -728,3 +729,24 @@ def test_without_the_changes_no_descent_starts_in_the_real_time_run():
     rec = run_inprocess(dataclasses.replace(sc, duration_s=float(RT_DURATION_S)))
     landing = np.asarray(rec.rows["/landing"]).reshape(-1, len(TOPICS["/landing"].columns))
     assert not np.any(landing[:, 1] == 1)
+
+
+def test_a_default_realtime_run_refuses_an_unsigned_ground_stations_sets(tmp_path):
+    """No --gcs-control, no signing: another local user reaching the GCS port gets the
+    telemetry and every parameter, but a PARAM_SET is answered with the unchanged value and
+    the reason, and nothing is logged on /params."""
+    gs = RawGroundStation()
+    out = tmp_path / "rt"
+    try:
+        with TandemRun(out, "seed-delay-1s", "--realtime", "--duration", "8",
+                       gcs_port=gs.port) as run:  # fmt: skip
+            _wait_both(gs)
+            for sysid, name, value in ((QUAD, "SNS_POS_SD", 10.0), (UGV, "FS_GRACE_S", 0.5)):
+                answer, texts = gs.param_set(sysid, name, value)
+                assert answer.param_value != pytest.approx(value), name
+                assert texts == [f"{name} not set: {UNSIGNED_REFUSAL}"], texts
+            run.finish()
+    finally:
+        gs.close()
+    assert len(_rows(out, "/params")) == 0
+

@@ -114,7 +114,7 @@ def test_mavsdk_gets_every_parameter_home_and_sets_one(tmp_path):
     port = free_udp_ports(1)[0]
     result_path = tmp_path / "mavsdk.json"
     with TandemRun(tmp_path / "run", "seed-delay-1s", "--realtime", "--duration", "20",
-                   gcs_port=port) as run:  # fmt: skip
+                   "--gcs-control", gcs_port=port) as run:  # fmt: skip
         client = subprocess.run(
             [sys.executable, __file__, "mavsdk", str(port), str(result_path)],
             check=False, capture_output=True, text=True, timeout=60, cwd=ROOT,

@@ -638,7 +638,7 @@ def _run_sitl(args: argparse.Namespace, sc) -> int:
     opts = SitlOptions(
         scenario=args.scenario, delay_s=args.delay, duration_s=args.duration, seed=args.seed,
         realtime=args.realtime, overload_limit_s=args.overload_limit,
-        quad_controller=args.quad_controller,
+        gcs_control=args.gcs_control, quad_controller=args.quad_controller,
         ugv_controller=args.ugv_controller, loss=args.loss, jitter_s=args.jitter,
         outages=tuple(args.outage) if args.outage else None, **extra,
     )  # fmt: skip

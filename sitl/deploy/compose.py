@@ -41,6 +41,8 @@ Environment variables (compose interpolation `${VAR:-default}`):
     TANDEM_ZENOH      the router endpoint the processes connect to (tls/zenoh-router:7447)
     TANDEM_ZENOH_PUBLISH  host address:port the router is published on (127.0.0.1:7447)
     TANDEM_GCS        where the sims send ground-station MAVLink (host.docker.internal:14550)
+    TANDEM_GCS_CONTROL  --gcs-control: the sims take PARAM_SET from an unsigned ground
+                      station in real time (--no-gcs-control)
     TANDEM_UID, TANDEM_GID  the tandem services' user: owner of docker/secrets and of the
                       files in runs/ (1000)
     TANDEM_IMAGE      the image every service runs (tandem:latest)
@@ -159,6 +161,8 @@ def _compose_args(args: tuple[str, ...]) -> list[str]:
         out[i] = _var("TANDEM_DURATION", "")  # empty: the scenario's own duration
     if "--realtime" in out:
         out[out.index("--realtime")] = _var("TANDEM_CLOCK", "--realtime")
+    if "--no-gcs-control" in out:  # unsigned PARAM_SETs refused unless the host says so
+        out[out.index("--no-gcs-control")] = _var("TANDEM_GCS_CONTROL", "--no-gcs-control")
     return out
 
 

@@ -137,6 +137,9 @@ class SitlOptions:
     # sims: sign the ground-station links with the passphrase in this file
     # (`tandem.comms.signing`; else $TANDEM_SIGNING_KEY_FILE; neither: unsigned)
     signing_key: str | None = None
+    # sims, real time: take PARAM_SET from an unsigned ground station (without it, and
+    # without signing, another local user could retune a run: refused)
+    gcs_control: bool = False
     # a gains file ({"K": ...}, `tandem design --out`) replacing the scenario's design
     gains: str | None = None
     # Zenoh user/password authentication: a `user:password` file, mode 0600
@@ -198,6 +201,7 @@ class SitlOptions:
             out += ["--outage", f"{start!r}:{length!r}"]
         if self.signing_key is not None:
             out += ["--signing-key", self.signing_key]
+        out += ["--gcs-control" if self.gcs_control else "--no-gcs-control"]
         if self.gains is not None:
             out += ["--gains", self.gains]
         if self.zenoh_auth is not None:
@@ -404,11 +408,16 @@ def add_gains_argument(p: argparse.ArgumentParser) -> None:
 
 
 def add_signing_argument(p: argparse.ArgumentParser) -> None:
-    """--signing-key FILE (`tandem run` and the process subcommands)."""
+    """--signing-key FILE and --gcs-control (`tandem run` and the process subcommands)."""
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="sign the ground-station links (MAVLink 2) with the passphrase in FILE, "
                    "as MAVProxy's 'signing setup PASSPHRASE' (default: "
                    "$TANDEM_SIGNING_KEY_FILE; neither: unsigned)")  # fmt: skip
+    p.add_argument("--gcs-control", action=argparse.BooleanOptionalAction, default=False,
+                   help="real time: apply PARAM_SET from a ground station that does not "
+                   "sign (default: refused with a reason unless --signing-key is given, so "
+                   "that no other local user can retune the run; telemetry is served either "
+                   "way)")  # fmt: skip
 
 
 def check_peer_link(opts: SitlOptions) -> None:
@@ -475,6 +484,7 @@ def options_from_args(a: argparse.Namespace) -> SitlOptions:
         jitter_s=a.jitter,
         outages=tuple(a.outage) if a.outage else None,
         signing_key=a.signing_key,
+        gcs_control=a.gcs_control,
         gains=a.gains,
         zenoh_auth=zenoh_auth_file(a.zenoh_auth),
         zenoh_config=zenoh_config_file(a.zenoh_config),

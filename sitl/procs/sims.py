@@ -96,6 +96,7 @@ from tandem.sitl.procs.options import (
 )
 from tandem.sitl.procs.vehicle_params import (
     LOCKSTEP_REFUSAL,
+    UNSIGNED_REFUSAL,
     VEHICLE_CODE,
     apply_sim_param,
     gcs_params,
@@ -369,13 +370,23 @@ def _open(stack: contextlib.ExitStack, opts: SitlOptions, sc, sysid: int, vehicl
         sysid, "quadrotor" if vehicle == "quad" else "rover", remote=opts.gcs_address,
         bind=(opts.host, 0), signing=signing,
         params=gcs_params(sc, vehicle, opts.realtime, _retunable(sc, vehicle)),
-        refuse_param_set=None if opts.realtime else LOCKSTEP_REFUSAL,
+        refuse_param_set=_param_set_refusal(opts, signing is not None),
     )  # fmt: skip
     stack.callback(gcs.close)
     gcs.start_wall_clock()
     session = open_bus(opts.endpoint)
     stack.callback(session.close)
     return link, gcs, session
+
+
+def _param_set_refusal(opts: SitlOptions, signed: bool) -> str | None:
+    """Why this sim refuses every PARAM_SET (None: it takes them): lockstep always; real
+    time from an unsigned ground station unless --gcs-control says so."""
+    if not opts.realtime:
+        return LOCKSTEP_REFUSAL
+    if not signed and not opts.gcs_control:
+        return UNSIGNED_REFUSAL
+    return None
 
 
 def _quad_telemetry(qs: list[float], landed: bool) -> Telemetry:

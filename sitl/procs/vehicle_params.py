@@ -41,6 +41,7 @@ __all__ = [
     "PARAMS",
     "QUAD_PARAMS",
     "UGV_PARAMS",
+    "UNSIGNED_REFUSAL",
     "VEHICLE_CODE",
     "VehicleParam",
     "apply_sim_param",
@@ -55,6 +56,10 @@ Side = Literal["sim", "controller", "fixed"]
 LOCKSTEP_REFUSAL = (
     "lockstep run: a set would make it depend on wall-clock arrival (not reproducible); "
     "use --realtime"
+)
+UNSIGNED_REFUSAL = (
+    "unsigned ground station: parameter changes need signing (--signing-key, the same "
+    "passphrase in the ground station) or --gcs-control"
 )
 VEHICLE_CODE = {"quad": 1, "ugv": 2}  # the /params vehicle column (as /failsafe's)
 
