@@ -17,7 +17,13 @@ from pathlib import Path
 import numpy as np
 
 from tandem.analysis.textfmt import fmt_value
-from tandem.sitl.cli.main import EXIT_NEGATIVE, EXIT_OK, CliError, writable_folder
+from tandem.sitl.cli.main import (
+    EXIT_NEGATIVE,
+    EXIT_OK,
+    CliError,
+    default_run_folder,
+    writable_folder,
+)
 
 __all__ = [
     "check_main",
@@ -553,7 +559,7 @@ def sweep_main(args: argparse.Namespace) -> int:
             "sweep: no noise and no wind: every seed gives the same run; seed 1 only",
             file=sys.stderr,
         )
-    out = args.out or Path("runs") / f"sweep-{base.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    out = args.out or default_run_folder(base.name, prefix="sweep-")  # (kept under runs/)
     writable_folder(out, "--out")
     try:
         resumed = sum(j.key in JobTable(out / "sweep.csv").rows for j in plan.jobs)

@@ -165,6 +165,8 @@ def _import_module(ref: str, module: str, search: tuple[Path, ...]):
         if not path.is_file():
             raise ControllerError(f"controller {ref!r}: no such file {module}")
         spec = importlib.util.spec_from_file_location(f"_tandem_user_{path.stem}", path)
+        if spec is None or spec.loader is None:  # (e.g. /etc/passwd: no loader for it)
+            raise ControllerError(f"controller {ref!r}: {module} is not a Python file")
         mod = importlib.util.module_from_spec(spec)
         try:
             spec.loader.exec_module(mod)
