@@ -15,6 +15,7 @@ import struct
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -27,7 +28,7 @@ from tandem.analysis.errors import AnalysisError
 from tandem.analysis.logformat import reader
 from tandem.comms.mavframe import MSG_ATTITUDE, Framer
 
-CI_INPUTS = 2000  # per target, seed CI_SEED: about 25 s for all 13 on a quiet 2-core machine
+CI_INPUTS = 2000  # per target (a slow one: its `ci_inputs`), seed CI_SEED: ~33 s for all 16
 CI_SEED = 20250611
 
 
@@ -40,8 +41,9 @@ def _close_targets():
 @pytest.mark.parametrize("name", list(targets.TARGETS))
 def test_bounded_fuzz_run(name):
     """Seeds + mutants, CI_INPUTS in all: no exception, no hang, no failed property."""
-    stats = run_fuzz.mutation_run(name, CI_INPUTS, seed=CI_SEED, limit_s=5.0)
-    assert stats["inputs"] == CI_INPUTS
+    inputs = targets.TARGETS[name].ci_inputs or CI_INPUTS
+    stats = run_fuzz.mutation_run(name, inputs, seed=CI_SEED, limit_s=5.0)
+    assert stats["inputs"] == inputs
     assert stats["findings"] == {}, "\n".join(
         f"{k}: {v['count']}x, first input {v['input_hex']}\n{v['traceback']}"
         for k, v in stats["findings"].items()
@@ -227,3 +229,139 @@ def test_gcs_counters_stay_bounded_under_unknown_ids():
     for msgid in range(100_000, 100_000 + targets._GCS_KEYS_MAX + 1):
         head = bytes((1, 0, 0, 0, 255, 190, msgid & 0xFF, (msgid >> 8) & 0xFF, msgid >> 16))
         targets.target_gcs_datagram(b"\xfd" + head + b"\x00\x00\x00")
+
+
+# --- found in analysis/logformat/foxglove.py and sitl/procs/recorder.py --------------------
+
+
+@pytest.mark.parametrize("hex_input", [
+    # ValueError (int(NaN)) at the rx_bad/rx_foreign counts: a /mavlink row with a NaN
+    "0b030b12192027060d141b2201080f161d24030a11181f26050c131a2100070e151c23020910171e2504"
+    "0b12192027060d141b2201080f161d24030a11181f26050c",
+    # OverflowError (int(inf)) there
+    "0b01000102030405060708090a0b0c0d0e0f1011121314",
+    # ValueError, OverflowError at the process code
+    "0b030b12192027060da5dd141b2201080f161d24030a11181f26050c131a2300070e151c2302091017"
+    "1e25040b12192027060d142201080f16b4a51d24030a11181f26050c",
+    "0b030b060d141b2201080f161d24030a11181f26050c131a2100070e151c23020910171e25040b1219"
+    "2027060d141b2201080f161d24030a11181f26050c",
+])  # fmt: skip
+def test_foxglove_a_mavlink_row_with_a_nan_or_infinite_count_makes_no_event(hex_input):
+    """Found by the mutation loop (foxglove_rows): `FoxgloveDeriver._mavlink` took int()
+    of the row's counts and code, and a NaN or infinite one raised (the SITL recorder
+    died on one such row from the bus). Fixed in analysis/logformat/foxglove.py: a row
+    whose code or counts are not finite makes no event; the next good row still does."""
+    from tandem.analysis.logformat.foxglove import FoxgloveDeriver
+
+    targets.target_foxglove_rows(bytes.fromhex(hex_input))
+    d = FoxgloveDeriver()
+    nan_row = np.array([[1.0, 1.0, 5.0, 4.0, np.nan, 0.0, 0.0]])
+    assert d.add("/mavlink", nan_row) == []
+    (msg,) = d.add("/mavlink", np.array([[2.0, 1.0, 6.0, 5.0, 3.0, 0.0, 0.0]]))
+    assert b"3 datagrams dropped" in msg.payload
+
+
+@pytest.mark.parametrize("hex_input", [
+    # a log time past int64 (t_s = 1e15 s: 1e24 ns) on a flat topic's messages
+    "040123020910171e25040b12192027060d",
+    # OverflowError (round(inf)) and ValueError (round(NaN)) in flat_messages
+    "000300070e151c23020910171e25040b12192027060d141b2201080f161d24030a11181f26050c131a21"
+    "00070e151c23020910171e25040b12192027060d141b2201",
+    "0703070e151c23020910171e25040b12192027060d141b2201080f161d24030a11181f26050c131a2100"
+    "070e151c23020910171e25040b12192027060d141b220108",
+    # OverflowError and ValueError in event(): a /failsafe, a /landing row at t_s inf, NaN
+    "0c030c131a2100070e151c23020910171e25040b12192027060d141b2201080f161d24030a11181f2605"
+    "0c131a2100070e151c23020910171e25040b12192027060d",
+    "fd0302091017fe25040b12192027060d141b2201080f161d24030a11181f26050c131a2100070e151c23"
+    "020910171e25040b12192027060d141b2201080f161d2403",
+])  # fmt: skip
+def test_foxglove_a_row_whose_time_is_no_log_time_makes_no_message(hex_input):
+    """Found by the mutation loop (foxglove_rows): a row's t_s of NaN or ±inf raised in
+    round(t_s · 1e9), and t_s ≥ 9.3e9 s made a log time past int64. Fixed in
+    analysis/logformat/foxglove.py: such rows make no message (`add`, `flat_messages`),
+    and `event` clamps its time to [0, MAX_TIME_S]."""
+    targets.target_foxglove_rows(bytes.fromhex(hex_input))
+    from tandem.analysis.logformat.foxglove import (
+        MAX_TIME_S,
+        FoxgloveDeriver,
+        flat_messages,
+    )
+
+    rows = np.zeros((4, 4))
+    rows[:, 0] = (np.nan, np.inf, 1e15, 2.0)
+    (msg,) = flat_messages("/ugv/state", rows)
+    assert msg.log_time_ns == 2_000_000_000
+    d = FoxgloveDeriver()
+    assert d.event(np.inf, 2, "x", "y").log_time_ns == round(MAX_TIME_S * 1e9)
+    assert d.event(np.nan, 2, "x", "y").log_time_ns == 0
+    landing = np.array([[np.inf, 1.0, 0.5, 0.0], [np.nan, 3.0, 0.5, 0.0]])
+    assert d.add("/landing", landing) == []
+
+
+@pytest.mark.parametrize("hex_input", [
+    # ValueError, OverflowError: a /landing event code NaN, inf
+    "0d010003052027060d141b2201080f161d24030a11181f26050c131a2100070e151c23020910171e2504"
+    "0b12192027060d141b2201080f161d24030a",
+    "0d030d141b2201080f161d24030a11181f26050c131a2100070e151c23020910171e25040b1219202706"
+    "0d141b2201080f161d24030a11181f26050c131a2100070e",
+    # a /contact event code NaN, inf
+    "0f030f161d24030a11181f26050c131a2100070e151c23020910171e25040b12192027060d141b220108"
+    "0f161d24030a11181f26050c131a2100070e151c23020910",
+    "0f030f3008161d24030a11181f26050c131a2100070e151c23020910171e25040b12192027060d141b22"
+    "01141b2201",
+    # a /failsafe vehicle code NaN, inf
+    "0c0100010203044ec4d10a1651251e72422b33852977489c2d3ed82cd704c4895e96047d47dc350506"
+    "0708090a0b08090a0b",
+    "0c131a2100070e151c23020910171e25040b12192027060d",
+])  # fmt: skip
+def test_foxglove_an_event_code_that_is_not_finite_makes_no_event(hex_input):
+    """Found by the mutation loop (foxglove_rows): /landing, /contact and /failsafe
+    rows with a NaN or infinite code raised in int(). Fixed: no event for them."""
+    from tandem.analysis.logformat.foxglove import FoxgloveDeriver
+
+    targets.target_foxglove_rows(bytes.fromhex(hex_input))
+    d = FoxgloveDeriver()
+    assert d.add("/contact", np.array([[1.0, np.nan, 0.1, 0.2, 0.3]])) == []
+    assert d.add("/failsafe", np.array([[1.0, 1.0, np.inf, 0.5]])) == []
+    (touch,) = d.add("/contact", np.array([[2.0, 3.0, 0.1, 0.2, 0.3]]))
+    assert b"touchdown on the deck" in touch.payload
+
+
+def test_foxglove_frames_of_infinite_angles_and_huge_positions_are_drawn():
+    """Found in review beside the fuzz findings (the mutation loop needs a quadrotor and a
+    UGV row of the same frame to reach `_frame`): an infinite Euler angle or heading
+    raised in math.sin/cos (ValueError: math domain error), and positions of ±1e308
+    raised OverflowError in math.fsum (the finiteness check). Fixed: such a frame is
+    drawn with 0 for what is not a number, as NaN already was."""
+    import json
+
+    from tandem.analysis.logformat.foxglove import FoxgloveDeriver
+
+    d = FoxgloveDeriver()
+    q = np.zeros((2, 14))
+    q[:, 0] = (0.0, 1.0)
+    q[0, 7], q[1, 1], q[1, 3] = np.inf, 1e308, -1e308  # phi; x, y
+    u = np.zeros((2, 4))
+    u[:, 0] = (0.0, 1.0)
+    u[0, 3] = -np.inf  # heading
+    assert d.add("/quad/state", q) == []
+    msgs = d.add("/ugv/state", u)
+    assert len(msgs) == 8  # two frames, four messages each
+    for m in msgs:
+        json.loads(m.payload)  # strict JSON: no NaN, no Infinity
+
+
+def test_recorder_done_ended_by_of_another_type_is_a_bad_done():
+    """Found by the mutation loop (recorder_done) in the recorder's first done-message
+    check: an `ended_by` that is a JSON object raised TypeError (unhashable) where it was
+    looked up among the known endings. Fixed in sitl/procs/recorder.py (_done_info: a
+    string, then a known ending)."""
+    from tandem.sitl.procs.recorder import _done_info
+
+    data = bytes.fromhex(
+        "027b22656e6465645f6279223a207b2274616e64656d2f6c6f672f726164696f2f6c696e6b223a"
+        "20323030307d7d"
+    )
+    targets.target_recorder_done(data)
+    assert _done_info(data[1:], 100) is None
+    assert _done_info(b'{"ended_by": "peer_silent:ugv-sim", "rows": {}}', 100) is not None

@@ -749,4 +749,3 @@ def test_a_default_realtime_run_refuses_an_unsigned_ground_stations_sets(tmp_pat
     finally:
         gs.close()
     assert len(_rows(out, "/params")) == 0
-

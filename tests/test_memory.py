@@ -81,3 +81,66 @@ def test_a_diverged_run_keeps_its_rows_up_to_the_stop():
 def test_keep_names_only_known_topics():
     with pytest.raises(ValueError, match="unknown topics"):
         run_inprocess(load_scenario("ideal-delay-1s"), keep=("/relative", "/nope"))
+
+
+# --- the SITL recorder: what it holds does not grow with the run (its summary is the same
+# as of every row kept: tests/test_streaming_summary.py) ------------------------------------
+
+
+def _recorder_peak_mb(out, duration_s: float) -> float:
+    """The recorder's peak RSS (VmHWM, MB) over a lockstep `tandem run seed-delay-1s`:
+    its /proc/PID/status read every 20 ms until it exits (its last reading within 20 ms
+    of its end, after the summary)."""
+    import contextlib
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    from tests.conftest import free_tcp_port, free_udp_ports, run_processes
+
+    q, u = free_udp_ports(2)
+    cmd = [sys.executable, "-m", "tandem.sitl.cli", "run", "seed-delay-1s", "--duration",
+           f"{duration_s:g}", "--out", str(out), "--quiet", "--ports", f"{q},{u}",
+           "--zenoh", f"tcp/127.0.0.1:{free_tcp_port()}"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            start_new_session=True)  # fmt: skip
+    peak_kb, pid = 0, None
+    try:
+        while proc.poll() is None:
+            if pid is None:
+                pid = next((p for p, (_, c) in run_processes(proc.pid).items()
+                            if "tandem.sitl.cli" in c
+                            and c[c.index("tandem.sitl.cli") + 1:][:1] == ["recorder"]),
+                           None)  # fmt: skip
+            if pid is not None:
+                with contextlib.suppress(OSError, ValueError):
+                    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+                        if line.startswith("VmHWM:"):
+                            peak_kb = max(peak_kb, int(line.split()[1]))
+            time.sleep(0.02)
+        err = proc.stderr.read().decode(errors="replace")
+        assert proc.returncode == 0, err[-3000:]
+    finally:
+        if proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        proc.stderr.close()
+    assert peak_kb > 0, "never saw the recorder"
+    return peak_kb / 1024.0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_the_recorders_memory_does_not_grow_with_the_run(tmp_path):
+    """The recorder of a 300 s lockstep run peaks within 15 % of a 40 s run's (it kept
+    every row of every topic for the summary: ~1.4 kB a physics step, 221 MB at 40 s,
+    1 GB at 600 s, 5.3 GB at 3600 s; now the rows go to the log as they come and the
+    summary reads what `tandem.sitl.sim.streaming.SummaryStream` keeps: 167 MB, 176 MB,
+    206 MB, the rest of the growth the log writer's chunk index)."""
+    short = _recorder_peak_mb(tmp_path / "short", 40.0)
+    long = _recorder_peak_mb(tmp_path / "long", 300.0)
+    assert long < 1.15 * short, f"40 s: {short:.1f} MB, 300 s: {long:.1f} MB"

@@ -234,13 +234,13 @@ def test_the_printed_factor_is_the_sim_time_over_the_wall_time_beside_it(capsys)
         "error_envelope_rate_per_s": None, "landed": True, "touchdown_time_s": 51.2,
         "descents": 1, "aborts": 0, "log": "run.mcap", "completed": True,
     }  # fmt: skip
-    run_cli._print_human(summary)
+    run_cli._print_human(summary, Path("runs/x"))
     line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("simulated"))
     want = "60 s in 66.50 s wall (0.90x real time; stepping 60.01 s, 1.00x)"
     assert line.split(None, 1)[1] == want
     run_cli._print_human({**summary, "engine": "inprocess", "wall_s": 3.9, "loop_wall_s": None,
                           "completed": False, "ended_by": "overloaded",
-                          "ended_detail": "quad-sim: more than ..."})  # fmt: skip
+                          "ended_detail": "quad-sim: more than ..."}, Path("runs/x"))  # fmt: skip
     out = capsys.readouterr().out
     assert "60 s in 3.90 s wall (15.4x real time)\n" in out
     assert "ended by         overloaded: quad-sim: more than ...\n" in out

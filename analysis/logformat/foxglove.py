@@ -87,6 +87,7 @@ __all__ = [
     "LEVEL_WARNING",
     "LOG_TOPIC",
     "MAX_HELD_FRAMES",
+    "MAX_TIME_S",
     "QUAD_BODY_HEIGHT_M",
     "QUAD_FIX_TOPIC",
     "RATE_HZ",
@@ -124,6 +125,9 @@ _SCHEMA_DIR = Path(__file__).with_name("foxglove_schemas")
 MAX_HELD_FRAMES = 20_000
 QUAD_BODY_HEIGHT_M = 0.1  # the drawn quadrotor's body: 0.3 × 0.2 × 0.1 m, arms 2l across
 _GRID_TOLERANCE = 1e-6  # of a frame: t = k/30 s rounded in float64 still counts as frame k
+# the latest t_s a message can have: its log time in ns fits an int64 (~292 years); a row
+# whose t_s is not finite, negative or later makes no message
+MAX_TIME_S = 9.2e9
 
 
 class FoxgloveMessage(NamedTuple):
@@ -176,6 +180,21 @@ def euler_to_quaternion(phi_rad: float, theta_rad: float, psi_rad: float) -> tup
     )
 
 
+def _good_time(t_s: np.ndarray) -> np.ndarray:
+    """Which t_s can be a message's time (finite, 0 ≤ t_s ≤ MAX_TIME_S)."""
+    return (t_s >= 0.0) & (t_s <= MAX_TIME_S)  # (NaN fails both)
+
+
+def _log_ns(t_s: float) -> int:
+    """A log time (ns) of t_s, clamped to [0, MAX_TIME_S] (NaN: 0)."""
+    return round(min(t_s, MAX_TIME_S) * 1e9) if t_s > 0.0 else 0
+
+
+def _int(v: float) -> int | None:
+    """A code or count of a row as an int; None if it is not finite (or absurdly large)."""
+    return int(v) if abs(v) < 2.0**63 else None  # (NaN fails)
+
+
 def _frame_index(t_s: np.ndarray, rate_hz: float) -> np.ndarray:
     return np.floor(t_s * rate_hz + _GRID_TOLERANCE).astype(np.int64)
 
@@ -197,8 +216,11 @@ def decimate(rows: np.ndarray, last_frame: int, rate_hz: float = RATE_HZ) -> tup
 
 def flat_messages(topic: str, rows: np.ndarray) -> list[FoxgloveMessage]:
     """Rows of a flat topic as its JSON messages (the schema's fields, `null` for what is
-    not finite), log time = t_s: what the live view sends of the flat topics."""
+    not finite), log time = t_s: what the live view sends of the flat topics (a row whose
+    t_s is not finite, negative or past MAX_TIME_S makes none)."""
     cols = TOPICS[topic].columns
+    if len(rows) and not np.all(good := _good_time(rows[:, 0])):
+        rows = rows[good]
     head = ["{"] + [f',"{c}":' for c in cols[1:]]
     head[0] = f'{{"{cols[0]}":'
     out = []
@@ -206,7 +228,7 @@ def flat_messages(topic: str, rows: np.ndarray) -> list[FoxgloveMessage]:
         text = "".join(
             h + (repr(v) if math.isfinite(v) else "null") for h, v in zip(head, row, strict=True)
         )
-        out.append(FoxgloveMessage(topic, max(0, round(row[0] * 1e9)), (text + "}").encode()))
+        out.append(FoxgloveMessage(topic, _log_ns(row[0]), (text + "}").encode()))
     return out
 
 
@@ -268,7 +290,11 @@ class FoxgloveDeriver:
     # ------------------------------------------------------------ rows in
 
     def add(self, topic: str, rows: np.ndarray) -> list[FoxgloveMessage]:
-        """The messages that the rows of one topic (n, m: t_s first) complete."""
+        """The messages that the rows of one topic (n, m: t_s first) complete. Rows of any
+        values: one whose t_s is not finite, negative or past MAX_TIME_S is left out, a
+        code that is not finite makes no event, a value that is not a number is drawn as 0."""
+        if len(rows) and not np.all(good := _good_time(rows[:, 0])):
+            rows = rows[good]
         if not len(rows):
             return []
         if topic in self._held:
@@ -277,8 +303,9 @@ class FoxgloveDeriver:
         return handler(self, rows) if handler is not None else []
 
     def event(self, t_s: float, level: int, name: str, text: str) -> FoxgloveMessage:
-        """A foxglove.Log message at sim time t_s (level: LEVEL_INFO, ...; name: who says it)."""
-        t_ns = max(0, round(t_s * 1e9))
+        """A foxglove.Log message at sim time t_s (level: LEVEL_INFO, ...; name: who says it;
+        a t_s outside [0, MAX_TIME_S] is clamped to it, NaN to 0)."""
+        t_ns = _log_ns(float(t_s))
         payload = json.dumps(
             {
                 "timestamp": {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000},
@@ -321,6 +348,9 @@ class FoxgloveDeriver:
         ts = _stamp(t_ns)
         x, y, z, phi, theta, psi = q[_QI].tolist()
         ux, uy, heading = u[_UI].tolist()
+        if not all(map(math.isfinite, (phi, theta, psi, heading))):  # (math.sin(inf) raises)
+            phi, theta, psi, heading = (a if math.isfinite(a) else math.nan
+                                        for a in (phi, theta, psi, heading))  # fmt: skip
         top = self.geometry.deck_top_m
         ex, ey = x - ux, y - uy
         exy = math.hypot(ex, ey)
@@ -341,7 +371,7 @@ class FoxgloveDeriver:
             (-heading) % _TWO_PI,
         )
         vals = (x, y, z, ux, uy, lat_q, lon_q, alt_q, lat_u, lon_u, alt_u, exy, *v)
-        if not math.isfinite(math.fsum(vals)):  # the schemas take numbers only: 0 for NaN
+        if not all(map(math.isfinite, vals)):  # the schemas take numbers only: 0 for NaN
             vals = tuple(a if math.isfinite(a) else 0.0 for a in vals)
         (
             x,
@@ -479,7 +509,7 @@ class FoxgloveDeriver:
         ev, est, ab = (_col("/landing", n) for n in ("event", "est_error_m", "aborts"))
         out = []
         for r in rows:
-            e, err = int(r[ev]), _m(r[est])
+            e, err = _int(r[ev]), _m(r[est])
             if e == 1:
                 out.append(
                     self.event(
@@ -492,7 +522,7 @@ class FoxgloveDeriver:
                         r[0],
                         LEVEL_WARNING,
                         "quad-ctrl",
-                        f"descent aborted (abort {int(r[ab])}, estimated error {err})",
+                        f"descent aborted (abort {_int(r[ab])}, estimated error {err})",
                     )
                 )
             elif e == 3:
@@ -504,11 +534,12 @@ class FoxgloveDeriver:
         out = []
         for r in rows:
             where = f"offset {_m(r[off])} (dx {_m(r[dx])}, dy {_m(r[dy])})"
-            if int(r[ev]) == 3:
+            e = _int(r[ev])
+            if e == 3:
                 out.append(
                     self.event(r[0], LEVEL_INFO, "quad-sim", f"touchdown on the deck, {where}")
                 )
-            elif int(r[ev]) == 4:
+            elif e == 4:
                 out.append(
                     self.event(
                         r[0],
@@ -523,9 +554,11 @@ class FoxgloveDeriver:
         veh, st, age = (_col("/failsafe", n) for n in ("vehicle", "state", "peer_age_s"))
         out = []
         for r in rows:
-            what, name = _VEHICLE.get(int(r[veh]), (f"vehicle {int(r[veh])}", "controller"))
+            v, s = _int(r[veh]), _int(r[st])
+            if v is None or s is None:  # (no code: no event)
+                continue
+            what, name = _VEHICLE.get(v, (f"vehicle {v}", "controller"))
             a = f"{r[age]:.3f} s" if math.isfinite(r[age]) else "none yet"
-            s = int(r[st])
             if s == 1:
                 out.append(
                     self.event(
@@ -549,8 +582,9 @@ class FoxgloveDeriver:
         c = {n: _col("/mavlink", n) for n in ("process", "rx_bad", "rx_foreign")}
         out = []
         for r in rows:
-            p = int(r[c["process"]])
-            bad, foreign = int(r[c["rx_bad"]]), int(r[c["rx_foreign"]])
+            p, bad, foreign = (_int(r[c[k]]) for k in ("process", "rx_bad", "rx_foreign"))
+            if p is None or bad is None or foreign is None:  # (not counts: no event)
+                continue
             new = bad + foreign - self._drops.get(p, 0)  # (stale: lockstep's re-sends)
             if new > 0:
                 out.append(

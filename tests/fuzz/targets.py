@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from tandem.analysis.errors import AnalysisError
+from tandem.analysis.logformat import foxglove as foxglove_mod
 from tandem.analysis.logformat import reader as logreader
 from tandem.analysis.logformat.schema import TOPICS
 from tandem.comms import bus, gcs, mavframe, peerlink, simlink
@@ -54,7 +55,9 @@ from tandem.comms.mavframe import (
 from tandem.sitl import scenario as scenario_mod
 from tandem.sitl.procs import controller as ctrl_proc
 from tandem.sitl.procs import radio as radio_proc
-from tandem.sitl.sim import control_step
+from tandem.sitl.procs import recorder as recorder_mod
+from tandem.sitl.procs import rowcheck
+from tandem.sitl.sim import control_step, streaming
 
 __all__ = ["TARGETS", "Finding", "Target", "close_all"]
 
@@ -82,6 +85,7 @@ class Target:
     counters: Callable[[], dict[str, int]]  # the code's own rejection counters so far
     max_len: int = 4096
     notes: str = ""
+    ci_inputs: int | None = None  # tests/test_fuzz.py's count for a slow target (else its own)
 
 
 def _src(*mods) -> tuple[str, ...]:
@@ -1066,6 +1070,406 @@ def _log_counters() -> dict[str, int]:
     return dict(_LOG_OUTCOMES)
 
 
+# ------------------------------------------------- Foxglove conversion of log rows
+
+_FLOATS_ROW = (0.0, -0.0, 1.0, -1.0, 0.5, 2.0, 3.0, 4.0, 6.0, 7.0, 30.0, 1e-9, 5e-324,
+               1e9, 1e12, 1e15, 1e300, -1e300, 1.7e308, -1.7e308, math.inf, -math.inf,
+               math.nan, 2.0**53, 2.0**63, 9.3e9, 1.5e10, 0.999999, 1 / 30, math.pi,
+               -math.pi, 1e-300)  # fmt: skip
+_TOPIC_NAMES = list(TOPICS)
+
+
+def _rows_of(data: bytes, ncols: int) -> np.ndarray:
+    """data[0] even: float64 rows of the bytes (the whole rows in them); odd: each byte
+    one value of `_FLOATS_ROW` (or, past it, the byte / 8), t_s made non-decreasing."""
+    if not data:
+        return np.empty((0, ncols))
+    body = data[1:]
+    if data[0] % 2 == 0:
+        n = len(body) // (8 * ncols)
+        return np.frombuffer(body[: 8 * ncols * n], dtype=np.float64).reshape(n, ncols)
+    vals = [_FLOATS_ROW[b] if b < len(_FLOATS_ROW) else b / 8.0 for b in body]
+    n = len(vals) // ncols
+    rows = np.array(vals[: n * ncols], dtype=np.float64).reshape(n, ncols)
+    if n and data[0] % 4 == 1:
+        rows[:, 0] = np.cumsum(np.abs(np.nan_to_num(rows[:, 0], posinf=1.0, neginf=1.0)))
+    return rows
+
+
+class _FoxState:
+    deriver = None
+    calls = 0
+
+
+_FOX = Counter()
+
+
+def _json_message(m) -> None:
+    _require(isinstance(m.log_time_ns, int) and 0 <= m.log_time_ns < 2**63,
+             f"{m.topic}: a log time that is not an int64 ≥ 0")  # fmt: skip
+    try:
+        json.loads(m.payload, parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
+    except ValueError as exc:
+        raise Finding(f"{m.topic}: payload is not strict JSON") from exc
+
+
+def target_foxglove_rows(data: bytes) -> None:
+    """`FoxgloveDeriver.add` (one deriver across inputs, as a log's; a new one every 512
+    inputs), `flat_messages` and `event` on rows of any values of the topic data[0]
+    picks (`_rows_of(data[1:])`: raw float64 or values from a table of edge cases): never
+    raises; every message's log time is a uint64 and its payload strict JSON (no NaN,
+    no infinities); rows whose t_s cannot be a log time make no message."""
+    foxglove = foxglove_mod
+    if len(data) < 2:
+        return
+    with np.errstate(all="ignore"):  # (numpy's overflow warnings of edge values)
+        _foxglove_rows(foxglove, data)
+
+
+def _foxglove_rows(foxglove, data: bytes) -> None:
+    if _FoxState.deriver is None or _FoxState.calls % 512 == 0:
+        _FoxState.deriver = foxglove.FoxgloveDeriver()
+    _FoxState.calls += 1
+    topic = _TOPIC_NAMES[data[0] % len(_TOPIC_NAMES)]
+    rows = _rows_of(data[1:], len(TOPICS[topic].columns))
+    msgs = _FoxState.deriver.add(topic, rows)
+    msgs += foxglove.flat_messages(topic, rows)
+    if len(rows):
+        msgs.append(_FoxState.deriver.event(float(rows[0, 0]), foxglove.LEVEL_INFO, "fuzz", "x"))
+    for m in msgs:
+        _json_message(m)
+    good = np.isfinite(rows[:, 0]) & (rows[:, 0] >= 0) if len(rows) else rows[:, 0] > 0
+    _FOX["rows"] += len(rows)
+    _FOX["rows_bad_time"] += int(len(rows) - np.sum(good))
+    _FOX["messages"] += len(msgs)
+    held = _FoxState.deriver._held
+    _require(all(len(h) <= foxglove.MAX_HELD_FRAMES for h in held.values()), "held frames")
+
+
+def _fox_seeds() -> list[bytes]:
+    rows = logreader.read_log(CORPUS / "seed-delay-1s-0.01s.mcap").rows
+    out = []
+    for i, topic in enumerate(_TOPIC_NAMES):
+        r = rows.get(topic)
+        if r is not None and len(r):
+            out.append(bytes([i, 0]) + np.ascontiguousarray(r[:40]).tobytes())
+        out.append(bytes([i, 1]) + bytes(range(len(TOPICS[topic].columns) * 3)))
+        out.append(bytes([i, 3]) + bytes((k * 7 + i) % 40 for k in range(64)))
+    return out
+
+
+# ----------------------------------------------------------- the recorder's inbox
+
+# the summary's series file (memory-backed where there is /dev/shm: one per input)
+_SHM = "/dev/shm" if os.path.isdir("/dev/shm") else None
+_REC_DIR = Path(tempfile.mkdtemp(prefix="tandem-fuzz-recorder-", dir=_SHM))
+_REC = Counter()
+_REC_DURATION_S = 300.0  # long enough for the summary's tail (3 windows of 20 s past 150 s)
+
+
+class _CapturingWriter:
+    """A real `LogWriter` (Foxglove topics on) that also keeps every block it writes."""
+
+    def __init__(self, path: Path) -> None:
+        from tandem.analysis.logformat.writer import LogWriter
+
+        self.inner = LogWriter(path, foxglove=True)
+        self.blocks: dict[str, list[np.ndarray]] = {}
+        self.last_time_s = self.inner.last_time_s
+
+    def add_rows(self, topic: str, rows) -> int:
+        self.blocks.setdefault(topic, []).append(np.array(rows))
+        return self.inner.add_rows(topic, rows)
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+_REC_SCENARIO: list = []
+
+
+def _rec_scenario():
+    if not _REC_SCENARIO:
+        from tandem.sitl.scenario import load_scenario, with_overrides
+
+        _REC_SCENARIO.append(
+            with_overrides(load_scenario("seed-delay-1s"), duration_s=_REC_DURATION_S)
+        )
+    return _REC_SCENARIO[0]
+
+
+def _rec_keys() -> list[tuple[str, int]]:
+    """Every key the recorder hears, with its rows' column count, then some it must
+    refuse (their count made up)."""
+    from tandem.comms import keys
+    from tandem.sitl.procs.options import RADIO_USED_COLUMNS
+
+    recorder = recorder_mod
+    out = [(keys.log(t), len(c.columns)) for t, c in TOPICS.items()
+           if t not in keys.SHARED_LOG_TOPICS]  # fmt: skip
+    out += [(keys.log(t, p), len(TOPICS[t].columns)) for t in keys.SHARED_LOG_TOPICS
+            for p in recorder.VEHICLES]  # fmt: skip
+    out += [(keys.radio_used(v), len(RADIO_USED_COLUMNS)) for v in ("ugv", "quad")]
+    out += [(keys.done(p), 0) for p in recorder.PRODUCERS]
+    out += [(keys.stopping(p), 0) for p in recorder.PRODUCERS]
+    out += [(keys.log("/mavlink", "radio"), 7), (keys.log("") + "/nope", 2),
+            (keys.done("old-ctrl"), 0), (keys.stopping("stranger"), 0),
+            (keys.LOG_INTERNAL_ALL[:-2] + "radio_used/x", 3)]  # fmt: skip
+    return out
+
+
+_REC_KEYS: list[tuple[str, int]] = []
+
+
+def _rec_messages(data: bytes) -> list[tuple[str, bytes]]:
+    """data as messages: [key index][mode][length][payload] repeated. Mode bit 0 clear:
+    the payload as it is; set: rows of the key's columns from the payload (`_rows_of`:
+    bit 1 set, values from the table of edge cases, else raw float64) and, with bit 2,
+    their t_s from the key's own clock, 2^(mode >> 3) ms a row (so that each sim's rows
+    and each controller's radio-use rows reach the joins at the same steps)."""
+    if not _REC_KEYS:
+        _REC_KEYS.extend(_rec_keys())
+    out, i, clock = [], 0, {}
+    while i + 3 <= len(data) and len(out) < 64:
+        key, ncols = _REC_KEYS[data[i] % len(_REC_KEYS)]
+        mode, n = data[i + 1], data[i + 2]
+        payload = data[i + 3 : i + 3 + n]
+        i += 3 + n
+        if mode % 2 == 0 or not ncols:
+            out.append((key, bytes(payload)))
+            continue
+        rows = _rows_of(bytes([mode >> 1]) + payload, ncols).copy()
+        if len(rows) and mode & 4:
+            step = 0.001 * 2.0 ** (mode >> 3)
+            rows[:, 0] = clock.get(key, 0.0) + step * np.arange(1, len(rows) + 1)
+            clock[key] = float(rows[-1, 0])
+        out.append((key, rows.tobytes()))
+    return out
+
+
+def _old_summary(sc, blocks: dict[str, list[np.ndarray]]) -> dict:
+    """What the recorder computed before it streamed: every row kept, four topics sorted
+    (stable), `record_of_rows`, `summarize` (the /relative numbers of it)."""
+    from tandem.sitl.sim.summary import record_of_rows, summarize
+
+    rows = {t: np.concatenate(blocks[t]) if blocks.get(t) else np.empty((0, len(c.columns)))
+            for t, c in TOPICS.items()}  # fmt: skip
+    for t in ("/quad/state", "/ugv/state", "/relative", "/mavlink"):
+        rows[t] = rows[t][np.argsort(rows[t][:, 0], kind="stable")]
+    return summarize(record_of_rows(sc, "sitl-lockstep", rows, 1.0), "run.mcap")
+
+
+_REL_KEYS = ("end_time_s", "final_xy_error_m", "max_xy_error_m", "rms_xy_error_m",
+             "rms_xy_error_second_half_m", "error_envelope_rate_per_s", "trend",
+             "tail_amplitude_m", "landed", "touchdown_time_s", "touchdown_offset_m",
+             "descents", "aborts", "below_deck_outside_footprint")  # fmt: skip
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b or (math.isnan(a) and math.isnan(b))
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(map(_same, a, b))
+    return a == b
+
+
+def target_recorder_rows(data: bytes) -> None:
+    """The recorder's `Recording` (its whole inbox handling, without Zenoh) on a sequence
+    of messages (`_rec_messages`) on any of its keys: log rows, radio-use rows, done and
+    stopping messages, and keys it must refuse; then the end of the run (`finish`,
+    `summary`), with a real `LogWriter` and its Foxglove topics. Never raises; every
+    message is taken or counted in `rejected` (exactly one of the two); what the summary
+    says of the rows is what `summarize` of every row taken says (the streamed
+    statistics are the whole rows' to the bit)."""
+    with np.errstate(all="ignore"):  # (numpy's overflow warnings of edge values)
+        _recorder_rows(recorder_mod, data)
+
+
+def _recorder_rows(recorder, data: bytes) -> None:
+    msgs = _rec_messages(data)
+    sc = _rec_scenario()
+    writer = _CapturingWriter(_REC_DIR / "run.mcap")
+    rlog = recorder.log
+    rlog.disabled = True  # its warnings counted in `rejected`, not printed
+    block = streaming.BLOCK_ROWS
+    streaming.BLOCK_ROWS = 128  # the smallest: the block-wise sums cross many blocks
+    rec_state = recorder.Recording(sc, writer, spill_dir=_REC_DIR)
+    try:
+        for key, payload in msgs:
+            rej0 = sum(r["batches"] for r in rec_state.rejected.table.values())
+            got0 = sum(rec_state.received.values())
+            done0 = len(rec_state.done)
+            rec_state.handle(key, payload)
+            rej = sum(r["batches"] for r in rec_state.rejected.table.values()) - rej0
+            took = sum(rec_state.received.values()) > got0 or len(rec_state.done) > done0
+            if "/ctl/stopping/" in key:
+                _require(rej in (0, 1), "a stopping message counted twice")
+            else:
+                _require(rej + took == 1, f"{key}: taken {took}, rejected {rej} times")
+            _REC["taken" if took else "rejected" if rej else "stopping"] += 1
+        rec_state.flush(force_all=True)
+        rec = rec_state.finish("sitl-lockstep", 1.0)
+        summary = rec_state.summary(rec, "run.mcap")
+        json.dumps(summary)
+        _require(summary["rejected"] == rec_state.rejected.table, "rejected table")
+        old = _old_summary(sc, writer.blocks)
+        for k in _REL_KEYS:
+            _require(_same(summary[k], old[k]), f"{k}: streamed, not the whole rows'")
+        _REC["relative_rows"] += rec_state.stream.relative.n
+        _REC["summaries"] += 1
+        _REC["tails"] += summary["error_envelope_rate_per_s"] is not None
+    finally:
+        rec_state.close()
+        writer.inner.close()
+        streaming.BLOCK_ROWS = block
+        rlog.disabled = False
+    for reason in (r for t in rec_state.rejected.table.values() for r in t["reasons"]):
+        _REC["reason: " + reason] += 1
+
+
+def _rec_seeds() -> list[bytes]:
+    """Runs in small: each sim's rows on the physics grid (t_s from its clock), radio-use
+    rows, a touchdown, a landing event, a /mavlink row, done and stopping messages."""
+    if not _REC_KEYS:
+        _REC_KEYS.extend(_rec_keys())
+    idx = {k: i for i, (k, _) in enumerate(_REC_KEYS)}
+    from tandem.comms import keys
+
+    def msg(key: str, mode: int, payload: bytes) -> bytes:
+        return bytes([idx[key], mode, len(payload)]) + payload
+
+    def table(ncols: int, n: int, k: int) -> bytes:  # finite values; codes 0 (or 1) last
+        row = [0] + [2 + (k + j) % 9 for j in range(ncols - 2)] + [0]
+        return bytes(row * n)
+
+    quad, ugv = keys.log("/quad/state"), keys.log("/ugv/state")
+    used_u, used_q = keys.radio_used("ugv"), keys.radio_used("quad")
+    out = []
+    for e in (0, 4, 10):  # clock steps of 1, 16 and 1024 ms
+        mode = 1 | 2 | 4 | (e << 3)
+        seq = b""
+        for k in range(14 if e == 10 else 4):
+            seq += msg(quad, mode, table(14, 12, k)) + msg(ugv, mode, table(4, 12, k + 1))
+        seq += msg(used_u, mode, table(3, 5, 0)) + msg(used_q, mode, table(3, 5, 1))
+        out.append(seq)
+    contact = np.array([[2.0, 3.0, 0.1, 0.2, 0.22], [2.5, 4.0, 0.6, 0.2, 0.63]])
+    landing = np.array([[1.5, 1.0, 0.3, 0.0], [1.7, 2.0, np.nan, 1.0]])
+    mav = np.array([[1.0, 1.0, 5.0, 4.0, 0.0, 0.0, 0.0], [1.0, 5.0, 5.0, 0.0, 2.0, 0.0, 1.0]])
+    extra = (msg(keys.log("/contact"), 0, contact.tobytes())
+             + msg(keys.log("/landing"), 0, landing.tobytes())
+             + msg(keys.log("/mavlink", "quad-sim"), 0, mav.tobytes()))  # fmt: skip
+    out[-1] += extra
+    done = json.dumps({"ended_by": "duration", "end_time_s": 1.0, "rows": {quad: 3},
+                       "cpu_s": 0.5}).encode()  # fmt: skip
+    out.append(out[0] + msg(keys.done("quad-sim"), 0, done))
+    out.append(msg(keys.stopping("radio"), 0, b'{"signal": 15}') + extra)
+    return out
+
+
+def _rec_counters() -> dict[str, int]:
+    return dict(_REC)
+
+
+# ---------------------------------------------------------- done and stopping messages
+
+_DONE = Counter()
+
+
+class _NullWriter:
+    """A log writer that writes nothing (what `Recording` calls of a `LogWriter`)."""
+
+    def __init__(self) -> None:
+        self.last_time_s: dict[str, float] = {}
+
+    def add_rows(self, topic, rows) -> int:
+        return len(rows)
+
+    def add_event(self, *a) -> None:
+        pass
+
+    def flush(self) -> None:
+        pass
+
+    def metadata(self, name, value) -> None:
+        json.dumps(value)
+
+
+def target_recorder_done(data: bytes) -> None:
+    """A done (data[0] even) or stopping message (odd) of the process data[0] // 2 picks
+    (among the run's and a stranger), payload data[1:], to a new `Recording`, then the
+    run's end and its summary: never raises; a done message is taken (and its row counts
+    expected) or counted "bad_done" / "unknown_key"; the summary is strict JSON (no NaN
+    or infinity from a done message) and its port_drops counts whole numbers."""
+    from tandem.comms import keys
+
+    recorder = recorder_mod
+    if not data:
+        return
+    names = [*recorder.PRODUCERS, "stranger"]
+    name = names[(data[0] // 2) % len(names)]
+    key = keys.done(name) if data[0] % 2 == 0 else keys.stopping(name)
+    rlog = recorder.log
+    rlog.disabled = True
+    rec_state = recorder.Recording(_rec_scenario(), _NullWriter(), spill_dir=_REC_DIR)
+    try:
+        rec_state.handle(key, data[1:])
+        rej = rec_state.rejected.table
+        if data[0] % 2 == 0:
+            _require((name in rec_state.done) != bool(rej), "done: taken or counted")
+        for t in rej.values():
+            for r in t["reasons"]:
+                _DONE[r] += 1
+        _DONE["taken" if name in rec_state.done else "not taken"] += 1
+        rec = rec_state.finish("sitl-lockstep", 1.0)
+        summary = rec_state.summary(rec, "run.mcap")
+        try:
+            json.dumps(summary, allow_nan=False)
+        except ValueError as exc:
+            raise Finding(f"summary is not strict JSON: {exc}") from None
+        for port in summary["port_drops"].values():
+            _require(all(type(port[k]) is int and port[k] >= 0 for k in
+                         ("tx", "rx", "rx_bad", "rx_stale", "rx_foreign", "dropped")),
+                     "port counts")  # fmt: skip
+        for k, n in rec_state.expected.items():
+            _require(type(n) is int and 0 <= n <= rec_state.max_rows, f"expected {k}: {n!r}")
+    finally:
+        rec_state.close()
+        rlog.disabled = False
+
+
+def _done_seeds() -> list[bytes]:
+    from tandem.comms import keys
+
+    link = {"tx": 30, "rx": 10, "rx_bad": 0, "rx_stale": 1, "rx_foreign": 0, "rx_dup": 0,
+            "tx_resend": 1}  # fmt: skip
+    sim = {"ended_by": "duration", "end_time_s": 10.0,
+           "ports": {"quad-sim/ctrl": {"address": "127.0.0.1:5760", **link},
+                     "quad-sim/gcs": {"address": "127.0.0.1:14550", "tx": 5, "rx": 0,
+                                      "rx_bad": 1, "rx_stale": 0, "rx_foreign": 2,
+                                      "detail": {"rx_datagrams": 3}}},
+           "counters": link, "gcs": {"rx.HEARTBEAT": 1}, "loop_wall_s": 1.5,
+           "ugv_truth_rejected": 0, "cpu_s": 2.0,
+           "rows": {keys.log("/quad/state"): 10001,
+                    keys.log("/mavlink", "quad-sim"): 22}}  # fmt: skip
+    ctrl = {"counters": link, "radio_duplicates": 0, "radio_future": 0,
+            "radio_rx": {"bad_messages": 0}, "radio_tx_frames": 100, "cpu_s": 1.0,
+            "rows": {keys.log("/quad/command"): 1001, keys.radio_used("quad"): 900}}  # fmt: skip
+    radio = {"counts": {"delivered": 2000, "late": 0}, "frames": {}, "cpu_s": 0.3,
+             "rows": {keys.log("/radio/link"): 2000}}  # fmt: skip
+    silent = {"ended_by": "peer_silent:quad-ctrl", "ended_detail": "no answer",
+              "end_time_s": 3.5, "rows": {}}  # fmt: skip
+    # (data[0]: 0 quad-sim's done, 2 ugv-sim's, 4 quad-ctrl's, 8 the radio's, 10 a stranger's;
+    # 1 and 9: quad-sim's and the radio's stopping messages)
+    return [bytes([0]) + json.dumps(sim).encode(), bytes([2]) + json.dumps(silent).encode(),
+            bytes([4]) + json.dumps(ctrl).encode(), bytes([8]) + json.dumps(radio).encode(),
+            bytes([1]) + b'{"signal": 15}', bytes([9]) + b'{"signal": 2}',
+            bytes([10]) + b"{}"]  # fmt: skip
+
+
+def _done_counters() -> dict[str, int]:
+    return dict(_DONE)
+
+
 # ------------------------------------------------------------------------ registry
 
 _MAVFRAME = _src(mavframe)
@@ -1103,5 +1507,11 @@ TARGETS: dict[str, Target] = {
                _scenario_counters("struct"), 512),
         Target("logread", target_logread, _src(logreader), _mcap_seeds, _log_counters,
                64 * 1024),
+        Target("foxglove_rows", target_foxglove_rows, _src(foxglove_mod), _fox_seeds,
+               lambda: dict(_FOX), 4096),
+        Target("recorder_rows", target_recorder_rows, _src(recorder_mod, rowcheck, streaming),
+               _rec_seeds, _rec_counters, 4096, ci_inputs=600),  # ~7 ms an input
+        Target("recorder_done", target_recorder_done, _src(recorder_mod), _done_seeds,
+               _done_counters, 4096),
     )
 }  # fmt: skip
