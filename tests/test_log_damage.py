@@ -14,11 +14,11 @@ import functools
 import io
 import json
 import os
+import signal
 import struct
 import subprocess
 import sys
 import tempfile
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -113,21 +113,30 @@ def _bomb(compression: str) -> bytes:
     return zstandard.ZstdCompressor(write_content_size=False).compress(bytes(BOMB_BYTES))
 
 
+# Runs the command and prints the peak RSS (KiB) of it alone: a process's ru_maxrss
+# survives exec, so a command forked straight from a pytest worker grown to gigabytes
+# would report the worker's size; this small parent forks it instead.
+_PEAK = (
+    "import resource, subprocess, sys\n"
+    "r = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL)\n"
+    "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)\n"
+    "sys.exit(r.returncode)\n"
+)
+
+
 def _tandem(*argv: str, timeout_s: float = 120.0) -> tuple[int, str, int]:
-    """Exit status, stderr and peak RSS (bytes) of `tandem argv` in a process of its own
-    (os.wait4: this child's own peak, not the largest of every child so far)."""
-    with tempfile.TemporaryFile() as err:
-        p = subprocess.Popen([sys.executable, "-m", "tandem.sitl.cli", *argv],
-                             stdout=subprocess.DEVNULL, stderr=err)  # fmt: skip
-        killer = threading.Timer(timeout_s, p.kill)
-        killer.start()
-        try:
-            _, status, usage = os.wait4(p.pid, 0)
-        finally:
-            killer.cancel()
-        p.returncode = os.waitstatus_to_exitcode(status)
-        err.seek(0)
-        return p.returncode, err.read().decode(), usage.ru_maxrss * 1024
+    """Exit status, stderr and peak RSS (bytes) of `tandem argv` alone (`_PEAK`)."""
+    p = subprocess.Popen(
+        [sys.executable, "-c", _PEAK, sys.executable, "-m", "tandem.sitl.cli", *argv],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )  # fmt: skip
+    try:
+        out, err = p.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+        out, err = p.communicate()
+    return p.returncode, err, int(out.strip() or 0) * 1024
 
 
 def _write(tmp_path: Path, name: str, data: bytes) -> Path:

@@ -130,6 +130,9 @@ FLUSH_S = 0.5
 FLUSH_ROWS = 5000
 COMPLETE_TIMEOUT_S = 10.0  # wall seconds to wait for rows announced but not yet in
 DIED_GRACE_S = 0.3  # a token gone without a done message: wait this long for a better word
+# ... under `tandem run`, whose word (a death it saw, with the signal) is on its way:
+# longer, for a launcher slowed by a loaded machine
+LAUNCHER_GRACE_S = 2.0
 CUT_GRACE_S = 8.0  # cut short: wait at most this long for the vehicles' end (> launcher's 5 s)
 DRAIN_S = 0.2  # cut short: then take rows in flight until none came for this long
 DRAIN_MAX_S = 1.0  # ... or for at most this long (a process still running keeps sending)
@@ -541,7 +544,8 @@ def recorder_main(
                 keys.alive("*"), _on_token(inbox), history=True
             ),
         ]
-        watch_launcher_word(lambda word: inbox.put((_WORD, word)))
+        if watch_launcher_word(lambda word: inbox.put((_WORD, word))):
+            rec_state.end.grace_s = LAUNCHER_GRACE_S
         ready_q = session.declare_queryable(
             keys.RECORDER_READY, lambda q: q.reply(keys.RECORDER_READY, "yes")
         )
@@ -809,6 +813,7 @@ class _Ending:
     def __init__(self) -> None:
         self.cause: str | None = None
         self.detail: str | None = None
+        self.grace_s = DIED_GRACE_S  # how long a tentative death waits for a better word
         self._at = 0.0
         self._gone: dict[str, float] = {}  # producer → when its token went (no done then)
         self._seen: set[str] = set()  # producers whose token we saw
@@ -842,9 +847,9 @@ class _Ending:
         if self.cause is not None or not self._gone:
             return
         first = min(self._gone.values())
-        if time.monotonic() - first < DIED_GRACE_S:
+        if time.monotonic() - first < self.grace_s:
             return
-        names = sorted(n for n, t in self._gone.items() if t - first < DIED_GRACE_S)
+        names = sorted(n for n, t in self._gone.items() if t - first < self.grace_s)
         if len(names) > 1:
             self._set("bus_lost", f"{', '.join(names)} left the Zenoh network at once")
         else:
@@ -857,7 +862,7 @@ class _Ending:
     def accounted(self, names, done: dict) -> bool:
         """Whether each of names has ended: its done message, its token gone, or (once a
         cause is DIED_GRACE_S old) no token ever seen: it never got ready, so sent no row."""
-        never = self.cause is not None and self.waited_s() > DIED_GRACE_S
+        never = self.cause is not None and self.waited_s() > self.grace_s
         return all(n in done or n in self._gone or (never and n not in self._seen)
                    for n in names)  # fmt: skip
 
