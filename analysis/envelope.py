@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["EnvelopeFit", "envelope_rate"]
+__all__ = ["EnvelopeFit", "envelope_rate", "fit_window_peaks"]
 
 
 @dataclass(frozen=True)
@@ -49,7 +49,18 @@ def envelope_rate(
     idx = np.minimum(((t - t[0]) // window_s).astype(int), n_win - 1)
     peaks = np.full(n_win, -np.inf)
     np.maximum.at(peaks, idx, e)
-    centers = t[0] + (np.arange(n_win) + 0.5) * window_s
+    slope, se = fit_window_peaks(peaks, float(t[0]), window_s, floor)
+    return EnvelopeFit(slope, window_s, float(t[0]), float(t[-1]), n_win, se)
+
+
+def fit_window_peaks(
+    peaks: np.ndarray, t0_s: float, window_s: float, floor: float = 1e-12
+) -> tuple[float, float]:
+    """The rate (1/s) of log(peaks) against the windows' centres (window k covers
+    t0_s + [k, k + 1)·window_s), and its standard error (0 for three windows or fewer).
+    peaks: shape (n_win,), n_win ≥ 3 (the streamed summary fits its own peaks here too)."""
+    n_win = len(peaks)
+    centers = t0_s + (np.arange(n_win) + 0.5) * window_s
     y = np.log(np.maximum(peaks, floor))
     (slope, intercept) = np.polyfit(centers, y, 1)
     se = 0.0
@@ -57,4 +68,4 @@ def envelope_rate(
         resid = y - (slope * centers + intercept)
         sxx = float(np.sum((centers - centers.mean()) ** 2))
         se = float(np.sqrt(np.sum(resid**2) / (n_win - 2) / sxx)) if sxx > 0 else 0.0
-    return EnvelopeFit(float(slope), window_s, float(t[0]), float(t[-1]), n_win, se)
+    return float(slope), se

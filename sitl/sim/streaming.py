@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from tandem.analysis.envelope import fit_window_peaks
 from tandem.analysis.logformat.schema import EVENT_BELOW_DECK, EVENT_TOUCHDOWN, TOPICS
 from tandem.analysis.trend import FIT_WINDOWS, MIN_TAIL_WINDOWS, STEADY_RATE_PER_S, TailTrend
 
@@ -317,16 +318,8 @@ class SummaryStream:
             t, e = rows[keep, 0], e[keep]
             idx = np.minimum(((t - t0) // window_s).astype(int), n_win - 1)
             np.maximum.at(peaks, idx, e)
-        # from here on, `envelope_rate`'s own lines, on the same peaks
-        centers = t0 + (np.arange(n_win) + 0.5) * window_s
-        y = np.log(np.maximum(peaks, floor))
-        (slope, intercept) = np.polyfit(centers, y, 1)
-        se = 0.0
-        if n_win > 3:
-            resid = y - (slope * centers + intercept)
-            sxx = float(np.sum((centers - centers.mean()) ** 2))
-            se = float(np.sqrt(np.sum(resid**2) / (n_win - 2) / sxx)) if sxx > 0 else 0.0
-        return float(slope), se, float(t0), float(t1), n_win
+        slope, se = fit_window_peaks(peaks, float(t0), window_s, floor)  # envelope_rate's fit
+        return slope, se, float(t0), float(t1), n_win
 
     def close(self) -> None:
         self.relative.close()
