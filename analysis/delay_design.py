@@ -1,4 +1,4 @@
-"""Delay-aware gain design: K ∈ R^{2×4} chosen for the radio's delay τ (issue 12).
+"""Delay-aware gain design: K ∈ R^{2×4} chosen for the radio's delay τ.
 
 Problem. For the delayed loop (11)/(13) with gain K (A0(K), A1(K) of
 `tandem.vehicles.joint.rfde_matrices`), minimize over K

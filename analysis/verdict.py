@@ -50,7 +50,7 @@ RATE_ABS_TOL_PER_S = 0.002  # ... or within 0.002 /s, whichever is larger (near 
 LATE_STEPS_MAX = 0.01  # fraction of the control steps after τ
 LATE_MAX_TAU = 0.10  # worst lateness, as a fraction of τ
 # Stationary wander (noise or wind on): the observed RMS of the horizontal error over the
-# settled window within 25 % of the predicted (issue 12's acceptance figure), widened by
+# settled window within 25 % of the predicted (the design's acceptance figure), widened by
 # twice the observed RMS's own standard error (batch means) on a short window; judged
 # only on a window of at least 5 periods of the dominant mode
 WANDER_REL_TOL = 0.25

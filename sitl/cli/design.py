@@ -1,4 +1,4 @@
-"""`tandem design --delay S`: a gain K chosen for the radio's delay (issue 12).
+"""`tandem design --delay S`: a gain K chosen for the radio's delay.
 
 Optimizes K for the delay (`tandem.analysis.delay_design`): the rightmost characteristic
 root at τ and the predicted stationary wander (`tandem.analysis.wander`), subject to a
